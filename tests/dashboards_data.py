@@ -3,7 +3,8 @@
 Three sweeps, the page types of the dashboards: a grid sweep (both timings, some trials failed,
 running and pending, emulator scores on a few), a TD3 study (ann / snn-uniform / snn-random x 3
 seeds with evaluation curves and spike rasters), and an Optuna sweep with a real Optuna study in
-the same file. Outcomes are synthetic but deterministic; the metrics come from the agents'
+the same file. Two more with the edge cases of a smoke run: a finished TD3 sweep with eval_every = 0
+and one training episode per seed, and Optuna rows of which two trials were pruned. Outcomes are synthetic but deterministic; the metrics come from the agents'
 own `paper_metrics`, the raster file from the TD3 agent's own writer.
 """
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import optuna
+from sqlalchemy import create_engine, text
 
 from snnsweep.agents.common import paper_metrics
 from snnsweep.agents.td3 import raster_npz
@@ -34,12 +36,12 @@ GRID_EPISODES = 120
 
 def _trial(index: int, *, algorithm="dqn", env_id="CartPole-v0", variant="snn-uniform", network="snn", alpha=None,
            beta=None, threshold=None, sigma=0.0, sim_time=None, encoding=None, timing="reference", seed=0,
-           budget=GRID_EPISODES, budget_unit="episodes") -> dict:
+           budget=GRID_EPISODES, budget_unit="episodes", settings=None) -> dict:
     key = f"{algorithm}|{env_id}|{variant}|{alpha}|{beta}|{threshold}|{sigma}|{sim_time}|{encoding}|{timing}|{seed}"
     return dict(index=index, key=key, population=f"{sim_time}-{encoding}-{timing}", algorithm=algorithm,
                 env_id=env_id, variant=variant, network=network, alpha=alpha, beta=beta, threshold=threshold,
                 sigma=sigma, sim_time=sim_time, encoding=encoding, timing=timing, seed=seed, budget=budget,
-                budget_unit=budget_unit, settings={})
+                budget_unit=budget_unit, settings=settings or {})
 
 
 def _create(engine, name: str, kind: str, algorithm: str, trials: list[dict]) -> tuple[int, dict[str, int]]:
@@ -48,6 +50,17 @@ def _create(engine, name: str, kind: str, algorithm: str, trials: list[dict]) ->
                                  spec_toml="", spec_json={}, spec_hash=h, trials=trials)
     claim_sweep(engine, sid)
     return sid, todo_trials(engine, sid)
+
+
+def start_populations(engine, sid: int, trials: list[dict], ids: dict[str, int], recorded: list[int]) -> None:
+    """Mark each population's recorded trials running in one statement, as the driver does (their shared
+    start time is what the dashboards' busy time groups a population run by)."""
+    by_pop: dict[str, list[int]] = {}
+    for tr in trials:
+        if ids[tr["key"]] in recorded:
+            by_pop.setdefault(f"{tr['population']}|{tr['variant']}", []).append(ids[tr["key"]])
+    for members in by_pop.values():
+        mark_running(engine, sid, members)
 
 
 def grid_returns(alpha: float, threshold: float, sim_time: int, encoding: str, timing: str, rng) -> list[float]:
@@ -91,11 +104,12 @@ def build_grid(engine, checkpoint_dir: Path) -> None:
         if tr["sim_time"] == 5 and tr["timing"] == "chip":  # a few scored on the emulator
             emu = {"float_return_mean": metric, "emulated_return_mean": metric * (0.7 + 0.3 * tr["alpha"]),
                    "retention": 0.7 + 0.3 * tr["alpha"], "energy_total_nj": 10.0 * (1 + 10 * rates[0]),
-                   "energy_ann_nj": 45.0}
+                   "energy_ann_nj": 45.0, "timing": "chip", "sim_time": tr["sim_time"]}
         records.append(TrialRecord(trial_id=tid, status="completed", error=None, host="test", wall_time_s=2.0,
                                    env_steps=int(sum(rets)), returns=rets, metric=metric, solved=solved,
                                    episodes_to_solve=ets, firing_rates=rates, extra={}, emulator=emu,
                                    emulator_episodes=5 if emu else None))
+    start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
     record_results(engine, sid, records, checkpoint_dir / GRID)
     mark_running(engine, sid, running)
     # leave the sweep 'running' so the page shows a live sweep (and its refresh tag)
@@ -147,6 +161,7 @@ def build_td3(engine, checkpoint_dir: Path) -> None:
             returns=rets, metric=final, solved=False, episodes_to_solve=None, firing_rates=rates,
             extra={"eval_curve": curve, "final_eval_mean": final, "final_eval_std": 12.0},
             checkpoint=b"not a real checkpoint", artifacts=artifacts))
+    start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
     record_results(engine, sid, records, checkpoint_dir / TD3)
     release_sweep(engine, sid, "completed")
 
@@ -181,13 +196,62 @@ def build_optuna(engine, url: str, checkpoint_dir: Path) -> None:
             trial_id=ids[tr["key"]], status="completed", error=None, host="test", wall_time_s=1.0, env_steps=1000,
             returns=rets, metric=value, solved=False, episodes_to_solve=None,
             firing_rates=[float(0.1 * tr["alpha"]), float(0.05 * tr["threshold"])],
-            extra={"eval_curve": [[500, value - 50], [1000, value]], "final_eval_mean": value}))
+            extra={"eval_curve": [[500, value - 50], [1000, value]], "final_eval_mean": value,
+                   "optuna_trial": tr["index"], "study": OPTUNA}))
     record_results(engine, sid, records, checkpoint_dir / OPTUNA)
     release_sweep(engine, sid, "completed")
 
 
+SHORT_TD3 = "td3-short"
+SHORT_TD3_ENV = "Hopper-v5"
+PRUNED = "optuna-pruned"
+
+
+def build_short_td3(engine, checkpoint_dir: Path) -> None:
+    """A finished TD3 smoke-sized sweep: eval_every = 0 (no evaluation curve), one training episode per
+    seed (a one-point curve; one pair for the t-test)."""
+    trials = []
+    for variant in ("ann", "snn-uniform", "snn-random"):
+        for seed in (0, 1):
+            snn = variant != "ann"
+            trials.append(_trial(len(trials), algorithm="td3", env_id=SHORT_TD3_ENV, variant=variant,
+                                 network="snn" if snn else "ann", alpha=0.5 if snn else None,
+                                 beta=0.5 if snn else None, threshold=2.0 if snn else None,
+                                 sigma=0.1 if variant == "snn-random" else 0.0, sim_time=5 if snn else None,
+                                 encoding="two-neuron" if snn else None, seed=seed, budget=300, budget_unit="steps",
+                                 settings={"eval_every": 0, "steps": 300}))
+    sid, ids = _create(engine, SHORT_TD3, "td3", "td3", trials)
+    records = [TrialRecord(
+        trial_id=ids[tr["key"]], status="completed", error=None, host="test", wall_time_s=1.5, env_steps=300,
+        returns=[float(-300 - 10 * i)], metric=float(-200 - i), solved=False, episodes_to_solve=None,
+        firing_rates=[0.04, 0.09] if tr["network"] == "snn" else [],
+        extra={"eval_curve": [], "final_eval_mean": float(-200 - i)}) for i, tr in enumerate(trials)]
+    start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
+    record_results(engine, sid, records, checkpoint_dir / SHORT_TD3)
+    release_sweep(engine, sid, "completed")
+
+
+def build_pruned_optuna(engine, checkpoint_dir: Path) -> None:
+    """An Optuna sweep's rows: 3 trials completed, 2 pruned by ASHA (no study: the page says so)."""
+    trials = [_trial(i, algorithm="td3", env_id="Pendulum-v1", alpha=0.2 * (i + 1), beta=0.2 * (i + 1),
+                     threshold=1.0, sim_time=5, encoding="two-neuron", budget=1000, budget_unit="steps")
+              for i in range(5)]
+    sid, ids = _create(engine, PRUNED, "optuna", "td3", trials)
+    records = []
+    for i, tr in enumerate(trials):
+        pruned = i >= 3
+        records.append(TrialRecord(
+            trial_id=ids[tr["key"]], status="pruned" if pruned else "completed", error=None, host="test",
+            wall_time_s=0.0 if pruned else 2.0, env_steps=500 if pruned else 1000, returns=[-900.0, -800.0],
+            metric=None if pruned else -700.0 + i, solved=False, episodes_to_solve=None, firing_rates=[0.1, 0.05],
+            extra={"optuna_trial": i, "study": PRUNED}))
+    start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
+    record_results(engine, sid, records, checkpoint_dir / PRUNED)
+    release_sweep(engine, sid, "completed")
+
+
 def build_database(folder: Path) -> str:
-    """Create the three sweeps in `folder/results.db`; returns its URL."""
+    """Create the sweeps in `folder/results.db`; returns its URL."""
     folder.mkdir(parents=True, exist_ok=True)
     url = f"sqlite:///{folder / 'results.db'}"
     engine = connect(url)
@@ -195,6 +259,8 @@ def build_database(folder: Path) -> str:
         build_grid(engine, folder / "checkpoints")
         build_td3(engine, folder / "checkpoints")
         build_optuna(engine, url, folder / "checkpoints")
+        build_short_td3(engine, folder / "checkpoints")
+        build_pruned_optuna(engine, folder / "checkpoints")
     finally:
         engine.dispose()
     return url
@@ -208,3 +274,13 @@ def shared_database(tmp_path_factory) -> str:
     if "url" not in _SHARED:
         _SHARED["url"] = build_database(tmp_path_factory.mktemp("dashboards-db"))
     return _SHARED["url"]
+
+
+def sql(url: str, query: str, **params) -> list:
+    """Straight SQL on the file, independent of the loader the dashboards use."""
+    engine = create_engine(url)
+    try:
+        with engine.connect() as c:
+            return c.execute(text(query), params).all()
+    finally:
+        engine.dispose()

@@ -16,10 +16,10 @@ import pandas as pd
 import plotly.offline
 import pytest
 from scipy import stats as sps
-from sqlalchemy import create_engine, text
 
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
+from dashboards_data import sql  # noqa: E402
 
 from snnsweep import files, results  # noqa: E402
 from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, td3  # noqa: E402
@@ -30,16 +30,6 @@ from snnsweep.errors import UserError  # noqa: E402
 @pytest.fixture(scope="session")
 def db(tmp_path_factory) -> str:
     return data.shared_database(tmp_path_factory)
-
-
-def sql(url: str, query: str, **params) -> list:
-    """Straight SQL on the file, independent of the loader the dashboards use."""
-    engine = create_engine(url)
-    try:
-        with engine.connect() as c:
-            return c.execute(text(query), params).all()
-    finally:
-        engine.dispose()
 
 
 def trials_of(url: str, sweep: str) -> pd.DataFrame:
@@ -54,29 +44,33 @@ def test_reward_surfaces_hold_the_database_metrics(db):
     rows = sql(db, "SELECT sim_time, encoding, alpha, threshold, metric FROM snn_trials t JOIN snn_sweeps s "
                    "ON s.id = t.sweep_id WHERE s.name = :n AND timing = 'reference'", n=data.GRID)
     expected = {(r.sim_time, r.encoding, r.alpha, r.threshold): r.metric for r in rows}
-    surfaces = [tr for tr in fig.data if tr.type == "surface"]
-    assert len(surfaces) == len(data.GRID_TIMES) * 2  # one per simulation time and encoding
+    # a complete plane is a surface, one with failed or pending cells a mesh through its measured cells
+    planes = [tr for tr in fig.data if tr.type in ("surface", "mesh3d")]
+    assert len(planes) == len(data.GRID_TIMES) * 2  # one per simulation time and encoding
+    assert {tr.type for tr in planes} == {"surface", "mesh3d"}  # the fixture has both kinds
     checked = 0
-    for tr in surfaces:
+    for tr in planes:
         T, enc = tr.name.split(" · ")
         T = int(T.removeprefix("T="))
+        if tr.type == "mesh3d":
+            for x, y, z in zip(tr.x, tr.y, tr.z):
+                assert z == pytest.approx(expected[(T, enc, x, y)])
+                checked += 1
+            assert len(tr.x) == sum(1 for (t_, e, _, _), m in expected.items() if (t_, e) == (T, enc) and m is not None)
+            continue
         assert list(tr.x) == data.GRID_ALPHAS and list(tr.y) == data.GRID_THRESHOLDS
         for i, th in enumerate(tr.y):
             for j, a in enumerate(tr.x):
-                want = expected[(T, enc, a, th)]
-                if want is None:
-                    assert np.isnan(tr.z[i][j])
-                else:
-                    assert tr.z[i][j] == pytest.approx(want)
-                    assert f"α = β = {a:g}, θ = {th:g}" in tr.text[i][j]
-                    checked += 1
+                assert tr.z[i][j] == pytest.approx(expected[(T, enc, a, th)])
+                assert f"α = β = {a:g}, θ = {th:g}" in tr.text[i][j]
+                checked += 1
     assert checked > 40
     # the slider shows one simulation time at a time, both encodings side by side
     steps = fig.layout.sliders[0].steps
     assert [s.label for s in steps] == [f"T={t}" for t in data.GRID_TIMES]
     vis = steps[1].args[0]["visible"]
-    assert [tr.name for tr, v in zip(fig.data, vis) if v] == ["T=5 · one-neuron", "T=5 · one-neuron points",
-                                                             "T=5 · two-neuron", "T=5 · two-neuron points"]
+    assert {tr.meta for tr, v in zip(fig.data, vis) if v} == {"T=5 · one-neuron", "T=5 · two-neuron"}
+    assert not any(v for tr, v in zip(fig.data, vis) if not tr.meta.startswith("T=5 "))
     points = next(tr for tr in fig.data if tr.name == "T=5 · one-neuron points")
     for x, y, z in zip(points.x, points.y, points.z):
         assert z == pytest.approx(expected[(5, "one-neuron", x, y)])
@@ -329,7 +323,7 @@ def test_emulator_figures_equal_the_stored_scores(db):
     front = pareto.data[1]
     # the front is non-dominated: along it, more reward costs more energy
     assert list(front.x) == sorted(front.x) and list(front.y) == sorted(front.y)
-    assert retention_cells(emulator.retention_heatmaps(scored)) == len(rows)
+    assert sum(retention_cells(f) for f in emulator.retention_heatmaps(scored)) == len(rows)
 
 
 def test_results_emulator_summary_equals_sql(db):

@@ -24,7 +24,8 @@ def scored_trials(trials: pd.DataFrame) -> pd.DataFrame:
     if has.empty:
         return has
     scores = pd.DataFrame.from_records(list(has["emulator"]), index=has.index)
-    scores = scores[[c for c in scores.columns if c not in has.columns]]
+    # a score key that is also a trial column (timing: the engine's, not the training's) gets a prefix
+    scores = scores.rename(columns={c: f"score_{c}" for c in scores.columns if c in has.columns})
     out = has.join(scores)
     if "retention" not in out and "emulator_retention" in out:
         out["retention"] = out["emulator_retention"]
@@ -54,10 +55,27 @@ def float_vs_emulated(joined: pd.DataFrame) -> go.Figure | None:
                         legend={"orientation": "h", "x": 0, "y": 1.02, "yanchor": "bottom"})
 
 
-def retention_heatmaps(joined: pd.DataFrame) -> go.Figure | None:
+def _timings(values) -> str:
+    return " and ".join(sorted({str(v) for v in values if pd.notna(v)})) or "unrecorded"
+
+
+def retention_heatmaps(joined: pd.DataFrame) -> list[go.Figure]:
+    """Retention over the grid, one figure per training timing; titles name the engine's timing, the
+    subplots the simulation time and encoding."""
     if "retention" not in joined or joined["retention"].notna().sum() == 0:
-        return None
-    return grid.metric_heatmaps(joined, "retention")
+        return []
+    figs = []
+    for timing, g in joined[joined["retention"].notna()].groupby("timing", dropna=False, sort=True):
+        engine = _timings(g["score_timing"]) if "score_timing" in g else "unrecorded"
+        times = ", ".join(str(int(t)) for t in sorted(g["sim_time"].dropna().unique()))
+        fig = grid.metric_heatmaps(g, "retention", f" · trained with {timing if pd.notna(timing) else '?'} timing, "
+                                                  f"emulated with {engine} timing, T = {times}")
+        if fig is not None:
+            figs.append(fig)
+    return figs
+
+
+GROUP_LABELS = {"sweep": "sweep", "env_id": "environment", "sim_time": "simulation time", "encoding": "encoding", "variant": "variant"}
 
 
 def energy_figure(joined: pd.DataFrame) -> go.Figure | None:
@@ -65,7 +83,7 @@ def energy_figure(joined: pd.DataFrame) -> go.Figure | None:
     d = joined[joined["energy_total_nj"].notna()].copy()
     if d.empty:
         return None
-    key = [c for c in ("env_id", "sim_time", "encoding", "variant") if c in d and d[c].nunique() > 1]
+    key = [c for c in GROUP_LABELS if c in d and d[c].nunique() > 1]
     d["group"] = [" · ".join(str(r[c]) if c != "sim_time" else f"T={int(r[c])}" for c in key) or "all"
                   for _, r in d.iterrows()]
     d = d.sort_values(key or "trial_id")
@@ -79,7 +97,7 @@ def energy_figure(joined: pd.DataFrame) -> go.Figure | None:
                                  name="equivalent ANN (MACs)", marker={"symbol": "diamond", "size": 12,
                                                                        "color": "#636efa"},
                                  hovertemplate="%{x}<br>ANN energy %{y:.3g} nJ<extra>ANN</extra>"))
-    fig.update_xaxes(title_text="group")
+    fig.update_xaxes(title_text=" · ".join(GROUP_LABELS[c] for c in key) if key else "all scored trials")
     fig.update_yaxes(title_text=style.ENERGY, type="log")
     return style.finish(fig, "Emulator · energy per inference (estimate from published per-operation energies)")
 
@@ -91,6 +109,6 @@ def energy_pareto(joined: pd.DataFrame) -> go.Figure | None:
 
 
 def emulator_figures(joined: pd.DataFrame) -> list:
-    figs = [float_vs_emulated(joined), retention_heatmaps(joined), energy_figure(joined), energy_pareto(joined)]
+    figs = [float_vs_emulated(joined), *retention_heatmaps(joined), energy_figure(joined), energy_pareto(joined)]
     return [f for f in figs if f is not None]
 

@@ -83,12 +83,30 @@ def _pct(v: float | None) -> float | None:
     return None if v is None else 100.0 * v
 
 
-def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "") -> go.Figure | None:
+# how a grid cell without a metric is marked, in Fig. 3 and the heatmaps: (symbol, colour, legend)
+STATE_MARKERS = {
+    stats.CELL_FAILED: ("x", "#b3261e", "failed"),
+    stats.CELL_OPEN: ("circle-open", "#6b7280", "not run yet (pending or running)"),
+    stats.CELL_NO_METRIC: ("diamond-open", "#a15c00", "no metric (run shorter than 100 episodes)"),
+}
+
+
+def _spans_a_plane(x: np.ndarray, y: np.ndarray) -> bool:
+    """At least three points, not all on one line: a triangulation exists."""
+    if x.size < 3:
+        return False
+    return np.linalg.matrix_rank(np.stack([x - x[0], y - y[0]])) == 2
+
+
+def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "", solved_level: float | None = None) -> go.Figure | None:
     """Fig. 3: per simulation time a surface z = metric(decay, threshold), one scene per encoding.
 
     All simulation times are traces of one figure and a slider shows one at a time: a browser
     allows only ~16 WebGL contexts per page, one per 3D scene, so one figure per (T, encoding)
-    would not draw on a full grid. The z range is shared by all surfaces so heights compare.
+    would not draw on a full grid. The z range is shared by all surfaces so heights compare. A
+    complete plane is a surface; a plane with holes (failed or pending cells) is a triangulated
+    mesh through its measured cells, and the holes are marked on the floor of the scene by why
+    they are empty. `solved_level` (the reward threshold) is drawn as a translucent plane.
     """
     trials = trials[trials["alpha"].notna() & trials["threshold"].notna()]
     if trials["metric"].notna().sum() == 0:
@@ -96,12 +114,27 @@ def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "") -> go.Figure |
     encs = encodings_of(trials)
     times = sorted(int(t) for t in trials["sim_time"].dropna().unique())
     zmin, zmax = float(trials["metric"].min()), float(trials["metric"].max())
+    if solved_level is not None:
+        zmin, zmax = min(zmin, solved_level), max(zmax, solved_level)
     if zmax == zmin:
         zmax = zmin + 1.0
     fig = make_subplots(rows=1, cols=len(encs), specs=[[{"type": "scene"}] * len(encs)],
                         subplot_titles=[ENCODING_TITLES.get(e, e) for e in encs], horizontal_spacing=0.02)
     owner = []  # sim time of each trace, for the slider
+
+    def add(trace, t: int, col: int) -> None:
+        trace.meta = f"T={t} · {encs[col - 1]}"  # which slice a trace belongs to (legend names are shared)
+        fig.add_trace(trace, row=1, col=col)
+        owner.append(t)
+
     for j, t in enumerate(times):
+        legend_done: set[str] = set()  # one legend entry per kind of trace and simulation time
+
+        def first(kind: str) -> bool:
+            new = kind not in legend_done
+            legend_done.add(kind)
+            return new
+
         for i, enc in enumerate(encs):
             sl = trials[(trials["sim_time"] == t) & (trials["encoding"] == enc)]
             if sl.empty:
@@ -109,22 +142,35 @@ def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "") -> go.Figure |
             decays, thresholds, z = stats.grid_matrix(sl)
             text = cell_hover(sl, decays, thresholds)
             name = f"T={t} · {enc}"
-            if decays.size >= 2 and thresholds.size >= 2:
-                fig.add_trace(go.Surface(x=decays, y=thresholds, z=z, text=text, name=name, visible=(j == 0),
-                                         hovertemplate="%{text}<extra></extra>", coloraxis="coloraxis"),
-                              row=1, col=i + 1)
-                owner.append(t)
-            # the measured points on top: they show even where missing cells leave no surface
-            # (a running sweep) and carry the hover of a one-dimensional slice
             xx, yy = np.meshgrid(decays, thresholds)
             has = ~np.isnan(z.ravel())
-            fig.add_trace(go.Scatter3d(x=xx.ravel()[has], y=yy.ravel()[has], z=z.ravel()[has],
-                                       text=text.ravel()[has], mode="markers", name=f"{name} points",
-                                       visible=(j == 0), showlegend=False, hovertemplate="%{text}<extra></extra>",
-                                       marker={"size": 3.5, "color": z.ravel()[has], "coloraxis": "coloraxis",
-                                               "line": {"width": 0.5, "color": "#1d2433"}}),
-                          row=1, col=i + 1)
-            owner.append(t)
+            x, y, zz = xx.ravel()[has], yy.ravel()[has], z.ravel()[has]
+            common = dict(visible=(j == 0), hovertemplate="%{text}<extra></extra>")
+            if has.all() and decays.size >= 2 and thresholds.size >= 2:
+                add(go.Surface(x=decays, y=thresholds, z=z, text=text, name=name, coloraxis="coloraxis", **common),
+                    t, i + 1)
+            elif _spans_a_plane(x, y):
+                add(go.Mesh3d(x=x, y=y, z=zz, intensity=zz, text=text.ravel()[has], name=name, delaunayaxis="z",
+                              coloraxis="coloraxis", flatshading=False, **common), t, i + 1)
+            # the measured points on top: they carry the hover of a one-dimensional slice
+            add(go.Scatter3d(x=x, y=y, z=zz, text=text.ravel()[has], mode="markers", name=f"{name} points",
+                             showlegend=False, marker={"size": 3.5, "color": zz, "coloraxis": "coloraxis",
+                                                       "line": {"width": 0.5, "color": "#1d2433"}}, **common),
+                t, i + 1)
+            state = stats.cell_states(sl, decays, thresholds).ravel()
+            for kind, (symbol, colour, label) in STATE_MARKERS.items():
+                at = state == kind
+                if at.any():
+                    add(go.Scatter3d(x=xx.ravel()[at], y=yy.ravel()[at], z=np.full(int(at.sum()), zmin),
+                                     text=text.ravel()[at], mode="markers", name=label, legendgroup=kind,
+                                     showlegend=first(kind), marker={"size": 5, "symbol": symbol, "color": colour},
+                                     **common), t, i + 1)
+            if solved_level is not None and decays.size >= 2 and thresholds.size >= 2:
+                add(go.Surface(x=[decays[0], decays[-1]], y=[thresholds[0], thresholds[-1]],
+                               z=[[solved_level] * 2] * 2, name=f"solved level (reward {solved_level:g})",
+                               colorscale=[[0, "#ef553b"], [1, "#ef553b"]], showscale=False, opacity=0.25,
+                               hoverinfo="skip", legendgroup="solved", showlegend=first("solved"),
+                               visible=(j == 0)), t, i + 1)
     steps = [
         {"label": f"T={t}", "method": "update",
          "args": [{"visible": [o == t for o in owner]}, {"title.text": _surface_title(t, title_suffix)}]}
@@ -139,9 +185,10 @@ def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "") -> go.Figure |
                    "colorbar": {"title": {"text": "reward"}, "len": 0.75}},
         sliders=[{"active": 0, "steps": steps, "currentvalue": {"prefix": "simulation time: "},
                   "pad": {"t": 10}}],
+        legend={"orientation": "h", "x": 0, "y": -0.02, "yanchor": "top"},
     )
-    return style.finish(fig, _surface_title(times[0], title_suffix), height=640,
-                        margin={"l": 10, "r": 10, "t": 80, "b": 10})
+    return style.finish(fig, _surface_title(times[0], title_suffix), height=660,
+                        margin={"l": 10, "r": 10, "t": 80, "b": 40})
 
 
 def _surface_title(t: int, suffix: str) -> str:
@@ -171,6 +218,26 @@ def mean_reward_vs_sim_time(trials: pd.DataFrame, series_cols: Sequence[str] = (
                         legend={"title": {"text": "encoding"}})
 
 
+def longest_run(trials: pd.DataFrame) -> int:
+    """The most training episodes any trial of the frame recorded."""
+    return max((len(r) for r in trials["returns"] if r is not None), default=0) if "returns" in trials else 0
+
+
+def no_metric_reason(trials: pd.DataFrame) -> str:
+    return (f"no finished trial here has a metric: it is the best 100-episode average, and the longest run "
+            f"recorded {longest_run(trials)} episodes")
+
+
+def crossing_cell(h: pd.Series, best: bool = False) -> Cell:
+    """One Table 1 percentage, "n/a" (with the reason) where no trial of the cell could be judged."""
+    if pd.isna(h["percent"]):
+        return Cell("n/a", numeric=True, title=f"{int(h['unmeasured'])} completed trial(s) without a metric "
+                                                "(fewer than 100 episodes)")
+    extra = f"; {int(h['unmeasured'])} without a metric left out" if h["unmeasured"] else ""
+    return Cell(f"{h['percent']:.2f}%", best=best, numeric=True,
+                title=f"{int(h['solved'])} of {int(h['total'])} finished combinations solved{extra}")
+
+
 def crossing_table(trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",),
                    threshold: float | None = None) -> Table | None:
     """Table 1: % of finished combinations that solved the task, per simulation time; best per column bold."""
@@ -184,20 +251,16 @@ def crossing_table(trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding
         row: list = [Cell(str(int(t)), numeric=True)]
         for s in series:
             hit = c[(c["sim_time"] == t) & (c["series"] == s)]
-            if hit.empty:
-                row.append(Cell("–", numeric=True))
-                continue
-            h = hit.iloc[0]
-            row.append(Cell(f"{h['percent']:.2f}%", best=bool(h["best"]), numeric=True,
-                            title=f"{int(h['solved'])} of {int(h['total'])} finished combinations solved"))
+            row.append(crossing_cell(hit.iloc[0], bool(hit.iloc[0]["best"])) if len(hit) else Cell("–", numeric=True))
         rows.append(row)
     counts = "; ".join(f"{s}: {int(c.loc[c['series'] == s, 'total'].sum())} finished" for s in series)
+    na = f" n/a: {no_metric_reason(trials)}." if c["percent"].isna().any() else ""
     thr = f" (reward ≥ {threshold:g})" if threshold is not None else ""
     return Table(
         ["simulation time"] + [f"{s} encoding" if s in ENCODINGS else s for s in series], rows,
         caption=f"Table 1 · reward-threshold crossings{thr}: % of parameter combinations that solve the task",
         note="Bold: highest percentage per column. Failed trials count as not solved; pending and running ones "
-             f"are left out. Hover a cell for counts. {counts}.",
+             f"are left out. Hover a cell for counts. {counts}.{na}",
     )
 
 
@@ -209,8 +272,16 @@ HEATMAP_VALUES = {
 }
 
 
+MAX_TICKS = 12  # up to this many grid values, every measured value gets its tick (and no others)
+
+
 def metric_heatmaps(trials: pd.DataFrame, value: str = "metric", title_suffix: str = "") -> go.Figure | None:
-    """Heatmaps of one value over (decay, threshold): a row per encoding, a column per simulation time."""
+    """Heatmaps of one value over (decay, threshold): a row per encoding, a column per simulation time.
+
+    Cells without a metric are marked by why (failed, not run yet, run too short) instead of all
+    being the same blank; the axes tick the measured values only, so one measured threshold reads
+    as one value rather than an axis from 0 to 1.
+    """
     title, unit, scale, scale_name = HEATMAP_VALUES[value]
     trials = trials[trials["alpha"].notna() & trials["threshold"].notna()].copy()
     if value == "firing_rate":
@@ -223,38 +294,66 @@ def metric_heatmaps(trials: pd.DataFrame, value: str = "metric", title_suffix: s
     fig = make_subplots(rows=len(encs), cols=len(times), shared_xaxes=True, shared_yaxes=True,
                         subplot_titles=[f"T={t} · {e}" for e in encs for t in times],
                         horizontal_spacing=0.012, vertical_spacing=0.09)
+    in_legend: set[str] = set()
     for r, enc in enumerate(encs):
         for c, t in enumerate(times):
             sl = trials[(trials["sim_time"] == t) & (trials["encoding"] == enc)]
             if sl.empty:
                 continue
             decays, thresholds, z = stats.grid_matrix(sl, value)
-            fig.add_trace(go.Heatmap(x=decays, y=thresholds, z=z, text=cell_hover(sl, decays, thresholds),
-                                     coloraxis="coloraxis", name=f"T={t} · {enc}",
+            text = cell_hover(sl, decays, thresholds)
+            fig.add_trace(go.Heatmap(x=decays, y=thresholds, z=z, text=text, coloraxis="coloraxis", name=f"T={t} · {enc}",
                                      hovertemplate=f"%{{text}}<br>{unit}: %{{z:.4g}}<extra></extra>"),
                           row=r + 1, col=c + 1)
+            state = stats.cell_states(sl, decays, thresholds)
+            xx, yy = np.meshgrid(decays, thresholds)
+            for kind, (symbol, colour, label) in STATE_MARKERS.items():
+                at = state == kind
+                if at.any():
+                    fig.add_trace(go.Scatter(x=xx[at], y=yy[at], text=text[at], mode="markers", name=label,
+                                             legendgroup=kind, showlegend=kind not in in_legend,
+                                             marker={"symbol": symbol, "color": colour, "size": 11,
+                                                     "line": {"width": 2, "color": colour}},
+                                             hovertemplate="%{text}<extra>" + label + "</extra>"),
+                                  row=r + 1, col=c + 1)
+                    in_legend.add(kind)
+    values = {"x": np.sort(trials["alpha"].unique()), "y": np.sort(trials["threshold"].unique())}
     for c in range(len(times)):
         fig.update_xaxes(title_text="decay α=β" if len(times) > 4 else style.DECAY, row=len(encs), col=c + 1)
     for r in range(len(encs)):
         fig.update_yaxes(title_text=style.THRESHOLD if r == len(encs) - 1 or len(encs) == 1 else "θ", row=r + 1, col=1)
-    fig.update_layout(coloraxis={"colorscale": scale_name, "colorbar": {"title": {"text": unit}}})
+    for axis, update in (("x", fig.update_xaxes), ("y", fig.update_yaxes)):
+        v = values[axis]
+        if v.size <= MAX_TICKS:
+            update(tickmode="array", tickvals=list(v), ticktext=[f"{x:g}" for x in v])
+    fig.update_layout(coloraxis={"colorscale": scale_name, "colorbar": {"title": {"text": unit}}},
+                      legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom", "xanchor": "left"})
     fig.update_annotations(font_size=11)
-    return style.finish(fig, f"Heatmaps · {title}{title_suffix}", height=240 + 230 * len(encs))
+    return style.finish(fig, f"Heatmaps · {title}{title_suffix}", height=260 + 230 * len(encs),
+                        margin={"l": 60, "r": 30, "t": 110, "b": 55})
 
 
 TOP_COLUMNS = [
-    ("trial", "trial_id"), ("T", "sim_time"), ("encoding", "encoding"), ("α", "alpha"), ("β", "beta"),
-    ("θ", "threshold"), ("σ", "sigma"), ("timing", "timing"), ("seed", "seed"), ("reward", "metric"),
-    ("solved", "solved"), ("episodes to solve", "episodes_to_solve"), ("firing L1 %", "firing_rate_l1"),
-    ("firing L2 %", "firing_rate_l2"),
+    ("trial id", "trial_id"), ("Optuna trial", "optuna_trial"), ("variant", "variant"), ("T", "sim_time"),
+    ("encoding", "encoding"), ("α", "alpha"), ("β", "beta"), ("θ", "threshold"), ("σ", "sigma"), ("timing", "timing"),
+    ("seed", "seed"), ("reward", "metric"), ("solved", "solved"), ("episodes to solve", "episodes_to_solve"),
+    ("firing L1 %", "firing_rate_l1"), ("firing L2 %", "firing_rate_l2"),
 ]
 
 
+def optuna_numbers(trials: pd.DataFrame) -> pd.Series:
+    """The Optuna trial number of each row (Optuna's figures count 0, 1, ...; our ids are the database's)."""
+    return trials["extra"].map(lambda e: (e or {}).get("optuna_trial") if isinstance(e, dict) else None)
+
+
 def top_table(trials: pd.DataFrame, n: int = 20, caption: str | None = None) -> Table | None:
-    """The best configurations by the metric (ties: faster to solve, then fewer spikes), every parameter shown."""
+    """The best configurations by the metric (ties: faster to solve, then fewer spikes), every parameter shown;
+    Optuna sweeps also get the Optuna trial number, the numbering of Optuna's own figures."""
     top = best_configurations(trials[trials["metric"].notna()], n)
     if top.empty:
         return None
+    if "extra" in trials:
+        top["optuna_trial"] = top["trial_id"].map(dict(zip(trials["trial_id"], optuna_numbers(trials))))
     cols = [(h, c) for h, c in TOP_COLUMNS if c in top.columns and top[c].notna().any()]
     rows = []
     for _, r in top.iterrows():
@@ -267,6 +366,8 @@ def top_table(trials: pd.DataFrame, n: int = 20, caption: str | None = None) -> 
                 row.append(Cell(f"{100 * v:.2f}", numeric=True))
             elif c == "solved":
                 row.append(Cell("yes" if bool(v) else "no"))
+            elif c == "optuna_trial":
+                row.append(Cell(str(int(v)), numeric=True))
             elif isinstance(v, (float, np.floating)):
                 row.append(Cell(f"{v:.2f}" if c == "metric" else f"{v:.3g}", numeric=True))
             else:

@@ -2,7 +2,9 @@
 
 The figures come from `optuna.visualization` unchanged (history, parameter importance, parallel
 coordinates, slice, Pareto front); this module only picks which apply to the study, labels the
-objective, and turns a figure Optuna cannot draw yet (e.g. importance with one trial) into a note.
+objective, lets the page set their width, says how few trials an importance was fitted to, and turns
+a figure Optuna cannot draw yet (e.g. importance with one trial) into a note. Optuna numbers trials
+0, 1, ...; the tables show that number beside our database ids ("Optuna trial").
 """
 from __future__ import annotations
 
@@ -59,10 +61,24 @@ def study_figures(study: optuna.Study, objective_names: list[str] | None = None)
         for i in range(n_obj):
             # a multi-objective study needs a target per objective; a single one plots its value
             kw = {"target": (lambda t, i=i: t.values[i])} if n_obj > 1 else {}
-            blocks.append(_safe(fn, study, f"{title} · {names[i]}", target_name=names[i], **kw))
+            block = _safe(fn, study, f"{title} · {names[i]}", target_name=names[i], **kw)
+            if fn is ov.plot_optimization_history and isinstance(block, go.Figure):
+                block.update_xaxes(title_text="Optuna trial number (the tables' \"Optuna trial\" column)")
+            blocks.append(block)
+            if fn is ov.plot_param_importances and len(done) < FEW_FOR_IMPORTANCE:
+                blocks.append(Note(importance_caveat(len(done)), "warn"))
     if n_obj > 1:
         blocks.append(_safe(ov.plot_pareto_front, study, "Pareto front", target_names=names))
     return blocks
+
+
+FEW_FOR_IMPORTANCE = 20
+
+
+def importance_caveat(n_complete: int) -> str:
+    return (f"Parameter importance is fitted (fANOVA: a random forest) to only {n_complete} completed trial"
+            f"{'s' if n_complete != 1 else ''}: with fewer than {FEW_FOR_IMPORTANCE} treat the ranking as a rough "
+            "hint; another few trials can reorder it.")
 
 
 def _safe(fn: Callable, study: optuna.Study, title: str, **kw) -> Block:
@@ -74,4 +90,6 @@ def _safe(fn: Callable, study: optuna.Study, title: str, **kw) -> Block:
         return Note(f"{title}: not available yet ({exc}).")
     if not isinstance(fig, go.Figure) or not fig.data:
         return Note(f"{title}: not available yet (no data).")
+    # Optuna sizes some figures in pixels (the slice plot: 300 px per parameter); the card sets the width
+    fig.update_layout(width=None, autosize=True)
     return style.finish(fig, f"{title} — study {study.study_name}", height=int(fig.layout.height or 460))

@@ -8,7 +8,6 @@ from __future__ import annotations
 import html
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
-from pathlib import Path
 from typing import Sequence, Union
 
 import plotly.graph_objects as go
@@ -40,6 +39,7 @@ class Note:
 
     text: str
     kind: str = "note"  # note | warn
+    link: tuple[str, str] | None = None  # (label, href) appended to the text
 
 
 Block = Union[go.Figure, Table, Note, str]
@@ -152,7 +152,8 @@ def render_page(title: str, sections: Sequence[Section], *, plotly_src: str | No
             elif isinstance(b, Table):
                 body.append(table_html(b))
             elif isinstance(b, Note):
-                body.append(f'<p class="{esc(b.kind)}">{esc(b.text)}</p>')
+                link = f' <a href="{esc(b.link[1])}">{esc(b.link[0])}</a>' if b.link else ""
+                body.append(f'<p class="{esc(b.kind)}">{esc(b.text)}{link}</p>')
             else:
                 body.append(f'<p class="intro">{esc(b)}</p>')
         body.append("</section>")

@@ -17,10 +17,11 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 import plotly
+import plotly.graph_objects as go
 import plotly.offline
 
-from snnsweep.dashboards import common, emulator, grid, optuna_figs, stats, style, td3
-from snnsweep.dashboards.page import PLOTLY_JS, Block, Cell, Note, Section, Table, esc, render_page
+from snnsweep.dashboards import common, emulator, grid, optuna_figs, queries, stats, td3
+from snnsweep.dashboards.page import PLOTLY_JS, Block, Cell, Note, Section, Table, render_page
 from snnsweep.errors import UserError
 from snnsweep.files import write_atomic
 
@@ -68,6 +69,7 @@ class SweepData:
     raster_path: Callable[[pd.Series], Path | None] = lambda row: None
     reward_threshold: float | None = None
     notes: list[str] = field(default_factory=list)
+    settings: dict[int, dict[str, Any]] = field(default_factory=dict)  # trial id -> TD3 eval_every, steps
 
 
 def split_columns(trials: pd.DataFrame, exclude: tuple[str, ...] = ()) -> list[str]:
@@ -93,11 +95,58 @@ def _fmt_time(v) -> str:
         return str(v)
 
 
+def fmt_duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "–"
+    if seconds < 120:
+        return f"{seconds:.1f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.2f} h"
+
+
+def status_line(counts, total: int) -> str:
+    """'5 of 7 finished: 3 completed, 2 pruned, 0 failed, …' (pruned only where there are any)."""
+    c = {s: int(counts.get(s, 0)) for s in ("completed", "pruned", "failed", "running", "pending")}
+    ended = c["completed"] + c["pruned"] + c["failed"]
+    shown = [s for s in c if c[s] or s not in ("pruned",)]
+    return f"{ended} of {total} finished: " + ", ".join(f"{c[s]} {s}" for s in shown)
+
+
+def time_rows(trials: pd.DataFrame, running: bool) -> list[list[Cell]]:
+    """Wall time, the cores' busy time and throughput, from the trials' timestamps and measured durations."""
+    use = stats.time_use(trials)
+    if use.wall_s is None:
+        wall = "not recorded (no finished trial has start and finish times)"
+    else:
+        wall = fmt_duration(use.wall_s) + (" so far" if running else "") + ", first trial start to last finish"
+        if use.active_s is not None and use.active_s < 0.99 * use.wall_s:
+            wall += f"; {fmt_duration(use.active_s)} of it with trials training (the rest: the sweep was stopped)"
+    if use.busy_s is None:
+        busy = "not recorded (no population run has a measured duration)"
+    else:
+        busy = f"{fmt_duration(use.busy_s)} over {use.runs} population run(s), one core each"
+        if use.active_s:
+            busy += f" (on average {use.busy_s / use.active_s:.1f} cores busy)"
+        if use.runs_without_duration:
+            busy += f"; {use.runs_without_duration} run(s) without a recorded duration left out"
+    if use.env_steps is None:
+        steps = "not recorded"
+    else:
+        rates = []
+        if use.steps_per_s is not None:
+            rates.append(f"{use.steps_per_s:,.0f} per second of wall time")
+        if use.steps_per_busy_s is not None:
+            rates.append(f"{use.steps_per_busy_s:,.0f} per core-second")
+        steps = f"{use.env_steps:,}" + (f" ({', '.join(rates)})" if rates else "")
+    return [[Cell("wall time"), Cell(wall)], [Cell("busy time (cores)"), Cell(busy)],
+            [Cell("environment steps"), Cell(steps)]]
+
+
 def overview_section(data: SweepData) -> Section:
     t, m = data.trials, data.meta
     counts = t["status"].value_counts() if len(t) else pd.Series(dtype=int)
     total = int(m.get("n_trials") or len(t))
-    finished = int(counts.get("completed", 0) + counts.get("failed", 0))
     rows = [[Cell(k), Cell(str(v))] for k, v in [
         ("sweep", m.get("name")), ("kind", m.get("kind")), ("algorithm", m.get("algorithm", "")),
         ("environment(s)", ", ".join(sorted(t["env_id"].dropna().unique())) if len(t) else "–"),
@@ -105,13 +154,12 @@ def overview_section(data: SweepData) -> Section:
         ("created", _fmt_time(m.get("created_at"))), ("started", _fmt_time(m.get("started_at"))),
         ("finished", _fmt_time(m.get("finished_at"))),
     ]]
-    rows.append([Cell("trials"), Cell(f"{finished} of {total} finished: " + ", ".join(
-        f"{int(counts.get(s, 0))} {s}" for s in ("completed", "failed", "running", "pending")))])
-    if "wall_time_s" in t and t["wall_time_s"].notna().any():
-        rows.append([Cell("training time (sum over trials)"), Cell(f"{t['wall_time_s'].sum() / 3600:.2f} h")])
+    rows.append([Cell("trials"), Cell(status_line(counts, total))])
+    if len(t):
+        rows += time_rows(t, m.get("status") == "running")
     blocks: list[Block] = [Table(["", ""], rows, caption="Sweep")]
     blocks += [Note(n, "warn") for n in data.notes]
-    blocks.append(Note("The table of every trial, for your own analysis: trials.csv (beside this page)."))
+    blocks.append(Note("The table of every trial, for your own analysis:", link=("trials.csv", "trials.csv")))
     return Section("Overview", blocks, anchor="overview")
 
 
@@ -164,7 +212,7 @@ def grid_sections(data: SweepData) -> list[Section]:
     surf: list[Block] = []
     heat: list[Block] = []
     for suffix, g in _splits(t, splits):
-        surf.append(grid.reward_surfaces(g, suffix) or no_metric)
+        surf.append(grid.reward_surfaces(g, suffix, data.reward_threshold) or no_metric)
         for value in ("metric", "episodes_to_solve", "firing_rate"):
             fig = grid.metric_heatmaps(g, value, suffix)
             if fig is not None:
@@ -174,14 +222,19 @@ def grid_sections(data: SweepData) -> list[Section]:
     series = ["encoding"] + splits
     fig4 = grid.mean_reward_vs_sim_time(t, series) or no_metric
     table1 = grid.crossing_table(t, series, data.reward_threshold) or Note("No finished trials yet.")
+    solved = f" The translucent plane is the solved level (reward {data.reward_threshold:g})." if (
+        data.reward_threshold is not None) else ""
     out = [
         Section("Reward surfaces (Fig. 3)", surf, anchor="fig3",
                 intro="Metric: the maximum 100-episode average of the training return. Drag to rotate; the slider "
-                      "selects the simulation time. Cells average over seeds when a configuration has several."),
+                      "selects the simulation time. Cells average over seeds when a configuration has several. "
+                      "A plane with failed or pending cells is drawn through its measured cells, and the empty "
+                      f"cells are marked on the floor by why they are empty.{solved}"),
         Section("Robustness vs simulation time (Fig. 4, Table 1)", [fig4, table1], anchor="fig4"),
         Section("Heatmaps", heat or [no_metric], anchor="heatmaps",
                 intro="The same grid flat: reward, learning speed (episodes until the 100-episode average first "
-                      "reached the threshold) and firing rate."),
+                      "reached the threshold) and firing rate. Cells without a result are marked: × failed, "
+                      "○ not run yet, ◇ finished without a metric."),
         # both rank by the metric: when trials finished without one, say why (not "no trials yet")
         Section("Best configurations", [grid.top_table(t, TOP_N) or no_metric,
                                         spikes_pareto(t, "Reward vs spiking activity: Pareto front")
@@ -190,12 +243,27 @@ def grid_sections(data: SweepData) -> list[Section]:
     return out
 
 
+def no_eval_curve_note(data: SweepData, env: str) -> Note:
+    """Why an environment has no evaluation curve: the spec switched evaluations off, none is due yet, or
+    the budget ended before the first."""
+    t = data.trials[data.trials["env_id"] == env]
+    every = {data.settings.get(int(i), {}).get("eval_every") for i in t["trial_id"]} - {None}
+    if every and not any(every):
+        return Note(f"{env}: no evaluation curve, because this sweep's trials train with eval_every = 0 (no "
+                    "evaluations during training). The training return per episode is plotted instead, and the "
+                    "final evaluation is in the table below.")
+    period = f" (an evaluation every {', '.join(f'{e:,}' for e in sorted(every))} environment steps)" if every else ""
+    if t["status"].isin(("pending", "running")).any():
+        return Note(f"{env}: no evaluation point recorded yet{period}.")
+    return Note(f"{env}: no evaluation curve recorded{period}; the trials ended before their first evaluation.")
+
+
 def td3_sections(data: SweepData) -> list[Section]:
     t = data.trials
     envs = sorted(t["env_id"].dropna().unique())
     curves: list[Block] = []
     for env in envs:
-        curves.append(td3.learning_curves(t, env) or Note(f"{env}: no evaluation curve recorded yet."))
+        curves.append(td3.learning_curves(t, env) or no_eval_curve_note(data, env))
         fig = td3.training_curves(t, env)
         if fig is not None:
             curves.append(fig)
@@ -208,7 +276,8 @@ def td3_sections(data: SweepData) -> list[Section]:
     return [
         Section("Learning curves (Fig. 5)", curves, anchor="fig5"),
         Section("Uniform vs randomised membranes (Table 3)",
-                [td3.ttest_table(t) or Note("Needs completed snn-uniform and snn-random trials of the same env.")],
+                [td3.ttest_table(t) or Note("This sweep has no snn-uniform or snn-random trials: Table 3 compares "
+                                            "the two.")],
                 anchor="table3"),
         Section("Firing rates (Table 4)", [td3.firing_table(t) or Note("No completed spiking trials yet.")],
                 anchor="table4"),
@@ -251,8 +320,8 @@ def optuna_sections(data: SweepData) -> list[Section]:
 KIND_SECTIONS = {"grid": grid_sections, "td3": td3_sections, "optuna": optuna_sections}
 
 
-def build_sweep_page(data: SweepData) -> str:
-    """The HTML of one sweep page (pure: everything comes from `data`)."""
+def sweep_sections(data: SweepData) -> list[Section]:
+    """The sections of one sweep page (pure: everything comes from `data`)."""
     kind = data.meta.get("kind", "grid")
     sections = [overview_section(data)]
     if data.trials.empty:
@@ -262,35 +331,54 @@ def build_sweep_page(data: SweepData) -> str:
     for extra in (emulator_section(data), failures_section(data.trials)):
         if extra is not None:
             sections.append(extra)
+    return sections
+
+
+def figures_of(sections: list[Section]) -> list[go.Figure]:
+    return [b for s in sections for b in s.blocks if isinstance(b, go.Figure)]
+
+
+def build_sweep_page(data: SweepData, sections: list[Section] | None = None) -> str:
+    """The HTML of one sweep page."""
+    kind = data.meta.get("kind", "grid")
     running = data.meta.get("status") == "running"
     return render_page(
-        f"{data.meta.get('name')} · {kind} sweep", sections, plotly_src=f"../{PLOTLY_JS}",
+        f"{data.meta.get('name')} · {kind} sweep", sections or sweep_sections(data), plotly_src=f"../{PLOTLY_JS}",
         subtitle=f"status: {data.meta.get('status')}", links=[("← all sweeps", "../index.html")],
         refresh_s=REFRESH_RUNNING_S if running else None,
     )
 
 
-def build_index_page(sweeps: pd.DataFrame, counts: dict[str, dict[str, int]], rendered: set[str]) -> str:
-    """The index: every sweep with status, progress and a link to its page."""
+def build_index_page(sweeps: pd.DataFrame, counts: dict[str, dict[str, int]], rendered: set[str],
+                     studies: list[str] = ()) -> str:
+    """The index: every sweep with status, progress and a link to its page; the rendered studies."""
     rows = []
     for _, s in sweeps.iterrows():
         name = str(s["name"])
         c = counts.get(name, {})
         total = int(s.get("n_trials") or sum(c.values()))
-        done = int(c.get("completed", 0) + c.get("failed", 0))
+        done = int(c.get("completed", 0) + c.get("failed", 0) + c.get("pruned", 0))
         link = f"{name}/index.html" if name in rendered else None
         rows.append([
             Cell(name, href=link, title=None if link else "not rendered yet: snnsweep report " + name),
             Cell(str(s.get("kind", ""))), Cell(str(s.get("algorithm", ""))), Cell(str(s.get("status", ""))),
-            Cell(f"{done} / {total}", numeric=True), Cell(str(c.get("failed", 0)), numeric=True),
+            Cell(f"{done} / {total}", numeric=True, title=status_line(c, total)),
+            Cell(str(c.get("pruned", 0)), numeric=True), Cell(str(c.get("failed", 0)), numeric=True),
             Cell(_fmt_time(s.get("created_at"))), Cell(_fmt_time(s.get("finished_at"))),
         ])
-    blocks: list[Block] = [Table(["sweep", "kind", "algorithm", "status", "finished trials", "failed", "created",
-                                  "finished"], rows, caption=f"{len(rows)} sweep(s)")] if rows else [
+    blocks: list[Block] = [Table(["sweep", "kind", "algorithm", "status", "finished trials", "pruned", "failed",
+                                  "created", "finished"], rows, caption=f"{len(rows)} sweep(s)",
+                                 note="Finished: completed, pruned (Optuna stopped them early) and failed trials."
+                                 )] if rows else [
         Note("The results database has no sweeps yet. Run one, e.g. `snnsweep grid cartpole --preset quick`.")]
-    return render_page("snnsweep dashboards", [Section("Sweeps", blocks, anchor="sweeps")], plotly_src=None,
+    sections = [Section("Sweeps", blocks, anchor="sweeps")]
+    if studies:
+        sections.append(Section("Studies", [Table(["study"], [[Cell(n, href=f"{STUDIES}/{n}/index.html")]
+                                                              for n in studies],
+                                                  caption="Several sweeps read against the paper")],
+                                anchor="studies"))
+    return render_page("snnsweep dashboards", sections, plotly_src=None,
                        subtitle="static pages rendered from the results database")
-
 
 
 # --- reading the database and writing files ------------------------------------------------------
@@ -325,6 +413,9 @@ def _raster_locator(db_url: str) -> Callable[[pd.Series], Path | None]:
     return locate
 
 
+TD3_SETTINGS = ("eval_every", "steps")
+
+
 def _load_sweep_data(db_url: str, sweep: str) -> SweepData:
     from snnsweep import results
     from snnsweep.results.engine import resolve_url
@@ -334,14 +425,15 @@ def _load_sweep_data(db_url: str, sweep: str) -> SweepData:
     try:
         sweeps = results.load_sweeps(engine)
         trials = results.load_trials(engine, sweep)  # raises UserError naming the known sweeps
+        meta_row = sweeps[sweeps["sweep"] == sweep]
+        meta = meta_row.iloc[0].to_dict() if len(meta_row) else {}
+        settings = queries.trial_settings(engine, sweep, TD3_SETTINGS) if meta.get("algorithm") == "td3" else {}
     finally:
         engine.dispose()
-    meta_row = sweeps[sweeps["sweep"] == sweep]
-    meta = meta_row.iloc[0].to_dict() if len(meta_row) else {}
     meta["name"] = sweep
     meta["n_trials"] = meta.get("trials", len(trials))
     data = SweepData(meta=meta, trials=trials, raster_path=_raster_locator(url),
-                     reward_threshold=_reward_threshold(trials["env_id"].dropna().unique()))
+                     reward_threshold=_reward_threshold(trials["env_id"].dropna().unique()), settings=settings)
     if meta.get("kind") == "optuna":
         data.study = optuna_figs.load_study(url, sweep)
         if data.study is None:
@@ -349,20 +441,42 @@ def _load_sweep_data(db_url: str, sweep: str) -> SweepData:
     return data
 
 
-def render_sweep(db_url: str | None, sweep: str, out_dir: str | Path = "dashboards") -> Path:
-    """Render one sweep's page (and refresh the index); returns the path of the sweep's index.html."""
+def write_trials_csv(trials: pd.DataFrame, folder: Path) -> None:
+    cols = [c for c in trials.columns if c not in ("returns", "extra", "emulator", "firing_rates")]
+    write_atomic(folder / "trials.csv", trials[cols].to_csv(index=False))
+
+
+def render_sweep(db_url: str | None, sweep: str, out_dir: str | Path = "dashboards", *, images: bool = False,
+                 browser: str | None = None, index: bool = True) -> Path:
+    """Render one sweep's page (and refresh the index); returns the path of the sweep's index.html.
+
+    images: also every figure as PNG and SVG in `<out>/<sweep>/images/` (needs Chromium: found, or
+    `browser`; checked before anything is written).
+    """
     out = Path(out_dir)
     check_sweep_name(sweep, out)
+    if images:
+        from snnsweep.dashboards.images import find_browser
+
+        browser = find_browser(browser)
     data = _load_sweep_data(db_url, sweep)
-    page = build_sweep_page(data)
-    ensure_plotly_js(out)
+    sections = sweep_sections(data)
+    page = build_sweep_page(data, sections)
     folder = out / sweep
-    csv_cols = [c for c in data.trials.columns if c not in ("returns", "extra", "emulator", "firing_rates")]
-    write_atomic(folder / "trials.csv", data.trials[csv_cols].to_csv(index=False))
+    if images:  # drawn first: a browser that fails leaves the previous page and images as they were
+        from snnsweep.dashboards.images import write_page_images
+
+        write_page_images(figures_of(sections), folder / "images", browser=browser)
+    ensure_plotly_js(out)
+    write_trials_csv(data.trials, folder)
     target = folder / "index.html"
     write_atomic(target, page)
-    render_index(db_url, out)
+    if index:
+        render_index(db_url, out)
     return target
+
+
+STUDIES = "studies"  # <out>/studies/<name>/index.html
 
 
 def render_index(db_url: str | None, out_dir: str | Path = "dashboards") -> Path:
@@ -374,12 +488,12 @@ def render_index(db_url: str | None, out_dir: str | Path = "dashboards") -> Path
     engine = results.connect_readonly(resolve_url(db_url))
     try:
         sweeps = results.load_sweeps(engine)
+        counts = queries.status_counts(engine)
     finally:
         engine.dispose()
     sweeps = sweeps.rename(columns={"sweep": "name", "trials": "n_trials"})
-    counts = {str(r["name"]): {k: int(r[k]) for k in ("completed", "failed", "running", "pending")}
-              for _, r in sweeps.iterrows()}
     rendered = {n for n in counts if SWEEP_NAME.match(n) and (out / n / "index.html").exists()}
+    studies = sorted(p.parent.name for p in (out / STUDIES).glob("*/index.html"))
     target = out / "index.html"
-    write_atomic(target, build_index_page(sweeps, counts, rendered))
+    write_atomic(target, build_index_page(sweeps, counts, rendered, studies))
     return target

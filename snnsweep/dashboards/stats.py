@@ -48,16 +48,22 @@ def crossing_counts(trials: pd.DataFrame, series_cols: Sequence[str] = ("encodin
 
     A trial counts once it finished: completed trials by their `solved` flag; failed trials
     (e.g. a network that diverged) count as not solved, because the parameters did not learn the
-    task. Pending and running trials are left out. Columns: sim_time, series, solved, total, percent.
+    task. A completed trial without a metric (fewer episodes than the 100-episode window) cannot
+    tell solved from not solved: it is `unmeasured` and left out of `total`, and a cell with nothing
+    measured has percent NaN (shown as n/a, not 0%). Pending and running trials are left out.
+    Columns: sim_time, series, solved, total, unmeasured, percent.
     """
     done = add_series(trials[trials["status"].isin(FINISHED)], series_cols)
     if done.empty:
-        return pd.DataFrame(columns=["sim_time", "series", "solved", "total", "percent"])
-    solved = (done["status"] == "completed") & done["solved"].fillna(False).astype(bool)
-    g = done.assign(_solved=solved).groupby(["sim_time", "series"], sort=True)
-    out = g["_solved"].agg(solved="sum", total="size").reset_index()
-    out["solved"] = out["solved"].astype(int)
-    out["percent"] = 100.0 * out["solved"] / out["total"]
+        return pd.DataFrame(columns=["sim_time", "series", "solved", "total", "unmeasured", "percent"])
+    completed = done["status"] == "completed"
+    measured = ~completed | done["metric"].notna()
+    solved = completed & measured & done["solved"].fillna(False).astype(bool)
+    g = done.assign(_solved=solved, _measured=measured, _unmeasured=~measured).groupby(["sim_time", "series"],
+                                                                                          sort=True)
+    out = g.agg(solved=("_solved", "sum"), total=("_measured", "sum"), unmeasured=("_unmeasured", "sum"))
+    out = out.reset_index().astype({"solved": int, "total": int, "unmeasured": int})
+    out["percent"] = (100.0 * out["solved"] / out["total"]).where(out["total"] > 0)
     return out
 
 
@@ -97,6 +103,37 @@ def grid_matrix(trials: pd.DataFrame, value: str = "metric") -> tuple[np.ndarray
     return decays, thresholds, z
 
 
+CELL_OPEN = "not run yet"  # pending or running: the cell may still get a value
+CELL_FAILED = "failed"
+CELL_NO_METRIC = "no metric"  # completed, but too short for the 100-episode window
+
+
+def cell_states(trials: pd.DataFrame, decays, thresholds) -> np.ndarray:
+    """Why a grid cell [threshold, decay] has no metric: '' (it has one), CELL_OPEN, CELL_FAILED or
+    CELL_NO_METRIC; None where the grid has no trial at all. An open trial wins over a failed seed
+    (the cell may still be measured), a failure over a run too short to have a metric."""
+    state = np.full((len(thresholds), len(decays)), None, dtype=object)
+    ti = {v: i for i, v in enumerate(thresholds)}
+    di = {v: i for i, v in enumerate(decays)}
+    rank = {"": 3, CELL_OPEN: 2, CELL_FAILED: 1, CELL_NO_METRIC: 0}
+    cols = [trials[c].tolist() for c in ("threshold", "alpha", "status", "metric")]
+    for th, a, status, metric in zip(*cols):
+        if th not in ti or a not in di:
+            continue
+        if pd.notna(metric):
+            s = ""
+        elif status in ("pending", "running"):
+            s = CELL_OPEN
+        elif status == "failed":
+            s = CELL_FAILED
+        else:
+            s = CELL_NO_METRIC
+        cur = state[ti[th], di[a]]
+        if cur is None or rank[s] > rank[cur]:
+            state[ti[th], di[a]] = s
+    return state
+
+
 # --- TD3 ------------------------------------------------------------------------------------
 
 def percentile_band(curves: Iterable[tuple[Sequence[float], Sequence[float]]],
@@ -126,7 +163,8 @@ def eval_curve(extra) -> tuple[list[float], list[float]]:
 
 @dataclass
 class PairedTest:
-    """Table 3 row: dependent t-test of training rewards, variant a vs variant b."""
+    """Table 3 row: dependent t-test of training rewards, variant a vs variant b (t, p NaN and `reason`
+    set when the test cannot be computed for this environment)."""
 
     env_id: str
     a: str
@@ -138,6 +176,7 @@ class PairedTest:
     mean_b: float
     t: float
     p: float
+    reason: str = ""
 
 
 def paired_training_ttest(trials: pd.DataFrame, a: str = "snn-uniform", b: str = "snn-random") -> list[PairedTest]:
@@ -146,19 +185,29 @@ def paired_training_ttest(trials: pd.DataFrame, a: str = "snn-uniform", b: str =
     Pairs: episode k of `a` with episode k of `b`, each the mean over that variant's seeds of the
     k-th training episode's return, for k up to the shortest curve among all those seeds (a TD3
     budget is counted in steps, so seeds differ in their number of episodes). t < 0 means `a`
-    earned less than `b`, the paper's sign convention for uniform vs random.
+    earned less than `b`, the paper's sign convention for uniform vs random. An environment with
+    trials of either variant but no test (one variant not completed, fewer than two pairs) gets a
+    row with the reason.
     """
     from scipy import stats as sps  # imported here: scipy.stats costs a second at start-up
 
     out = []
-    done = trials[trials["status"] == "completed"]
-    for env_id, g in done.groupby("env_id", sort=True):
-        ra = [np.asarray(r, float) for r in g.loc[g["variant"] == a, "returns"] if r is not None and len(r)]
-        rb = [np.asarray(r, float) for r in g.loc[g["variant"] == b, "returns"] if r is not None and len(r)]
-        if not ra or not rb:
-            continue
-        k = min(min(len(r) for r in ra), min(len(r) for r in rb))
-        if k < 2:
+    for env_id, g in trials[trials["variant"].isin((a, b))].groupby("env_id", sort=True):
+        done = g[g["status"] == "completed"]
+        ra = [np.asarray(r, float) for r in done.loc[done["variant"] == a, "returns"] if r is not None and len(r)]
+        rb = [np.asarray(r, float) for r in done.loc[done["variant"] == b, "returns"] if r is not None and len(r)]
+        k = min(min(len(r) for r in ra), min(len(r) for r in rb)) if ra and rb else 0
+        missing = [v for v, r in ((a, ra), (b, rb)) if not r]
+        if missing:
+            reason = f"no completed {' or '.join(missing)} trial with a training curve yet"
+        elif k < 2:
+            reason = ("1 pair: the shortest seed trained one episode, and the test needs at least 2 paired "
+                      "episodes (a longer budget gives more)")
+        else:
+            reason = ""
+        if reason:
+            out.append(PairedTest(str(env_id), a, b, int(k), len(ra), len(rb), np.nan, np.nan, np.nan, np.nan,
+                                  reason))
             continue
         ma = np.mean([r[:k] for r in ra], axis=0)
         mb = np.mean([r[:k] for r in rb], axis=0)
@@ -197,3 +246,78 @@ def pareto_mask(maximise: Sequence[float], minimise: Sequence[float]) -> np.ndar
         dominated = ok & (x >= x[i]) & (y <= y[i]) & ((x > x[i]) | (y < y[i]))
         mask[i] = not dominated.any()
     return mask
+
+
+# --- time and throughput ----------------------------------------------------------------------
+
+@dataclass
+class TimeUse:
+    """What a sweep's finished trials cost, from the timestamps and durations the driver stores.
+
+    wall_s: first trial start to last trial finish. active_s: the part of it with a population
+    training (a pause between an interruption and its resume is not). busy_s: the workers' measured
+    durations summed once per population run (its members train together in one task on one core;
+    summing per trial would count a run once per member). None where nothing was recorded.
+    """
+
+    wall_s: float | None
+    active_s: float | None
+    busy_s: float | None
+    env_steps: int | None
+    runs: int
+    runs_without_duration: int
+
+    @property
+    def steps_per_s(self) -> float | None:
+        return self.env_steps / self.wall_s if self.env_steps and self.wall_s else None
+
+    @property
+    def steps_per_busy_s(self) -> float | None:
+        return self.env_steps / self.busy_s if self.env_steps and self.busy_s else None
+
+
+ENDED = ("completed", "failed", "pruned")
+
+
+def _run_key(population, started, extra) -> tuple:
+    """One population run: an Optuna trial (its seeds train together), else the members the driver
+    marked running in one statement (same population label, same start)."""
+    number = (extra or {}).get("optuna_trial") if isinstance(extra, dict) else None
+    if number is not None:
+        return ("optuna", number)
+    return ("population", population, None if pd.isna(started) else pd.Timestamp(started))
+
+
+def time_use(trials: pd.DataFrame) -> TimeUse:
+    """Wall time, active time, cores' busy time and environment steps of the trials that ended."""
+    ended = trials[trials["status"].isin(ENDED)]
+    started = pd.to_datetime(ended["started_at"])
+    finished = pd.to_datetime(ended["finished_at"])
+    runs: dict[tuple, list[float | None]] = {}
+    spans: list[tuple[pd.Timestamp, pd.Timestamp]] = []
+    cols = [ended[c].tolist() for c in ("population", "extra", "wall_time_s")]
+    for pop, extra, wall, st, fi in zip(*cols, started.tolist(), finished.tolist()):
+        measured = float(wall) if wall is not None and pd.notna(wall) and wall > 0 else None
+        if measured is None and pd.notna(st) and pd.notna(fi):  # a pruned or failed run: its timestamps
+            measured = max(0.0, (fi - st).total_seconds())
+        runs.setdefault(_run_key(pop, st, extra), []).append(measured)
+        if pd.notna(st) and pd.notna(fi):
+            spans.append((st, fi))
+    durations = [max((d for d in ds if d is not None), default=None) for ds in runs.values()]
+    known = [d for d in durations if d is not None]
+    wall = active = None
+    if spans:
+        spans.sort()
+        wall = (max(f for _, f in spans) - spans[0][0]).total_seconds()
+        active, (cur_s, cur_f) = 0.0, spans[0]
+        for st, fi in spans[1:]:  # union of the intervals
+            if st > cur_f:
+                active += (cur_f - cur_s).total_seconds()
+                cur_s, cur_f = st, fi
+            else:
+                cur_f = max(cur_f, fi)
+        active += (cur_f - cur_s).total_seconds()
+    steps = pd.to_numeric(ended["env_steps"], errors="coerce")
+    return TimeUse(wall_s=wall, active_s=active, busy_s=float(sum(known)) if known else None,
+                   env_steps=int(steps.sum()) if steps.notna().any() else None, runs=len(runs),
+                   runs_without_duration=len(durations) - len(known))
