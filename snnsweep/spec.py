@@ -29,6 +29,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from snnsweep.agents.compiling import is_mode as is_compile_mode
 from snnsweep.errors import UserError
 
 SPEC_KINDS = ("grid", "td3")
@@ -42,11 +43,11 @@ NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789
 
 SECTIONS = ("sweep", "agent", "grid", "variants", "execution", "presets")
 SWEEP_KEYS = ("name", "kind", "algorithm", "description", "default_preset")
-EXECUTION_KEYS = ("population_size", "max_trials", "emulator_episodes")
+EXECUTION_KEYS = ("population_size", "max_trials", "emulator_episodes", "compile")
 VARIANT_KEYS = ("network", "sigma")
 RANGE_KEYS = ("start", "stop", "step")
 # how trials are packed never changes a result: tuning these keeps the sweep (and its results)
-HASH_FREE_EXECUTION = ("population_size", "max_trials")
+HASH_FREE_EXECUTION = ("population_size", "max_trials", "compile")  # how it runs, not what it computes
 
 
 def _suggest(word: str, options: Any) -> str:
@@ -106,6 +107,7 @@ class Execution:
     population_size: int = 64  # members per population (one Ray task); caps memory per task
     max_trials: int = DEFAULT_MAX_TRIALS
     emulator_episodes: int = 0  # > 0: score every trained spiking member on the emulator with this many episodes
+    compile: bool | str = "auto"  # torch.compile training: true, false, or "auto" (snnsweep.agents.compiling)
 
 
 @dataclass(frozen=True)
@@ -233,6 +235,8 @@ def _check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
     for key, value in agent.items():
         if key in GRID_OWNED_SETTINGS:
             raise UserError(f"{where}: {key!r} is decided per trial; set it in [grid], not [agent]")
+        if key == "compile":
+            raise UserError(f"{where}: 'compile' is how a sweep runs, not what it trains; set it in [execution]")
         if key not in fields:
             raise UserError(f"{where}: unknown setting {key!r}{_suggest(key, settable)} for {algorithm}")
         f = fields[key]
@@ -316,7 +320,11 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
 
     ex_raw = _table(f"{where}: [execution]", doc.get("execution", {}))
     _check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
+    if "compile" in ex_raw and not is_compile_mode(ex_raw["compile"]):
+        raise UserError(f"{where}: execution.compile = {ex_raw['compile']!r}: expected true, false or \"auto\"")
     for key, value in ex_raw.items():
+        if key == "compile":
+            continue
         if _number(f"{where}: execution.{key}", value, integer=True) < (0 if key == "emulator_episodes" else 1):
             raise UserError(f"{where}: execution.{key} = {value} is out of range")
     execution = Execution(**ex_raw)

@@ -28,6 +28,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from snnsweep.agents import compiling
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import METRIC_WINDOW, MemberResult, paper_metrics, state_dict_bytes
 from snnsweep.agents.replay import PopulationReplay
@@ -37,6 +38,12 @@ from snnsweep.snn import ENCODINGS, TIMINGS, Membrane, SpikingNetwork, encode, e
 NETWORKS = ("snn", "ann")
 MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 EXPLORE_STREAM, REPLAY_STREAM = 1, 2  # sub-streams of a member's seed (its env uses the seed itself)
+# members per compiled update call: a chunk's LIF state stays near the 2 MB L2 (1.4-1.5x at T = 10
+# against the whole population in one call; docs/BENCHMARKS.md), and every call has the same shape,
+# so members leaving never recompile
+MEMBER_CHUNK = 16
+# "auto" compiles when members x episodes reaches this: the training then outlasts the 15-50 s compile
+AUTO_COMPILE_MEMBER_EPISODES = 2000
 
 
 @dataclass
@@ -62,7 +69,8 @@ class DQNSettings:
     replay_size: int = 40_000  # paper: replay memory of 4 * 10^4 transitions
     truncation_as_terminal: bool = False  # published code: True (no bootstrap through the time limit)
     matmul_dtype: str = "float32"  # "bfloat16": bf16 matmuls, fp32 state and master weights
-    compile: bool = False  # torch.compile the loss (fuses the LIF updates; costs seconds per shape)
+    compile: bool | str = "auto"  # torch.compile the update: true, false, or "auto" (where training outlasts compiling)
+    member_chunk: int = MEMBER_CHUNK  # members per update call (0: the whole population at once)
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field."""
@@ -79,6 +87,8 @@ class DQNSettings:
             (self.learn_every >= 1 and self.target_every >= 1, "learn_every and target_every must be >= 1"),
             (self.replay_size > self.batch_size, "replay_size must exceed batch_size"),
             (self.matmul_dtype in MATMUL_DTYPES, f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}"),
+            (compiling.is_mode(self.compile), f"compile must be true, false or \"auto\", got {self.compile!r}"),
+            (self.member_chunk >= 0, f"member_chunk must be >= 0, got {self.member_chunk}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -173,10 +183,30 @@ def adam(params, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(params, lr=lr, fused=True)
 
 
+def member_chunks(count: int, size: int, pad: bool) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Rows of the working set per update call: (row index [C], loss weight [C]) per chunk.
+
+    Chunks hold `size` members (size 0: all of them at once). With `pad` every chunk has exactly
+    `size` rows, so a compiled update sees one shape for the whole training: the last chunk is
+    filled with rows other chunks already cover (or, below `size` members, repeats), weighted 0 so
+    each member's loss counts once.
+    """
+    size = count if size <= 0 else size
+    chunks = []
+    for start in range(0, count, size):
+        rows = torch.arange(start, min(start + size, count))
+        weight = torch.ones(rows.numel())
+        if pad and rows.numel() < size:
+            fill = torch.arange(size - rows.numel()) % count
+            rows, weight = torch.cat([rows, fill]), torch.cat([weight, torch.zeros(fill.numel())])
+        chunks.append((rows, weight))
+    return chunks
+
+
 class WorkingSet:
     """The members still training: their rows of the online parameters, target copies and Adam state."""
 
-    def __init__(self, net: nn.Module, settings: DQNSettings, device: torch.device) -> None:
+    def __init__(self, net: nn.Module, settings: DQNSettings, device: torch.device, compile_: bool = False) -> None:
         self.net = net
         self.settings = settings
         self.rows = np.arange(net.num_members)  # member ids, in row order
@@ -184,13 +214,19 @@ class WorkingSet:
         self.buffers = {n: b.to(device).clone() for n, b in net.named_buffers()}
         self.target = {n: p.detach().clone() for n, p in self.params.items()}
         self.optimizer = adam(self.params.values(), settings.lr)
-        # torch's automatic dynamic shapes: the first member leaving recompiles once with a symbolic
-        # member axis, later departures reuse it; a single member is specialised once more. (dynamic=True
-        # from the start fails in torch 2.13 on the surrogate's autograd.Function with symbolic widths.)
-        if settings.compile:  # one long-lived worker compiles for many population shapes: do not fall back to eager
+        if compile_:  # one long-lived worker compiles for many population shapes: do not fall back to eager
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-        self.loss_fn: Callable[..., torch.Tensor] = torch.compile(td_losses) if settings.compile else td_losses
-        self.act_fn = torch.compile(greedy_actions) if settings.compile else greedy_actions
+        self.loss_fn = compiling.CompiledOrEager(td_losses, compile_)
+        # action selection takes every working member at once; torch's automatic dynamic shapes make
+        # the first member leaving recompile once with a symbolic member axis, later departures reuse it
+        self.act_fn = compiling.CompiledOrEager(greedy_actions, compile_)
+        # one chunk size for the whole training (at most the starting population): one compiled shape
+        self.chunk = min(settings.member_chunk or self.rows.size, self.rows.size)
+        self._chunks = member_chunks(self.rows.size, self.chunk, pad=compile_)
+
+    @property
+    def compiled(self) -> bool:
+        return self.loss_fn.active
 
     def online(self) -> dict[str, torch.Tensor]:
         return {**self.params, **self.buffers}
@@ -202,16 +238,30 @@ class WorkingSet:
     def update(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
         """One Adam step on the summed losses; returns per-member health (loss finite) [M].
 
-        Weights that turn non-finite make the member's next loss non-finite; a member's weights are
-        checked once more when it finishes (`DQNPopulation._finish`), which spares a pass over all
-        weights at every update.
+        The loss and its gradient are taken chunk by chunk (`member_chunks`); a member's gradient
+        depends on its own rows alone, so chunking changes no member's numbers. Weights that turn
+        non-finite make the member's next loss non-finite; a member's weights are checked once more
+        when it finishes (`DQNPopulation._finish`), which spares a pass over all weights at every update.
         """
         s = self.settings
-        losses = self.loss_fn(self.net, self.online(), {**self.target, **self.buffers}, batch, s.gamma, s.encoding)
-        self.optimizer.zero_grad(set_to_none=True)
-        losses.sum().backward()
+        device = next(iter(self.params.values())).device
+        grads = {n: torch.zeros_like(p) for n, p in self.params.items()}
+        losses = torch.zeros(self.rows.size, device=device)
+        for rows, weight in self._chunks:
+            rows, weight = rows.to(device), weight.to(device)
+            leaves = {n: p.detach().index_select(0, rows).requires_grad_(True) for n, p in self.params.items()}
+            buffers = {n: b.index_select(0, rows) for n, b in self.buffers.items()}
+            target = {n: t.index_select(0, rows) for n, t in self.target.items()}
+            part = {k: v.index_select(0, rows) for k, v in batch.items()}
+            chunk_losses = self.loss_fn(self.net, {**leaves, **buffers}, {**target, **buffers}, part, s.gamma, s.encoding)
+            (chunk_losses * weight).sum().backward()
+            for n, leaf in leaves.items():
+                grads[n].index_add_(0, rows, leaf.grad)
+            losses.index_add_(0, rows, chunk_losses.detach() * weight)
+        for n, p in self.params.items():
+            p.grad = grads[n]
         self.optimizer.step()
-        return losses.detach().isfinite().cpu().numpy()
+        return losses.isfinite().cpu().numpy()
 
     def copy_target(self) -> None:
         with torch.no_grad():
@@ -239,6 +289,7 @@ class WorkingSet:
                     "exp_avg_sq": st["exp_avg_sq"][idx].clone(),
                 }
         self.rows = self.rows[positions]
+        self._chunks = member_chunks(self.rows.size, self.chunk, pad=self.compiled)
 
 
 def member_seeds(members: Sequence[DQNMember], stream: int) -> list[int]:
@@ -260,7 +311,11 @@ class DQNPopulation:
         self.replay = PopulationReplay(member_seeds(members, REPLAY_STREAM), s.replay_size,
                                        self.env.observation_size, 0, action_dtype=torch.long, device=self.device)
         self.streams = ExplorationStreams([m.seed for m in members])
-        self.work = WorkingSet(build_q_network(s, members), s, self.device)
+        pays = P * s.episodes >= AUTO_COMPILE_MEMBER_EPISODES
+        compile_, self.compile_notice = compiling.decide(s.compile, pays, self.device)
+        if self.compile_notice:
+            compiling.notice(self.compile_notice)
+        self.work = WorkingSet(build_q_network(s, members), s, self.device, compile_)
         self.epsilon = np.full(P, s.eps_start)
         self.episode_return = np.zeros(P)
         self.returns: list[list[float]] = [[] for _ in range(P)]
@@ -342,7 +397,7 @@ class DQNPopulation:
             self.settings, self.members[m], len(self.members), self.returns[m], error, self.env.reward_threshold,
             None if error else self.work.member_state(pos), None if error or best is None else best,
             self.spike_totals[m], self.step_count, int(self.updates[m]), float(self.epsilon[m]),
-            time.perf_counter() - self.start,
+            time.perf_counter() - self.start, compiled=self.work.compiled,
         )
 
 
@@ -377,6 +432,8 @@ def _result(
     updates: int,
     epsilon: float,
     wall_time: float,
+    *,
+    compiled: bool,
 ) -> MemberResult:
     metric, solved, to_solve = paper_metrics(returns, reward_threshold)
     rates: list[float] = []
@@ -397,7 +454,7 @@ def _result(
             "network": s.network, "env_id": s.env_id, "seed": member.seed,
             "membrane": asdict(member.membrane) if member.membrane is not None else None,
             "sim_time": s.sim_time, "encoding": s.encoding, "timing": s.timing,
-            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "population_size": population,
+            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": compiled, "population_size": population,
             "updates": updates, "final_epsilon": epsilon,
             "best_checkpoint_episode": best[1] if best is not None else None,
         },

@@ -5,6 +5,7 @@ process exit code (0; 130 after Ctrl-C). Bad input raises UserError (the CLI pri
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import shlex
 import signal
@@ -46,6 +47,7 @@ def _resume_hint(name: str, db: str | None, storage: Path) -> str:
 def run_study(
     kind: str, study: str, *, preset: str | None, name: str | None, db: str | None, storage: Path,
     address: str | None, executor: str, workers: int | None, device: str | None, dashboards: Path | None,
+    compile_mode: bool | None = None,
 ) -> int:
     """`grid <study>` / `td3 <env>`: validate the spec (nothing written if bad), then run or resume it."""
     from snnsweep.spec import find_spec, load_spec
@@ -54,12 +56,12 @@ def run_study(
     if spec.kind != kind:
         raise UserError(f"{spec.path} is a {spec.kind} spec; run it with `snnsweep {spec.kind} {study}`")
     return _run(spec, name=name, db=db, storage=storage, address=address, executor=executor, workers=workers,
-                device=device, dashboards=dashboards, retry_failed=False)
+                device=device, dashboards=dashboards, retry_failed=False, compile_mode=compile_mode)
 
 
 def resume(
     sweep: str, *, db: str | None, storage: Path, address: str | None, executor: str, workers: int | None,
-    device: str | None, dashboards: Path | None, retry_failed: bool,
+    device: str | None, dashboards: Path | None, retry_failed: bool, compile_mode: bool | None = None,
 ) -> int:
     from snnsweep.results import connect
     from snnsweep.sweep.driver import resume_spec
@@ -74,11 +76,13 @@ def resume(
     finally:
         engine.dispose()
     return _run(spec, name=sweep, db=db, storage=storage, address=address, executor=executor, workers=workers,
-                device=device, dashboards=dashboards, retry_failed=retry_failed)
+                device=device, dashboards=dashboards, retry_failed=retry_failed, compile_mode=compile_mode)
 
 
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, executor: str,
-         workers: int | None, device: str | None, dashboards: Path | None, retry_failed: bool) -> int:
+         workers: int | None, device: str | None, dashboards: Path | None, retry_failed: bool,
+         compile_mode: bool | None = None) -> int:
+    from snnsweep.agents.compiling import use_cache_under
     from snnsweep.results import connect, resolve_url
     from snnsweep.spec import check_sweep_name
     from snnsweep.sweep.driver import SweepInterrupted, default_sweep_name, run_sweep
@@ -89,8 +93,11 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     if executor not in EXECUTORS:
         raise UserError(f"unknown --executor {executor!r}; expected one of {', '.join(EXECUTORS)}")
     label = check_sweep_name(name or default_sweep_name(spec))  # before the database file is created
+    if compile_mode is not None:  # --compile / --no-compile: how it runs, so the sweep's identity is unchanged
+        spec = dataclasses.replace(spec, execution=dataclasses.replace(spec.execution, compile=compile_mode))
     _sigterm_as_interrupt()
     engine = connect(db)
+    use_cache_under(storage)  # before Ray starts: its workers inherit the compile cache's place
     err = Console(stderr=True, highlight=False)
     try:
         err.print(f"sweep {label}: {spec.description or spec.name} (preset {spec.preset or '-'})")

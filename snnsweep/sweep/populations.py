@@ -89,13 +89,21 @@ def split_populations(
         first = chunk[0][0]
         pops.append(
             Population(
-                label=f"{first.shape_label}#{n}", algorithm=spec.algorithm, settings=settings_for(spec, first),
+                label=f"{first.shape_label}#{n}", algorithm=spec.algorithm,
+                settings=with_compile(settings_for(spec, first), spec.execution.compile),
                 plans=[p for p, _ in chunk], trial_ids=[t for _, t in chunk],
                 emulator_episodes=spec.execution.emulator_episodes if first.network == "snn" else 0,
             )
         )
     pops.sort(key=estimated_cost, reverse=True)  # stable: equal costs keep grid order
     return pops
+
+
+def with_compile(settings: Any, mode: Any) -> Any:
+    """The settings a population trains with: the spec's [execution] compile choice, for agents that compile."""
+    if "compile" in {f.name for f in dataclasses.fields(settings)}:
+        return dataclasses.replace(settings, compile=mode)
+    return settings
 
 
 def estimated_cost(pop: Population) -> float:

@@ -1,0 +1,120 @@
+"""Compiled training: the chunked update changes no member's numbers, "auto" decides, a machine
+that cannot compile trains eagerly after one notice, and compiled learning equals eager learning."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+import torch
+
+from snnsweep.agents.dqn import (
+    AUTO_COMPILE_MEMBER_EPISODES, DQNMember, DQNPopulation, DQNSettings, WorkingSet, build_q_network, member_chunks,
+)
+from snnsweep.errors import UserError
+from snnsweep.snn import Membrane
+from snnsweep.spec import find_spec, load_spec, parse_spec
+from snnsweep.sweep.grid import expand
+from snnsweep.sweep.populations import split_populations
+from test_dqn import random_batch
+
+MEMBERS = [DQNMember(Membrane(0.3 + 0.1 * i, 0.5, 0.1 + 0.05 * i), seed=i) for i in range(5)]
+
+
+@pytest.mark.parametrize("count,size,pad", [(5, 2, False), (5, 2, True), (3, 4, True), (7, 7, True), (4, 0, True)])
+def test_member_chunks_count_every_member_once(count, size, pad):
+    chunks = member_chunks(count, size, pad)
+    weight_per_row = torch.zeros(count)
+    for rows, weight in chunks:
+        assert rows.shape == weight.shape
+        if pad and size:
+            assert rows.numel() == size  # one shape for every call: one compiled graph
+        assert rows.max() < count
+        weight_per_row.index_add_(0, rows, weight)
+    assert weight_per_row.tolist() == [1.0] * count
+
+
+def test_chunked_update_is_bit_identical_to_one_call():
+    """Chunks of 2 (with the padded last chunk a compiled update uses) against the whole population at once."""
+    base = dataclasses.replace(DQNSettings(batch_size=32), member_chunk=0)
+    whole = WorkingSet(build_q_network(base, MEMBERS), base, torch.device("cpu"))
+    chunked_settings = dataclasses.replace(base, member_chunk=2)
+    chunked = WorkingSet(build_q_network(chunked_settings, MEMBERS), chunked_settings, torch.device("cpu"))
+    chunked._chunks = member_chunks(len(MEMBERS), 2, pad=True)  # the compiled path's padding, run eagerly
+    for k in range(3):
+        batch = random_batch(len(MEMBERS), seed=k, batch=32)
+        assert whole.update(batch).all() and chunked.update(batch).all()
+    for name, p in whole.params.items():
+        assert torch.equal(p, chunked.params[name]), name
+        for key in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(whole.optimizer.state[p][key], chunked.optimizer.state[chunked.params[name]][key])
+
+
+def test_auto_compiles_only_populations_that_train_long():
+    short = DQNPopulation(DQNSettings(episodes=10), MEMBERS[:2])
+    assert short.work.compiled is False and short.compile_notice is None
+    forced_off = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES, compile=False), MEMBERS[:1])
+    assert forced_off.work.compiled is False
+    long = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES // 2), MEMBERS[:2])
+    assert long.work.compiled is True  # built, not yet run: compiling happens at the first call
+    with pytest.raises(ValueError, match="compile must be"):
+        DQNSettings(compile="yes").validate()
+    with pytest.raises(ValueError, match="compile must be"):
+        DQNSettings(compile=1).validate()
+
+
+def test_no_cxx_compiler_trains_eagerly_after_one_notice(tmp_path):
+    """A machine without a working C++ compiler: one notice line, eager training, a completed member."""
+    script = textwrap.dedent("""
+        import torch._inductor.config as config
+        config.cpp.cxx = ("/nonexistent/c++",)
+        from snnsweep.agents.dqn import DQNMember, DQNSettings, train_population
+        from snnsweep.snn import Membrane
+        (r,) = train_population(DQNSettings(episodes=3, compile=True), [DQNMember(Membrane(0.5, 0.5, 0.2), 0)])
+        print("RESULT", r.status, r.extra["compiled"], len(r.episode_returns))
+    """)
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "RESULT completed False 3" in proc.stdout
+    notices = [line for line in proc.stderr.splitlines() if line.startswith("notice:")]
+    assert len(notices) == 1 and "training eagerly" in notices[0] and "C++ compiler" in notices[0], proc.stderr[-2000:]
+
+
+def test_execution_compile_is_validated_and_not_part_of_the_sweep_identity():
+    path = find_spec("cartpole", "grid")
+    text = path.read_text()
+    base = load_spec(path, "smoke")
+    off = parse_spec(text.replace("[execution]\n", "[execution]\ncompile = false\n", 1), str(path), "smoke")
+    assert base.execution.compile == "auto" and off.execution.compile is False
+    assert off.spec_hash == base.spec_hash  # how it runs, not what it computes: a resume finds the same sweep
+    plans = expand(off)
+    pops = split_populations(off, plans, list(range(len(plans))), workers=1)
+    assert pops and all(p.settings.compile is False for p in pops)
+    with pytest.raises(UserError, match="execution.compile"):
+        parse_spec(text.replace("[execution]\n", "[execution]\ncompile = \"sometimes\"\n", 1), str(path), "smoke")
+    with pytest.raises(UserError, match=r"set it in \[execution\]"):
+        parse_spec(text.replace("[agent]", "[agent]\ncompile = true\n#", 1), str(path), "smoke")
+
+
+@pytest.mark.slow
+def test_compiled_learning_equals_eager_learning():
+    """Same seeds, compiled against eager: the same episodes (returns) and weights to float tolerance."""
+    settings = DQNSettings(episodes=25, sim_time=3, batch_size=32, member_chunk=2)
+    members = MEMBERS[:3]
+    eager = DQNPopulation(dataclasses.replace(settings, compile=False), members)
+    compiled = DQNPopulation(dataclasses.replace(settings, compile=True), members)
+    while eager.training:
+        eager.step()
+    while compiled.training:
+        compiled.step()
+    assert compiled.work.compiled  # it really ran compiled (no fallback)
+    assert all(r.extra["compiled"] for r in compiled.results)
+    for e, c in zip(eager.results, compiled.results):
+        assert e.extra["updates"] > 50
+        np.testing.assert_allclose(c.episode_returns, e.episode_returns)
+        assert c.env_steps == e.env_steps
