@@ -197,12 +197,13 @@ def sweeps_command(db: str = _RUN_OPTIONS["db"]) -> None:
 def results_command(
     sweep: str = typer.Argument(..., help="Name of a recorded sweep."),
     top: int = typer.Option(10, "--top", help="How many best configurations to show."),
+    fmt: str = typer.Option("table", "--format", help="table (plain full-width columns when not a terminal) | csv | json."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Best configurations of a sweep and, for grids, the reward-threshold crossings per simulation time and encoding (the paper's Table 1)."""
-    from snnsweep.sweep import commands
+    from snnsweep.dashboards.text import show_results
 
-    _run_exit(commands.show_results(sweep, db, top))
+    _run_exit(show_results(sweep, db, top, fmt))
 
 
 @app.command("query")
@@ -299,14 +300,20 @@ def emulate_checkpoint_command(
 # --- report, serve (snnsweep.dashboards) ---
 @app.command("report")
 def report_command(
-    sweep: str = typer.Argument(..., help="Name of a recorded sweep (see `snnsweep sweeps`)."),
+    sweeps: list[str] = typer.Argument(..., help="Recorded sweeps (see `snnsweep sweeps`); with --study, shell patterns such as 'td3-*' too.", metavar="SWEEP"),
+    study: str = typer.Option(None, "--study", help="Gather the sweeps into one study page read against the paper: <out>/studies/<NAME>/index.html."),
+    images: bool = typer.Option(False, "--images", help="Also write every figure as PNG and SVG (<page folder>/images/; needs Chromium)."),
+    browser: str = typer.Option(None, "--browser", help="Chromium/Chrome for --images (default: $SNNSWEEP_BROWSER, else chromium on PATH)."),
     db: str = typer.Option(None, "--db", help=_DB_HELP),
     out: str = typer.Option("dashboards", "--out", help="Dashboards folder (<out>/<sweep>/index.html, <out>/index.html)."),
 ) -> None:
-    """(Re)render a sweep's static Plotly dashboards and the index of all sweeps; open offline."""
-    from snnsweep.dashboards import render_sweep
+    """(Re)render sweeps' static Plotly dashboards (or one study of several sweeps) and the index; open offline."""
+    from snnsweep.dashboards import render_study, render_sweep
 
-    print(f"dashboard: {render_sweep(db, sweep, out)}")
+    pages = [render_study(db, study, sweeps, out, images=images, browser=browser)] if study else [
+        render_sweep(db, s, out, images=images, browser=browser) for s in sweeps]
+    for page in pages:
+        print(f"dashboard: {page}" + (f"  (images: {page.parent / 'images'})" if images else ""))
 
 
 @app.command("serve")

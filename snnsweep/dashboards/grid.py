@@ -163,7 +163,7 @@ def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "", solved_level: 
                 if at.any():
                     add(go.Scatter3d(x=xx.ravel()[at], y=yy.ravel()[at], z=np.full(int(at.sum()), zmin),
                                      text=text.ravel()[at], mode="markers", name=label, legendgroup=kind,
-                                     showlegend=first(kind), marker={"size": 5, "symbol": symbol, "color": colour},
+                                     showlegend=first(kind), marker={"size": 7, "symbol": symbol, "color": colour},
                                      **common), t, i + 1)
             if solved_level is not None and decays.size >= 2 and thresholds.size >= 2:
                 add(go.Surface(x=[decays[0], decays[-1]], y=[thresholds[0], thresholds[-1]],
@@ -327,7 +327,7 @@ def metric_heatmaps(trials: pd.DataFrame, value: str = "metric", title_suffix: s
         if v.size <= MAX_TICKS:
             update(tickmode="array", tickvals=list(v), ticktext=[f"{x:g}" for x in v])
     fig.update_layout(coloraxis={"colorscale": scale_name, "colorbar": {"title": {"text": unit}}},
-                      legend={"orientation": "h", "x": 0, "y": 1.0, "yanchor": "bottom", "xanchor": "left"})
+                      legend={"orientation": "h", "x": 1, "y": 1.09, "yanchor": "bottom", "xanchor": "right"})
     fig.update_annotations(font_size=11)
     return style.finish(fig, f"Heatmaps · {title}{title_suffix}", height=260 + 230 * len(encs),
                         margin={"l": 60, "r": 30, "t": 110, "b": 55})

@@ -1,0 +1,100 @@
+"""Static images: every figure of a page as PNG and SVG, drawn by plotly.js in the system's headless
+Chromium (`snnsweep report --images`, `snnsweep.dashboards.write_figure`); a missing browser is one
+error line and nothing written."""
+from __future__ import annotations
+
+import os
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import plotly.graph_objects as go
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import dashboards_data as data  # noqa: E402
+from browser import CHROMIUM  # noqa: E402
+
+from snnsweep import results  # noqa: E402
+from snnsweep.dashboards import grid, images, site  # noqa: E402
+from snnsweep.dashboards.images import write_figure  # noqa: E402
+from snnsweep.errors import UserError  # noqa: E402
+
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)")
+
+
+@pytest.fixture(scope="session")
+def db(tmp_path_factory) -> str:
+    return data.shared_database(tmp_path_factory)
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", head[16:24])
+
+
+@needs_chromium
+def test_write_figure_png_and_svg_show_the_data(tmp_path):
+    fig = go.Figure(go.Scatter(x=[1, 2, 3], y=[3, 1, 2], mode="lines+markers", line={"color": "#ef553b"}))
+    fig.update_layout(title="three points", height=400)
+    png = write_figure(fig, tmp_path / "f.png")
+    assert png_size(png) == (2 * images.WIDTH, 2 * 400)  # drawn at twice the pixels, for print
+    pil = pytest.importorskip("PIL.Image")
+    with pil.open(png) as im:
+        colours = {c for _, c in im.convert("RGB").getcolors(1 << 20)}
+    assert (0xEF, 0x55, 0x3B) in colours  # the line itself was drawn
+    svg = write_figure(fig, tmp_path / "f.svg").read_text(encoding="utf-8")
+    assert svg.startswith("<svg") and "three points" in svg and "rgb(239, 85, 59)" in svg
+    with pytest.raises(UserError, match="suffix"):
+        write_figure(fig, tmp_path / "f.jpg")
+
+
+def test_slider_figure_becomes_one_image_per_step(db):
+    t = results.load_trials(db, data.GRID)
+    fig = grid.reward_surfaces(t[t["timing"] == "reference"])
+    views = images.static_views(fig)
+    assert [title.split("T = ")[1] for title, _ in views] == [str(x) for x in data.GRID_TIMES]
+    for (title, view), step in zip(views, fig.layout.sliders[0].steps):
+        assert not view.layout.sliders
+        assert [bool(tr.visible) for tr in view.data] == list(step.args[0]["visible"])
+    names = [n for n, _ in images.figure_files([fig, go.Figure(layout={"title": "Fig. 4 · α and θ"})])]
+    assert names[0].startswith("01-fig-3-reward-over-decay") and names[-1] == "04-fig-4-alpha-and-theta"
+
+
+def test_missing_browser_is_one_line_and_nothing_is_written(db, tmp_path):
+    env = {**os.environ, "PATH": str(tmp_path), images.BROWSER_ENV: ""}  # no chromium on this PATH
+    for extra in ([], ["--browser", str(tmp_path / "no-chrome")]):
+        out = tmp_path / ("dash" + "".join(extra[:1]))
+        run = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", data.TD3, "--images", "--db", db,
+                              "--out", str(out), *extra], capture_output=True, text=True, env=env, timeout=120)
+        assert run.returncode == 2
+        (line,) = run.stderr.strip().splitlines()
+        assert ("no Chromium or Chrome found" in line) if not extra else ("not found or not executable" in line)
+        assert not out.exists()
+
+
+@needs_chromium
+@pytest.mark.slow
+def test_report_images_writes_every_figure_of_the_page(db, tmp_path):
+    out = tmp_path / "dash"
+    run = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", data.GRID, "--images", "--db", db,
+                          "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    folder = out / data.GRID / "images"
+    d = site._load_sweep_data(db, data.GRID)
+    want = [n for n, _ in images.figure_files(site.figures_of(site.sweep_sections(d)))]
+    assert sorted(p.stem for p in folder.glob("*.png")) == sorted(want) == sorted(p.stem for p in folder.glob("*.svg"))
+    fig3 = [n for n in want if "fig-3" in n]
+    assert len(fig3) == len(data.GRID_TIMES) * 2  # one image per simulation time, per timing
+    for n in fig3:
+        w, h = png_size(folder / f"{n}.png")
+        assert (w, h) == (2 * images.WIDTH, 2 * 660)
+        assert (folder / f"{n}.png").stat().st_size > 50_000  # a drawn WebGL scene, not a blank frame
+    # a study's figures too
+    run = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", "--study", "s", data.TD3, data.SHORT_TD3,
+                          "--images", "--db", db, "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    shots = sorted(p.name for p in (out / "studies" / "s" / "images").glob("*.png"))
+    assert any("fig-5" in s for s in shots)

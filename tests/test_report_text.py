@@ -1,0 +1,92 @@
+"""`snnsweep results` read by a script: full-width plain columns when stdout is not a terminal, and
+--format csv / json with the same numbers as the results frames."""
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import dashboards_data as data  # noqa: E402
+
+from snnsweep import results  # noqa: E402
+from snnsweep.dashboards import text  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def db(tmp_path_factory) -> str:
+    return data.shared_database(tmp_path_factory)
+
+
+def run_results(db: str, sweep: str, *args: str) -> subprocess.CompletedProcess:
+    """The console entry point with stdout a pipe, as a script or `> file` sees it."""
+    return subprocess.run([sys.executable, "-m", "snnsweep.cli", "results", sweep, "--db", db, *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_piped_table_keeps_every_column_name_and_value_whole(db):
+    out = run_results(db, data.GRID, "--top", "5")
+    assert out.returncode == 0, out.stderr
+    assert "…" not in out.stdout  # a terminal-width table cut "trial_id" to "tri…"
+    best = results.best_configurations(results.load_trials(db, data.GRID), 5)
+    lines = out.stdout.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("trial_id"))
+    assert lines[head].split() == list(best.columns)
+    for line, (_, row) in zip(lines[head + 2:head + 7], best.iterrows()):
+        cells = line.split()
+        assert int(cells[0]) == row["trial_id"]
+        assert float(cells[list(best.columns).index("metric")]) == pytest.approx(row["metric"], rel=1e-3)
+    assert "Table 1" in out.stdout and "percent_solved" in out.stdout
+
+
+def test_csv_format_reads_back_as_the_results_frames(db):
+    out = run_results(db, data.GRID, "--format", "csv", "--top", "4")
+    assert out.returncode == 0, out.stderr
+    blocks = {b.splitlines()[0].split(":")[0].lstrip("# "): b for b in out.stdout.split("\n\n")}
+    assert {"best", "crossings", "emulator"} <= set(blocks)
+    trials = results.load_trials(db, data.GRID)
+    best = pd.read_csv(io.StringIO(blocks["best"]), comment="#")
+    want = results.best_configurations(trials, 4)
+    assert best["trial_id"].tolist() == want["trial_id"].tolist()
+    assert best["metric"].tolist() == pytest.approx(want["metric"].tolist())
+    crossings = pd.read_csv(io.StringIO(blocks["crossings"]), comment="#")
+    assert crossings["solved"].tolist() == results.crossing_counts(trials)["solved"].tolist()
+
+
+def test_json_format_holds_every_table(db):
+    out = run_results(db, data.TD3, "--format", "json")
+    assert out.returncode == 0, out.stderr
+    doc = json.loads(out.stdout)
+    assert doc["summary"].startswith(f"sweep {data.TD3}: 9 trials")
+    variants = {r["variant"]: r for r in doc["tables"]["variants"]["rows"]}
+    want = results.variant_summary(results.load_trials(db, data.TD3)).set_index("variant")
+    for v, r in variants.items():
+        assert r["seeds"] == want.loc[v, "seeds"] and r["metric_mean"] == pytest.approx(want.loc[v, "metric_mean"])
+
+
+def test_unknown_format_is_one_line_and_exit_2(db):
+    out = run_results(db, data.GRID, "--format", "xml")
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.strip().splitlines() == ["error: unknown --format 'xml'; expected one of table, csv, json"]
+
+
+def test_terminal_gets_the_boxed_table():
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    frame = pd.DataFrame({"trial_id": [1, 2], "metric": [199.5, 12.25]})
+    stream = Tty()
+    text.write("sweep x: 2 trials", [text.ResultTable("best", "best configurations", frame)], "table", stream,
+               terminal=True)
+    assert "┃" in stream.getvalue() or "│" in stream.getvalue()
+    plain = io.StringIO()
+    text.write("sweep x: 2 trials", [text.ResultTable("best", "best configurations", frame)], "table", plain,
+               terminal=False)
+    assert plain.getvalue().splitlines()[3:] == ["trial_id  metric", "--------  ------", "       1   199.5",
+                                                 "       2   12.25"]
