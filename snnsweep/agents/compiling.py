@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import os
 import sys
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
@@ -91,6 +92,7 @@ class CompiledOrEager:
 
         self.fn = fn
         self.compiled: Callable[..., Any] | None = torch.compile(fn) if enabled else None
+        self.first_call_s: float | None = None  # wall time of the first call: compiling (or loading the cache) + one run
 
     @property
     def active(self) -> bool:
@@ -101,8 +103,12 @@ class CompiledOrEager:
             return self.fn(*args, **kwargs)
         import torch
 
+        start = time.perf_counter()
         try:
-            return self.compiled(*args, **kwargs)
+            out = self.compiled(*args, **kwargs)
+            if self.first_call_s is None:
+                self.first_call_s = time.perf_counter() - start
+            return out
         except torch._dynamo.exc.TorchDynamoException as exc:
             self.compiled = None
             notice(f"torch.compile failed for {self.fn.__name__} ({type(exc).__name__}); training eagerly")

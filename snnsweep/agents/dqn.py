@@ -228,6 +228,12 @@ class WorkingSet:
     def compiled(self) -> bool:
         return self.loss_fn.active
 
+    @property
+    def compile_s(self) -> float | None:
+        """Wall time of the first compiled calls (compiling or loading cached kernels, plus one run each)."""
+        firsts = [f.first_call_s for f in (self.loss_fn, self.act_fn) if f.active and f.first_call_s is not None]
+        return sum(firsts) if firsts else None
+
     def online(self) -> dict[str, torch.Tensor]:
         return {**self.params, **self.buffers}
 
@@ -397,7 +403,7 @@ class DQNPopulation:
             self.settings, self.members[m], len(self.members), self.returns[m], error, self.env.reward_threshold,
             None if error else self.work.member_state(pos), None if error or best is None else best,
             self.spike_totals[m], self.step_count, int(self.updates[m]), float(self.epsilon[m]),
-            time.perf_counter() - self.start, compiled=self.work.compiled,
+            time.perf_counter() - self.start, compiled=self.work.compiled, compile_s=self.work.compile_s,
         )
 
 
@@ -434,6 +440,7 @@ def _result(
     wall_time: float,
     *,
     compiled: bool,
+    compile_s: float | None,
 ) -> MemberResult:
     metric, solved, to_solve = paper_metrics(returns, reward_threshold)
     rates: list[float] = []
@@ -454,7 +461,7 @@ def _result(
             "network": s.network, "env_id": s.env_id, "seed": member.seed,
             "membrane": asdict(member.membrane) if member.membrane is not None else None,
             "sim_time": s.sim_time, "encoding": s.encoding, "timing": s.timing,
-            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": compiled, "population_size": population,
+            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": compiled, "compile_s": compile_s, "population_size": population,
             "updates": updates, "final_epsilon": epsilon,
             "best_checkpoint_episode": best[1] if best is not None else None,
         },
