@@ -30,15 +30,16 @@ from pathlib import Path
 from typing import Any
 
 from snnsweep.agents.compiling import is_mode as is_compile_mode
-from snnsweep.errors import UserError
+from snnsweep import params
+from snnsweep.errors import UserError, echo
+from snnsweep.params import MIN_SIM_TIME  # noqa: F401  (sweep/optuna_spec.py imports it from here)
 
 SPEC_KINDS = ("grid", "td3")
 NETWORKS = ("snn", "ann")
 AXES = ("variant", "alpha", "beta", "threshold", "sigma", "sim_time", "encoding", "timing", "seed")
 # Settings fields that a trial's grid point decides; naming them in [agent] would say it twice.
 GRID_OWNED_SETTINGS = ("sim_time", "encoding", "timing", "network")
-MIN_SIM_TIME = 2  # T steps give T-1 updates: below 2 the network never updates
-DEFAULT_MAX_TRIALS = 100_000  # refuse larger grids before allocating anything
+DEFAULT_MAX_TRIALS = params.MAX_TRIALS  # refuse larger grids before allocating anything
 NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789._-")
 
 SECTIONS = ("sweep", "agent", "grid", "variants", "execution", "presets")
@@ -59,7 +60,7 @@ def _check_keys(where: str, table: dict[str, Any], allowed: Any) -> None:
     for key in table:
         if key not in allowed:
             raise UserError(
-                f"{where}: unknown key {key!r}{_suggest(key, allowed)}; expected one of {', '.join(allowed)}"
+                f"{where}: unknown key {echo(key)}{_suggest(key, allowed)}; expected one of {', '.join(allowed)}"
             )
 
 
@@ -73,7 +74,7 @@ def check_sweep_name(name: str) -> str:
     """Sweep names become file and folder names under storage/ and dashboards/: keep them plain."""
     if not isinstance(name, str) or not name or len(name) > 64 or not set(name) <= NAME_CHARS or name[0] in ".-":
         raise UserError(
-            f"invalid sweep name {name!r}: use 1-64 letters, digits, '.', '_' or '-', not starting with '.' or '-'"
+            f"invalid sweep name {echo(name)}: use 1-64 letters, digits, '.', '_' or '-', not starting with '.' or '-'"
         )
     return name
 
@@ -161,10 +162,8 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 
 def _number(where: str, value: Any, *, integer: bool = False) -> float | int:
-    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
-    if isinstance(value, bool) or not ok:
-        raise UserError(f"{where}: expected {'an integer' if integer else 'a number'}, got {value!r}")
-    return value
+    """A finite number (an integer if asked) that the results database can store; its range is checked later."""
+    return params.check(where, value, params.ANY_INTEGER if integer else params.FINITE)
 
 
 def _axis(where: str, raw: Any, max_len: int) -> tuple[Any, ...]:
@@ -173,14 +172,15 @@ def _axis(where: str, raw: Any, max_len: int) -> tuple[Any, ...]:
         missing = [k for k in RANGE_KEYS if k not in raw]
         if missing:
             raise UserError(f"{where}: a range needs start, stop and step (missing {', '.join(missing)})")
-        start, stop, step = (_number(f"{where}.{k}", raw[k]) for k in RANGE_KEYS)
-        if step <= 0:
-            raise UserError(f"{where}.step: must be > 0, got {step}")
+        start, stop = (_number(f"{where}.{k}", raw[k]) for k in ("start", "stop"))
+        step = params.check(f"{where}.step", raw["step"], params.POSITIVE)
         if stop < start:
             raise UserError(f"{where}: empty range (stop {stop} < start {start})")
         rng = Range(start, stop, step)
-        if len(rng) > max_len:
-            raise UserError(f"{where}: the range has {len(rng)} values, more than max_trials = {max_len}")
+        steps = (stop - start) / step  # may overflow to inf (stop = 1e300, step = 1e-300): count before len()
+        if not steps < max_len:
+            raise UserError(f"{where}: the range has {f'{steps + 1:,.0f}' if math.isfinite(steps) else 'too many'} "
+                            f"values, more than max_trials = {max_len:,}")
         values: list[Any] = rng.values()
         if all(isinstance(raw[k], int) for k in RANGE_KEYS):
             values = [int(v) for v in values]
@@ -191,40 +191,26 @@ def _axis(where: str, raw: Any, max_len: int) -> tuple[Any, ...]:
         if len(raw) > max_len:
             raise UserError(f"{where}: {len(raw)} values, more than max_trials = {max_len}")
         if len(set(map(repr, raw))) != len(raw):
-            raise UserError(f"{where}: repeated values {raw}")
+            raise UserError(f"{where}: repeated values {echo(raw)}")
         return tuple(raw)
-    raise UserError(f"{where}: expected a list of values or a {{start, stop, step}} range, got {raw!r}")
+    raise UserError(f"{where}: expected a list of values or a {{start, stop, step}} range, got {echo(raw)}")
 
 
 def _check_axis_values(where: str, axis: str, values: tuple[Any, ...], variants: dict[str, Variant]) -> None:
     from snnsweep.snn import ENCODINGS, TIMINGS  # light: no torch work at import beyond the module
 
     for v in values:
-        here = f"{where} value {v!r}"
-        if axis in ("alpha", "beta"):
-            if not 0.0 <= _number(here, v) <= 1.0:
-                raise UserError(f"{where}: {axis} = {v} is outside [0, 1]")
-        elif axis == "threshold":
-            if _number(here, v) < 0:
-                raise UserError(f"{where}: threshold = {v} is negative (must be >= 0)")
-        elif axis == "sigma":
-            if _number(here, v) < 0:
-                raise UserError(f"{where}: sigma = {v} is negative (must be >= 0)")
-        elif axis == "sim_time":
-            if _number(here, v, integer=True) < MIN_SIM_TIME:
-                raise UserError(f"{where}: sim_time = {v} is below {MIN_SIM_TIME} (T steps give T-1 updates)")
-        elif axis == "seed":
-            if _number(here, v, integer=True) < 0:
-                raise UserError(f"{where}: seed = {v} is negative")
+        if axis in params.MEMBRANE:
+            params.check(where, v, params.MEMBRANE[axis])
         elif axis == "encoding":
             if v not in ENCODINGS:
-                raise UserError(f"{where}: unknown encoding {v!r}{_suggest(str(v), ENCODINGS)}; expected one of {', '.join(ENCODINGS)}")
+                raise UserError(f"{where}: unknown encoding {echo(v)}{_suggest(str(v), ENCODINGS)}; expected one of {', '.join(ENCODINGS)}")
         elif axis == "timing":
             if v not in TIMINGS:
-                raise UserError(f"{where}: unknown timing {v!r}{_suggest(str(v), TIMINGS)}; expected one of {', '.join(TIMINGS)}")
+                raise UserError(f"{where}: unknown timing {echo(v)}{_suggest(str(v), TIMINGS)}; expected one of {', '.join(TIMINGS)}")
         elif axis == "variant":
             if v not in variants:
-                raise UserError(f"{where}: unknown variant {v!r}{_suggest(str(v), variants)}; define it in [variants.{v}]")
+                raise UserError(f"{where}: unknown variant {echo(v)}{_suggest(str(v), variants)}; define it in [variants.{echo(v, 40)}]")
 
 
 def _check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
@@ -234,17 +220,18 @@ def _check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
     settable = [n for n in fields if n not in GRID_OWNED_SETTINGS]
     for key, value in agent.items():
         if key in GRID_OWNED_SETTINGS:
-            raise UserError(f"{where}: {key!r} is decided per trial; set it in [grid], not [agent]")
+            raise UserError(f"{where}: {echo(key)} is decided per trial; set it in [grid], not [agent]")
         if key == "compile":
             raise UserError(f"{where}: 'compile' is how a sweep runs, not what it trains; set it in [execution]")
         if key not in fields:
-            raise UserError(f"{where}: unknown setting {key!r}{_suggest(key, settable)} for {algorithm}")
+            raise UserError(f"{where}: unknown setting {echo(key)}{_suggest(key, settable)} for {algorithm}")
         f = fields[key]
         default = f.default if f.default is not dataclasses.MISSING else None
         if default is not None and not _same_type(default, value):
             raise UserError(
-                f"{where}.{key}: expected {type(default).__name__} (like the default {default!r}), got {value!r}"
+                f"{where}.{key}: expected {type(default).__name__} (like the default {default!r}), got {echo(value)}"
             )
+        _check_setting_range(f"{where}.{key}", algorithm, key, value)
     algo = get_algorithm(algorithm)
     env_id = agent.get(algo.env_field, getattr(algo.default_settings(), algo.env_field, None))
     if env_id is not None:
@@ -255,6 +242,14 @@ def _check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
             settings.validate()
     except (ValueError, TypeError, UserError) as exc:
         raise UserError(f"{where}: {exc}") from None
+
+
+def _check_setting_range(where: str, algorithm: str, key: str, value: Any) -> None:
+    """An agent setting's number(s) against params.AGENT (floats without an entry: finite; layer widths: each)."""
+    for v in value if isinstance(value, (list, tuple)) else [value]:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            bound = params.AGENT[algorithm].get(key, params.ANY_INTEGER if isinstance(v, int) else params.FINITE)
+            params.check(where, v, bound)
 
 
 def _same_type(default: Any, value: Any) -> bool:
@@ -272,7 +267,7 @@ def _check_env(where: str, env_id: Any) -> None:
 
     if not isinstance(env_id, str) or env_id not in gymnasium.envs.registry:
         ids = [k for k in gymnasium.envs.registry if "/" not in k]
-        raise UserError(f"{where}: unknown environment {env_id!r}{_suggest(str(env_id), ids)}")
+        raise UserError(f"{where}: unknown environment {echo(env_id)}{_suggest(str(env_id), ids)}")
 
 
 def read_toml(where: str, text: str) -> dict[str, Any]:
@@ -295,7 +290,7 @@ def apply_preset(
     if chosen is not None:
         if chosen not in presets:
             raise UserError(
-                f"{where}: unknown preset {chosen!r}{_suggest(chosen, presets)}; expected one of {', '.join(presets) or '(none)'}"
+                f"{where}: unknown preset {echo(chosen)}{_suggest(chosen, presets)}; expected one of {', '.join(presets) or '(none)'}"
             )
         over = _table(f"{where}: [presets.{chosen}]", presets[chosen])
         _check_keys(f"{where}: [presets.{chosen}]", over, [s for s in sections if s not in ("presets", "sweep")])
@@ -316,17 +311,15 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
     name = check_sweep_name(head["name"])
     kind, algorithm = head["kind"], head["algorithm"]
     if kind not in SPEC_KINDS:
-        raise UserError(f"{where}: sweep.kind {kind!r}{_suggest(str(kind), SPEC_KINDS)} is not one of {', '.join(SPEC_KINDS)}")
+        raise UserError(f"{where}: sweep.kind {echo(kind)}{_suggest(str(kind), SPEC_KINDS)} is not one of {', '.join(SPEC_KINDS)}")
 
     ex_raw = _table(f"{where}: [execution]", doc.get("execution", {}))
     _check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
     if "compile" in ex_raw and not is_compile_mode(ex_raw["compile"]):
-        raise UserError(f"{where}: execution.compile = {ex_raw['compile']!r}: expected true, false or \"auto\"")
+        raise UserError(f"{where}: execution.compile = {echo(ex_raw['compile'])}: expected true, false or \"auto\"")
     for key, value in ex_raw.items():
-        if key == "compile":
-            continue
-        if _number(f"{where}: execution.{key}", value, integer=True) < (0 if key == "emulator_episodes" else 1):
-            raise UserError(f"{where}: execution.{key} = {value} is out of range")
+        if key != "compile":
+            params.check(f"{where}: execution.{key}", value, params.EXECUTION[key])
     execution = Execution(**ex_raw)
 
     variants_raw = _table(f"{where}: [variants]", doc.get("variants", {"snn": {"network": "snn"}}))
@@ -336,10 +329,10 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
         _check_keys(vw, _table(vw, vraw), VARIANT_KEYS)
         network = vraw.get("network")
         if network not in NETWORKS:
-            raise UserError(f"{vw}.network: {network!r} is not one of {', '.join(NETWORKS)}")
+            raise UserError(f"{vw}.network: {echo(network)} is not one of {', '.join(NETWORKS)}")
         sigma = vraw.get("sigma")
-        if sigma is not None and _number(f"{vw}.sigma", sigma) < 0:
-            raise UserError(f"{vw}.sigma = {sigma} is negative (must be >= 0)")
+        if sigma is not None:
+            params.check(f"{vw}.sigma", sigma, params.MEMBRANE["sigma"])
         variants[vname] = Variant(vname, network, sigma)
 
     grid_raw = _table(f"{where}: [grid]", doc.get("grid", {}))
@@ -397,14 +390,20 @@ def find_spec(study: str, kind: str) -> Path:
     if not candidate.is_file():
         known = [s for s in available_specs() if (s.endswith("-grid") if kind == "grid" else s.startswith("td3-"))]
         studies = [s.removesuffix("-grid") if kind == "grid" else s.removeprefix("td3-") for s in known]
-        raise UserError(f"unknown study {study!r}{_suggest(study, studies)}; available: {', '.join(studies)}")
+        raise UserError(f"unknown study {echo(study)}{_suggest(study, studies)}; available: {', '.join(studies)}")
     return candidate
+
+
+def read_spec_file(path: Path) -> str:
+    """A spec file's text; unreadable or not UTF-8 (TOML is UTF-8) is one line."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"cannot read spec {path}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise UserError(f"spec {path} is not UTF-8 text (byte {exc.start:,}: {exc.reason}); a spec is a TOML file") from None
 
 
 def load_spec(path: str | Path, preset: str | None = None) -> SweepSpec:
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise UserError(f"cannot read spec {path}: {exc.strerror}") from None
-    return parse_spec(text, str(path), preset)
+    return parse_spec(read_spec_file(path), str(path), preset)

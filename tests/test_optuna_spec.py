@@ -123,9 +123,20 @@ def test_multi_objective_turns_pruning_off() -> None:
 @pytest.mark.parametrize(
     "lines, message",
     [
-        (["search.alpha = { low = 0.0, high = 1.5 }"], "alpha = 1.5 is out of range"),
-        (["search.threshold = -0.5"], "threshold = -0.5 is out of range"),
-        (["search.sim_time = { low = 1, high = 5 }"], "sim_time = 1 is out of range"),
+        (["search.alpha = { low = 0.0, high = 1.5 }"], "search.alpha = 1.5 is out of range (allowed: a number in [0, 1])"),
+        (["search.threshold = -0.5"], "search.threshold = -0.5 is out of range"),
+        (["search.sim_time = { low = 1, high = 5 }"], "search.sim_time = 1 is out of range"),
+        (["search.alpha = { low = nan, high = 1.0 }"], "search.alpha.low = nan is out of range (allowed: a finite number)"),
+        (["search.threshold = [nan]"], "search.threshold = nan is out of range (allowed: a finite number >= 0)"),
+        (["search.sigma = [0.0, nan]"], "search.sigma = nan is out of range"),
+        (["search.threshold = { low = 0.1, high = inf, log = true }"], "search.threshold.high = inf is out of range"),
+        (["agent.actor_lr = nan"], "agent.actor_lr = nan is out of range (allowed: a finite number > 0)"),
+        (["agent.tau = -0.1"], "agent.tau = -0.1 is out of range (allowed: a number in [0, 1])"),
+        (["agent.weight_scale = inf"], "agent.weight_scale = inf is out of range"),
+        (["agent.exploration_noise = -1.0"], "agent.exploration_noise = -1.0 is out of range"),
+        (["optuna.trials = 99999999999"], "optuna.trials = 99999999999 is out of range (allowed: an integer from 1 to 100,000)"),
+        (["optuna.seeds = [0, -1]"], "optuna.seeds = -1 is out of range"),
+        (["optuna.startup_trials = -1"], "optuna.startup_trials = -1 is out of range (allowed: an integer from 0 to 100,000)"),
         (["search.encoding = [\"three-neuron\"]"], "unknown encoding 'three-neuron'"),
         (["search.alpah = 0.3"], "did you mean 'alpha'"),
         (["search.threshold = { low = 0.0, high = 1.0, log = true }"], "a log range needs low > 0"),
@@ -155,5 +166,22 @@ def test_malformed_toml_and_unknown_study() -> None:
         load_optuna_spec("hoper")
     with pytest.raises(UserError, match="unknown preset 'fast'"):
         load_optuna_spec("pendulum", "fast")
-    with pytest.raises(UserError, match="--trials must be >= 1"):
+    with pytest.raises(UserError, match=r"^--trials 0 is out of range \(allowed: an integer from 1 to 100,000\)$"):
         parse_optuna_spec(BASE).with_overrides(trials=0)
+    with pytest.raises(UserError, match=r"^--trials 100000000000000000000 is out of range"):
+        parse_optuna_spec(BASE).with_overrides(trials=10**20)  # was a traceback (SQLite INTEGER overflow)
+
+
+def test_concurrency_zero_on_the_command_line_is_refused() -> None:
+    """The spec's concurrency = 0 means one trial per CPU; on the command line 0 is a mistake (it ran)."""
+    assert parse_optuna_spec(with_lines("optuna.concurrency = 0")).concurrency == 0
+    with pytest.raises(UserError, match=r"^--concurrency 0 is out of range \(allowed: an integer from 1 to 65,536\)$"):
+        parse_optuna_spec(BASE).with_overrides(concurrency=0)
+    assert parse_optuna_spec(BASE).with_overrides(concurrency=3).concurrency == 3
+
+
+def test_a_binary_search_spec_is_one_line(tmp_path) -> None:
+    path = tmp_path / "optuna-binary.toml"
+    path.write_bytes(bytes(range(128, 256)))
+    with pytest.raises(UserError, match=r"is not UTF-8 text \(byte 0: invalid start byte\)"):
+        load_optuna_spec(str(path))

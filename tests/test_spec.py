@@ -92,28 +92,82 @@ def test_one_copy_of_the_specs_inside_the_package():
 
 @pytest.mark.parametrize("text,message", [
     (_bad('env_id = "CartPole-v0"', 'env_id = "Cartpole-v0"'), "unknown environment 'Cartpole-v0' (did you mean 'CartPole-v0'?)"),
-    (_bad("alpha = [0.5]", "alpha = [0.5, 1.1]"), "alpha = 1.1 is outside [0, 1]"),
-    (_bad("threshold = [0.5]", "threshold = [-0.1]"), "threshold = -0.1 is negative"),
-    (_bad("sim_time = [3]", "sim_time = [1]"), "sim_time = 1 is below 2"),
+    (_bad("alpha = [0.5]", "alpha = [0.5, 1.1]"), "grid.alpha = 1.1 is out of range (allowed: a number in [0, 1])"),
+    (_bad("threshold = [0.5]", "threshold = [-0.1]"), "grid.threshold = -0.1 is out of range (allowed: a finite number >= 0)"),
+    (_bad("sim_time = [3]", "sim_time = [1]"), "grid.sim_time = 1 is out of range (allowed: an integer from 2 to"),
     (_bad("seed = [0]", "seed = []"), "grid.seed: empty axis"),
     (_bad("alpha = [0.5]", "alpha = { start = 0.5, stop = 0.1, step = 0.1 }"), "empty range"),
     (_bad("[grid]", "[grid"), "malformed TOML"),
     (_bad("threshold = [0.5]", "treshold = [0.5]"), "unknown key 'treshold' (did you mean 'threshold'?)"),
     (_bad("episodes = 5", "episodse = 5"), "unknown setting 'episodse' (did you mean 'episodes'?)"),
     (_bad("episodes = 5", 'episodes = "many"'), "agent.episodes: expected int"),
-    (_bad("episodes = 5", "episodes = 0"), "episodes must be >= 1"),
+    (_bad("episodes = 5", "episodes = 0"), "agent.episodes = 0 is out of range (allowed: an integer from 1 to"),
     (_bad("sim_time = [3]", "sim_time = [3.5]"), "expected an integer"),
     (_bad('encoding = ["one-neuron"]', 'encoding = ["three-neuron"]'), "unknown encoding 'three-neuron'"),
     (_bad('name = "t"', 'name = "../etc"'), "invalid sweep name"),
     (_bad('name = "t"', 'name = "t\'; DROP TABLE snn_trials; --"'), "invalid sweep name"),
     (_bad('kind = "grid"', 'kind = "gird"'), "did you mean 'grid'"),
     (_bad("episodes = 5", "episodes = 5\nsim_time = 4"), "set it in [grid], not [agent]"),
+    # NaN and inf in a range were a traceback (math.floor of nan), in a list accepted and stored as NULL
+    (_bad("alpha = [0.5]", "alpha = { start = nan, stop = 1.0, step = 0.1 }"), "grid.alpha.start = nan is out of range (allowed: a finite number)"),
+    (_bad("alpha = [0.5]", "alpha = { start = 0.0, stop = inf, step = 0.1 }"), "grid.alpha.stop = inf is out of range (allowed: a finite number)"),
+    (_bad("alpha = [0.5]", "alpha = { start = 0.0, stop = 1.0, step = nan }"), "grid.alpha.step = nan is out of range (allowed: a finite number > 0)"),
+    (_bad("alpha = [0.5]", "alpha = { start = 0.0, stop = 1e300, step = 1e-300 }"), "grid.alpha: the range has too many values"),
+    (_bad("threshold = [0.5]", "threshold = [nan]"), "grid.threshold = nan is out of range (allowed: a finite number >= 0)"),
+    (_bad("threshold = [0.5]", "threshold = [inf]"), "grid.threshold = inf is out of range"),
+    (_bad("[grid]", "[grid]\nsigma = [nan]"), "grid.sigma = nan is out of range (allowed: a finite number >= 0)"),
+    (_bad("seed = [0]", "seed = [99999999999]"), "grid.seed = 99999999999 is out of range (allowed: an integer from 0 to 2,147,483,647)"),
+    # agent settings: NaN, inf, negative and zero where the meaning needs > 0
+    (_bad("episodes = 5", "episodes = 5\nlr = nan"), "agent.lr = nan is out of range (allowed: a finite number > 0)"),
+    (_bad("episodes = 5", "episodes = 5\nlr = -0.001"), "agent.lr = -0.001 is out of range (allowed: a finite number > 0)"),
+    (_bad("episodes = 5", "episodes = 5\nweight_scale = inf"), "agent.weight_scale = inf is out of range"),
+    (_bad("episodes = 5", "episodes = 5\nweight_scale = 0"), "agent.weight_scale = 0 is out of range (allowed: a finite number > 0)"),
+    (_bad("episodes = 5", "episodes = 5\ngamma = 1.5"), "agent.gamma = 1.5 is out of range (allowed: a number in [0, 1])"),
+    (_bad("episodes = 5", "episodes = 5\neps_decay = -inf"), "agent.eps_decay = -inf is out of range"),
+    (_bad("episodes = 5", "episodes = 5\nhidden = [64, -1]"), "agent.hidden = -1 is out of range (allowed: an integer from 1 to 65,536)"),
+    (_bad("episodes = 5", "episodes = 99999999999"), "agent.episodes = 99999999999 is out of range (allowed: an integer from 1 to 2,147,483,647)"),
+    # execution: max_trials has a ceiling (a 1e10 cap let a 2e9-point grid expand for minutes)
+    (_bad("seed = [0]", "seed = [0]\n[execution]\nmax_trials = 10000000000"), "execution.max_trials = 10000000000 is out of range (allowed: an integer from 1 to 100,000)"),
+    (_bad("seed = [0]", "seed = [0]\n[execution]\npopulation_size = 0"), "execution.population_size = 0 is out of range"),
+    (_bad("[grid]", "[variants.snn]\nnetwork = \"snn\"\nsigma = nan\n[grid]"), "variants.snn.sigma = nan is out of range"),
 ])
 def test_bad_specs_fail_with_a_clear_message(text, message):
     with pytest.raises(UserError) as err:
         parse_spec(text, "bad.toml")
     assert message in str(err.value)
     assert "\n" not in str(err.value)
+
+
+def test_the_range_table_covers_every_number_of_the_agents_settings():
+    """A numeric field added to DQNSettings or TD3Settings without an entry in snnsweep.params.AGENT fails here."""
+    import dataclasses
+
+    from snnsweep import params
+    from snnsweep.sweep.algorithms import ALGORITHMS
+
+    for name, algo in ALGORITHMS.items():
+        numeric = {f.name for f in dataclasses.fields(algo.settings_type())
+                   if isinstance(f.default, (int, float, tuple)) and not isinstance(f.default, bool)}
+        assert numeric == set(params.AGENT[name]), (name, numeric ^ set(params.AGENT[name]))
+        for key in numeric:  # every paper default lies inside its own range
+            default = getattr(algo.default_settings(), key)
+            for v in default if isinstance(default, tuple) else [default]:
+                assert params.AGENT[name][key].admits(v), (name, key, v)
+
+
+def test_a_long_value_is_cut_in_the_message():
+    long_name = "x" * 10_000
+    with pytest.raises(UserError) as err:
+        parse_spec(_bad('name = "t"', f'name = "{long_name}"'), "bad.toml")
+    assert len(str(err.value)) < 300 and "(10,002 characters)" in str(err.value)
+
+
+def test_a_binary_spec_file_is_one_line(tmp_path):
+    path = tmp_path / "binary.toml"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe" * 10)
+    with pytest.raises(UserError) as err:
+        load_spec(path)
+    assert str(err.value) == f"spec {path} is not UTF-8 text (byte 0: invalid start byte); a spec is a TOML file"
 
 
 def test_a_huge_grid_is_refused_before_allocating():
@@ -144,5 +198,5 @@ def test_cli_bad_spec_is_one_line_exit_2_and_writes_nothing(tmp_path):
         capture_output=True, text=True, timeout=120, cwd=tmp_path,
     )
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == ["error: bad.toml: grid.alpha: alpha = 2.0 is outside [0, 1]"]
+    assert proc.stderr.strip().splitlines() == ["error: bad.toml: grid.alpha = 2.0 is out of range (allowed: a number in [0, 1])"]
     assert not db.exists() and not (tmp_path / "st").exists()

@@ -23,11 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from snnsweep.errors import UserError
+from snnsweep import params
+from snnsweep.errors import UserError, echo
 from snnsweep.spec import (
     apply_preset,
     read_toml,
-    MIN_SIM_TIME,
     Execution,
     SpecCommon,
     _check_agent,
@@ -37,6 +37,7 @@ from snnsweep.spec import (
     _table,
     check_sweep_name,
     find_spec,
+    read_spec_file,
     sweeps_dir,
 )
 
@@ -48,8 +49,6 @@ EXECUTION_KEYS = ("emulator_episodes",)
 RANGE_KEYS = ("low", "high", "log")
 # order matters: Optuna samples in this order, so the study's parameter names are stable
 PARAMETERS = ("alpha", "beta", "threshold", "sim_time", "sigma", "encoding", "timing")
-NUMERIC = {"alpha": (0.0, 1.0), "beta": (0.0, 1.0), "threshold": (0.0, None), "sigma": (0.0, None),
-           "sim_time": (MIN_SIM_TIME, None)}
 # the search decides these settings per trial; naming them in [agent] would say it twice
 SEARCH_OWNED_SETTINGS = ("sim_time", "encoding", "timing", "network")
 # objective name -> Optuna direction. return: mean final deterministic evaluation return over the
@@ -111,13 +110,11 @@ class OptunaSpec(SpecCommon):
         import dataclasses
 
         changes: dict[str, Any] = {}
+        params.check_option("--trials", trials)
+        params.check_option("--concurrency", concurrency)  # >= 1: the spec's 0 (one per CPU) is the default
         if trials is not None:
-            if trials < 1:
-                raise UserError(f"--trials must be >= 1, got {trials}")
             changes["trials"] = trials
         if concurrency is not None:
-            if concurrency < 0:
-                raise UserError(f"--concurrency must be >= 0, got {concurrency}")
             changes["concurrency"] = concurrency
         if not changes:
             return self
@@ -142,7 +139,7 @@ def _param(where: str, name: str, raw: Any) -> Param:
         low, high = (_number(f"{where}.{k}", raw[k], integer=integer) for k in ("low", "high"))
         log = raw.get("log", False)
         if not isinstance(log, bool):
-            raise UserError(f"{where}.log: expected true or false, got {log!r}")
+            raise UserError(f"{where}.log: expected true or false, got {echo(log)}")
         if high < low:
             raise UserError(f"{where}: empty range (high {high} < low {low})")
         if log and low <= 0:
@@ -154,7 +151,7 @@ def _param(where: str, name: str, raw: Any) -> Param:
         if not raw:
             raise UserError(f"{where}: empty list of choices")
         if len(set(map(repr, raw))) != len(raw):
-            raise UserError(f"{where}: repeated choices {raw}")
+            raise UserError(f"{where}: repeated choices {echo(raw)}")
         for v in raw:
             _check_value(where, name, v)
         return Param(name, "choice", choices=tuple(raw)) if len(raw) > 1 else Param(name, "fixed", value=raw[0])
@@ -165,22 +162,18 @@ def _param(where: str, name: str, raw: Any) -> Param:
 def _check_value(where: str, name: str, v: Any) -> None:
     from snnsweep.snn import ENCODINGS, TIMINGS
 
-    if name in NUMERIC:
-        lo, hi = NUMERIC[name]
-        _number(f"{where} value {v!r}", v, integer=name == "sim_time")
-        if v < lo or (hi is not None and v > hi):
-            bound = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
-            raise UserError(f"{where}: {name} = {v} is out of range (must be {bound})")
+    if name in params.MEMBRANE:
+        params.check(where, v, params.MEMBRANE[name])
         return
     options = {"encoding": ENCODINGS, "timing": TIMINGS}[name]
     if v not in options:
-        raise UserError(f"{where}: unknown {name} {v!r}{_suggest(str(v), options)}; expected one of {', '.join(options)}")
+        raise UserError(f"{where}: unknown {name} {echo(v)}{_suggest(str(v), options)}; expected one of {', '.join(options)}")
 
 
-def _int_at_least(where: str, value: Any, low: int) -> int:
-    if _number(where, value, integer=True) < low:
-        raise UserError(f"{where} = {value} is out of range (must be >= {low})")
-    return int(value)
+def _setting(where: str, section: str, key: str, value: Any) -> int:
+    """An integer of [optuna], [pruning] or [execution], range-checked against params' table."""
+    table = params.EXECUTION if section == "execution" else params.OPTUNA
+    return int(params.check(f"{where}: {section}.{key}", value, table[key]))
 
 
 def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None) -> OptunaSpec:
@@ -195,9 +188,9 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         if key not in head:
             raise UserError(f"{where}: [sweep] needs {key!r}")
     if head["kind"] != "optuna":
-        raise UserError(f"{where}: sweep.kind is {head['kind']!r}; an Optuna search spec has kind \"optuna\"")
+        raise UserError(f"{where}: sweep.kind is {echo(head['kind'])}; an Optuna search spec has kind \"optuna\"")
     if head["algorithm"] != "td3":
-        raise UserError(f"{where}: sweep.algorithm {head['algorithm']!r}: Optuna searches train td3 (continuous control)")
+        raise UserError(f"{where}: sweep.algorithm {echo(head['algorithm'])}: Optuna searches train td3 (continuous control)")
     name = check_sweep_name(head["name"])
 
     agent = _table(f"{where}: [agent]", doc.get("agent", {}))
@@ -222,15 +215,15 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
     seeds = opt.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds:
         raise UserError(f"{where}: optuna.seeds must be a non-empty list of seeds")
-    seeds = tuple(_int_at_least(f"{where}: optuna.seeds", s, 0) for s in seeds)
+    seeds = tuple(_setting(where, "optuna", "seeds", s) for s in seeds)
     if len(set(seeds)) != len(seeds):
         raise UserError(f"{where}: optuna.seeds has repeated seeds {list(seeds)}")
     objectives = opt.get("objectives", ["return"])
     if not isinstance(objectives, list) or not objectives or objectives[0] != "return":
-        raise UserError(f"{where}: optuna.objectives must be a list starting with \"return\", got {objectives!r}")
+        raise UserError(f"{where}: optuna.objectives must be a list starting with \"return\", got {echo(objectives)}")
     for o in objectives:
         if o not in OBJECTIVES:
-            raise UserError(f"{where}: unknown objective {o!r}{_suggest(str(o), OBJECTIVES)}; expected one of {', '.join(OBJECTIVES)}")
+            raise UserError(f"{where}: unknown objective {echo(o)}{_suggest(str(o), OBJECTIVES)}; expected one of {', '.join(OBJECTIVES)}")
     if len(set(objectives)) != len(objectives):
         raise UserError(f"{where}: optuna.objectives repeats an objective: {objectives}")
 
@@ -238,11 +231,11 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
     _check_keys(f"{where}: [pruning]", prune_raw, PRUNING_KEYS)
     enabled = prune_raw.get("enabled", True)
     if not isinstance(enabled, bool):
-        raise UserError(f"{where}: pruning.enabled: expected true or false, got {enabled!r}")
+        raise UserError(f"{where}: pruning.enabled: expected true or false, got {echo(enabled)}")
     pruning = Pruning(
         enabled=enabled and len(objectives) == 1,  # Optuna has no intermediate values for several objectives
-        grace_evals=_int_at_least(f"{where}: pruning.grace_evals", prune_raw.get("grace_evals", 2), 1),
-        reduction_factor=_int_at_least(f"{where}: pruning.reduction_factor", prune_raw.get("reduction_factor", 3), 2),
+        grace_evals=_setting(where, "pruning", "grace_evals", prune_raw.get("grace_evals", 2)),
+        reduction_factor=_setting(where, "pruning", "reduction_factor", prune_raw.get("reduction_factor", 3)),
     )
     if pruning.enabled:
         from snnsweep.sweep.algorithms import get_algorithm
@@ -254,19 +247,19 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
                             f"between 1 and agent.steps - 1 = {steps - 1} (or set pruning.enabled = false)")
     ex_raw = _table(f"{where}: [execution]", doc.get("execution", {}))
     _check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
-    execution = Execution(emulator_episodes=_int_at_least(f"{where}: execution.emulator_episodes",
-                                                          ex_raw.get("emulator_episodes", 0), 0))
+    execution = Execution(emulator_episodes=_setting(where, "execution", "emulator_episodes",
+                                                     ex_raw.get("emulator_episodes", 0)))
     if "energy" in objectives and execution.emulator_episodes == 0:
         raise UserError(f"{where}: the energy objective needs the emulator: set execution.emulator_episodes > 0")
 
     return OptunaSpec(
         name=name, algorithm=head["algorithm"], description=head.get("description", ""), preset=chosen,
         default_preset=default_preset, presets=presets, agent=dict(agent), params=params, beta_tied=beta_tied,
-        trials=_int_at_least(f"{where}: optuna.trials", opt.get("trials", 20), 1), seeds=seeds,
-        sampler_seed=_int_at_least(f"{where}: optuna.sampler_seed", opt.get("sampler_seed", 0), 0),
-        startup_trials=_int_at_least(f"{where}: optuna.startup_trials", opt.get("startup_trials", 10), 0),
+        trials=_setting(where, "optuna", "trials", opt.get("trials", 20)), seeds=seeds,
+        sampler_seed=_setting(where, "optuna", "sampler_seed", opt.get("sampler_seed", 0)),
+        startup_trials=_setting(where, "optuna", "startup_trials", opt.get("startup_trials", 10)),
         objectives=tuple(objectives),
-        concurrency=_int_at_least(f"{where}: optuna.concurrency", opt.get("concurrency", 0), 0),
+        concurrency=_setting(where, "optuna", "concurrency", opt.get("concurrency", 0)),
         pruning=pruning, execution=execution, source=text, path=str(path),
         resolved={**doc, "sweep": {k: v for k, v in head.items() if k not in ("description", "default_preset")}},
     )
@@ -278,8 +271,5 @@ def load_optuna_spec(study: str | Path, preset: str | None = None) -> OptunaSpec
     path = find_spec(study, "grid") if study.endswith(".toml") else sweeps_dir() / f"optuna-{study}.toml"
     if not path.is_file():
         known = sorted(p.stem.removeprefix("optuna-") for p in sweeps_dir().glob("optuna-*.toml"))
-        raise UserError(f"unknown study {study!r}{_suggest(study, known)}; available: {', '.join(known)}")
-    try:
-        return parse_optuna_spec(path.read_text(), str(path), preset)
-    except OSError as exc:
-        raise UserError(f"cannot read spec {path}: {exc.strerror}") from None
+        raise UserError(f"unknown study {echo(study)}{_suggest(study, known)}; available: {', '.join(known)}")
+    return parse_optuna_spec(read_spec_file(path), str(path), preset)
