@@ -119,7 +119,9 @@ def quantise_bias(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tor
     for k in range(BIAS_EXP_MAX):
         m = torch.round(values / 2.0**k)
         exp = exp + ((m > BIAS_MANT_MAX) | (m < BIAS_MANT_MIN)).to(torch.int64)
-    mant = torch.round(values / torch.pow(2.0, exp.to(values.dtype))).clamp(BIAS_MANT_MIN, BIAS_MANT_MAX).to(torch.int64)
+    # exact powers of two from a table (a vectorised pow may round them differently from a scalar one)
+    powers = torch.tensor([2.0**k for k in range(BIAS_EXP_MAX + 1)], dtype=values.dtype, device=values.device)
+    mant = torch.round(values / powers[exp]).clamp(BIAS_MANT_MIN, BIAS_MANT_MAX).to(torch.int64)
     return mant, exp, mant << exp
 
 
@@ -227,9 +229,18 @@ def convert(
     )
 
 
+def host_current(net: ChipNetwork, x: torch.Tensor) -> torch.Tensor:
+    """Encoded observations x [B, in] -> the host's x W_0 in layer 0's integer units [B, N0], float64."""
+    return (x.to(torch.float64) @ net.input_weights.to(x.device)) * net.uv_scale[0]
+
+
+def bias_saturations(values: torch.Tensor, effective: torch.Tensor) -> torch.Tensor:
+    """Elementwise: the bias value lay beyond what a 13-bit mantissa << 7 holds (so it was clipped)."""
+    return (effective != torch.round(values).to(torch.int64)) & (values.abs() > BIAS_MANT_MAX << BIAS_EXP_MAX)
+
+
 def observation_bias(net: ChipNetwork, x: torch.Tensor) -> tuple[torch.Tensor, int]:
     """Encoded observations x [B, in] -> (effective first-layer bias [B, N0] int64, saturated count)."""
-    values = (x.to(torch.float64) @ net.input_weights.to(x.device)) * net.uv_scale[0]
+    values = host_current(net, x)
     _, _, eff = quantise_bias(values)
-    saturated = int((eff != torch.round(values).to(torch.int64)).logical_and(values.abs() > BIAS_MANT_MAX << BIAS_EXP_MAX).sum())
-    return eff, saturated
+    return eff, int(bias_saturations(values, eff).sum())

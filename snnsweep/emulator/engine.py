@@ -96,33 +96,35 @@ class ChipLayer:
 
 @dataclass
 class ChipRecord:
-    """What one batched run did, per inference (batch row)."""
+    """What one batched run did, per inference (batch row). `lead` is the run's leading shape:
+    (B,) for one network, (P, B) for P stacked networks (`ChipEngine.stacked`)."""
 
-    spike_counts: list[torch.Tensor]  # per spiking layer [B, N]: spikes of each neuron over all steps
-    synaptic_ops: torch.Tensor  # [B]: synapse updates (each spike x its non-zero outgoing weights)
+    spike_counts: list[torch.Tensor]  # per spiking layer [*lead, N]: spikes of each neuron over all steps
+    synaptic_ops: torch.Tensor  # [*lead]: synapse updates (each spike x its non-zero outgoing weights)
     neuron_updates: int  # per inference: neurons x steps (all layers, readout included)
     steps: int
-    saturations: list[torch.Tensor]  # per layer [B]: voltage updates clipped at +-(2**23 - 1)
-    wraps: list[torch.Tensor]  # per layer [B]: current updates that wrapped around
-    raster: list[torch.Tensor] | None = None  # per spiking layer [steps, B, N] bool
-    trace: list[dict[str, torch.Tensor]] | None = None  # per layer {"u","v","s"}: [steps, B, N]
+    saturations: list[torch.Tensor]  # per layer [*lead]: voltage updates clipped at +-(2**23 - 1)
+    wraps: list[torch.Tensor]  # per layer [*lead]: current updates that wrapped around
+    raster: list[torch.Tensor] | None = None  # per spiking layer [steps, *lead, N] bool
+    trace: list[dict[str, torch.Tensor]] | None = None  # per layer {"u","v","s"}: [steps, *lead, N]
 
     def spikes(self) -> torch.Tensor:
-        """[B]: spikes of all layers over all steps."""
+        """[*lead]: spikes of all layers over all steps."""
         return sum(c.sum(dim=-1) for c in self.spike_counts)
 
 
 @dataclass
 class _DeviceLayer:
+    """One layer position on the device; with a member axis every per-neuron vector is [P, 1, N]."""
+
     cu: torch.Tensor  # [N] 4096 - (du + 1)
     cv: torch.Tensor  # [N] 4096 - dv
     vth_e: torch.Tensor | None  # [N] vth << 6
     bias: torch.Tensor | None
-    weights: torch.Tensor | None  # [in, out] float (exact integers)
-    weight_exp: int
+    weights: torch.Tensor | None  # [in, out] ([P, in, out]) float (exact integers)
+    weight_exp: int | torch.Tensor  # an int, or [P, 1, 1] when the stacked members' exponents differ
     wrap32: bool  # activations can leave int32 (Lava holds them in int32): emulate its wrap
-    fanout: torch.Tensor | None = None  # [out]: non-zero weights leaving each neuron of THIS layer
-    extra: dict = field(default_factory=dict)
+    fanout: torch.Tensor | None = None  # [out] int64: non-zero weights leaving each neuron of THIS layer
 
 
 def _wrap_int32(x: torch.Tensor) -> torch.Tensor:
@@ -130,61 +132,117 @@ def _wrap_int32(x: torch.Tensor) -> torch.Tensor:
 
 
 class ChipEngine:
-    """Runs a chain of LIF populations on integer state; layer 0 may take external spikes or a bias."""
+    """Runs a chain of LIF populations on integer state; layer 0 may take external spikes or a bias.
+
+    `ChipEngine(layers)` runs one network on a batch [B, N]; `ChipEngine.stacked(networks)` runs P
+    networks of the same widths (their own weights, exponents, decays, thresholds) on [P, B, N].
+    Every operation is exact integer arithmetic, so a stacked member computes bit for bit what it
+    computes alone.
+    """
 
     def __init__(self, layers: list[ChipLayer], device: torch.device | str | None = None, compile: bool = False) -> None:
         """compile=True fuses each LIF update with torch.compile: about 10x faster on big batches
         (measured [256, 400] on the 2-core CPU), after ~15 s of compilation per process."""
-        if not layers:
+        self._setup([layers], False, device, compile)
+
+    @classmethod
+    def stacked(
+        cls, networks: list[list[ChipLayer]], device: torch.device | str | None = None, compile: bool = False
+    ) -> "ChipEngine":
+        """One engine for P networks with identical layer widths; `run` takes and returns a member axis first."""
+        engine = cls.__new__(cls)
+        engine._setup(networks, True, device, compile)
+        return engine
+
+    def _setup(self, networks: list[list[ChipLayer]], member_axis: bool, device, compile: bool) -> None:
+        if not networks or not networks[0]:
             raise ValueError("a chip network needs at least one layer")
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.float_dtype = torch.float32 if self.device.type == "cpu" else torch.float64
-        self.widths = [layer.width for layer in layers]
+        self.members = len(networks) if member_axis else None
+        self.widths = [layer.width for layer in networks[0]]
+        if any([layer.width for layer in net] != self.widths for net in networks):
+            raise ValueError("stacked networks must have the same layer widths")
         self._lif_fn = torch.compile(lif_step, dynamic=True) if compile else lif_step
         self.layers: list[_DeviceLayer] = []
-        for li, layer in enumerate(layers):
-            layer.check()
-            if li > 0 and layer.weights is None:
-                raise ValueError(f"layer {li} has no incoming weights")
-            if li > 0 and layer.weights.shape[0] != self.widths[li - 1]:
-                raise ValueError(f"layer {li} weights {layer.weights.shape} do not match layer {li - 1}")
-            self.layers.append(self._to_device(layer))
-        for li in range(len(layers) - 1):
-            w = layers[li + 1].weights
-            self.layers[li].fanout = torch.as_tensor((w != 0).sum(axis=1), dtype=self.float_dtype, device=self.device)
+        for li in range(len(self.widths)):
+            position = [net[li] for net in networks]
+            for layer in position:
+                layer.check()
+                if li > 0 and layer.weights is None:
+                    raise ValueError(f"layer {li} has no incoming weights")
+                if li > 0 and layer.weights.shape[0] != self.widths[li - 1]:
+                    raise ValueError(f"layer {li} weights {layer.weights.shape} do not match layer {li - 1}")
+            self.layers.append(self._to_device(position))
+        for li in range(len(self.widths) - 1):
+            fanout = [(np.asarray(net[li + 1].weights) != 0).sum(axis=1) for net in networks]
+            self.layers[li].fanout = self._per_neuron(fanout)
 
-    def _to_device(self, layer: ChipLayer) -> _DeviceLayer:
-        dev = self.device
+    def _per_neuron(self, values: list) -> torch.Tensor:
+        """One [N] vector per member -> [N] (one network) or [P, 1, N] (stacked), int64 on the device."""
+        t = torch.as_tensor(np.stack([np.asarray(v, dtype=np.int64) for v in values]), device=self.device)
+        return t[0] if self.members is None else t.unsqueeze(1)
 
-        def ints(a):
-            return torch.as_tensor(np.broadcast_to(np.asarray(a, dtype=np.int64), (layer.width,)).copy(), device=dev)
+    def _to_device(self, position: list[ChipLayer]) -> _DeviceLayer:
+        width = position[0].width
 
+        def ints(get):
+            return self._per_neuron([np.broadcast_to(np.asarray(get(layer), dtype=np.int64), (width,)) for layer in position])
+
+        if len({layer.vth is None for layer in position}) > 1:
+            raise ValueError("stacked networks disagree on which layers spike")
         weights, wrap32 = None, False
-        if layer.weights is not None:
-            w = np.asarray(layer.weights, dtype=np.int64)
-            col = np.abs(w).sum(axis=0).max(initial=0)
+        if position[0].weights is not None:
             limit = 2**24 if self.float_dtype == torch.float32 else 2**53
-            if col >= limit:
-                raise ValueError("fan-in too large for an exact float accumulation")
-            bound = col << layer.weight_exp if layer.weight_exp > 0 else col >> -layer.weight_exp
-            wrap32 = (bound << ACT_SHIFT) + UV_HALF >= 2**31
-            weights = torch.as_tensor(w, dtype=self.float_dtype, device=dev)
+            mats = []
+            for layer in position:
+                w = np.asarray(layer.weights, dtype=np.int64)
+                col = np.abs(w).sum(axis=0).max(initial=0)
+                if col >= limit:
+                    raise ValueError("fan-in too large for an exact float accumulation")
+                bound = col << layer.weight_exp if layer.weight_exp > 0 else col >> -layer.weight_exp
+                wrap32 = wrap32 or (bound << ACT_SHIFT) + UV_HALF >= 2**31  # wrapping is the identity where it cannot happen
+                mats.append(w)
+            weights = torch.as_tensor(np.stack(mats), dtype=self.float_dtype, device=self.device)
+            weights = weights[0] if self.members is None else weights
+        exps = {int(layer.weight_exp) for layer in position}
+        weight_exp: int | torch.Tensor = exps.pop() if len(exps) == 1 else torch.as_tensor(
+            [int(layer.weight_exp) for layer in position], device=self.device).view(-1, 1, 1)
+        has_bias = any(layer.bias is not None for layer in position)
         return _DeviceLayer(
-            cu=DECAY_UNITY - (ints(layer.du) + 1),
-            cv=DECAY_UNITY - ints(layer.dv),
-            vth_e=None if layer.vth is None else ints(layer.vth) << VTH_SHIFT,
-            bias=None if layer.bias is None else ints(layer.bias),
+            cu=DECAY_UNITY - (ints(lambda layer: layer.du) + 1),
+            cv=DECAY_UNITY - ints(lambda layer: layer.dv),
+            vth_e=None if position[0].vth is None else ints(lambda layer: layer.vth) << VTH_SHIFT,
+            bias=ints(lambda layer: 0 if layer.bias is None else layer.bias) if has_bias else None,
             weights=weights,
-            weight_exp=int(layer.weight_exp),
+            weight_exp=weight_exp,
             wrap32=bool(wrap32),
         )
 
     def _dense(self, layer: _DeviceLayer, spikes: torch.Tensor) -> torch.Tensor:
-        """Dense output [B, out] int64 for 0/1 spikes [B, in]: floor shift of the integer sum."""
-        acc = (spikes.to(self.float_dtype) @ layer.weights).to(torch.int64)  # exact integers: no rounding needed
+        """Dense output [*lead, out] int64 for 0/1 spikes [*lead, in]: floor shift of the integer sum."""
+        acc = torch.matmul(spikes.to(self.float_dtype), layer.weights).to(torch.int64)  # exact integers: no rounding
         e = layer.weight_exp
-        out = acc << e if e > 0 else (acc >> -e if e < 0 else acc)
+        if isinstance(e, torch.Tensor):
+            out = effective_bias(acc, e)  # the same signed shift, per member
+        else:
+            out = acc << e if e > 0 else (acc >> -e if e < 0 else acc)
         return _wrap_int32(out) if layer.wrap32 else out
+
+    def _lead(self, bias: torch.Tensor | None, inputs: torch.Tensor | None, batch: int | None) -> tuple[int, ...]:
+        if batch is not None:
+            lead: tuple[int, ...] = (batch,) if self.members is None else (self.members, batch)
+        elif bias is not None:
+            lead = tuple(bias.shape[:-1])
+        elif inputs is not None:
+            lead = tuple(inputs.shape[1:-1])
+        else:
+            lead = (1,) if self.members is None else (self.members, 1)
+        expected = 1 if self.members is None else 2
+        if len(lead) != expected or (self.members is not None and lead[0] != self.members):
+            want = "[B, N]" if self.members is None else f"[{self.members}, B, N] (a member axis first)"
+            raise ValueError(f"inputs of shape {lead + ('N',)} do not fit this engine: expected {want}")
+        return lead
 
     def run(
         self,
@@ -196,6 +254,7 @@ class ChipEngine:
         batch: int | None = None,
     ) -> tuple[torch.Tensor, ChipRecord]:
         """Simulate `steps` time steps from zero state; returns (v of the last layer [B, N], record).
+        A stacked engine takes and returns every tensor with the member axis first ([P, B, N]).
 
         bias: [B, N0] effective bias added to layer 0 (the weighted observation), int64.
         inputs: [steps, B, n_in] 0/1 spikes into layer 0's Dense (tests; the emulator uses bias).
@@ -207,7 +266,7 @@ class ChipEngine:
             raise ValueError(f"unknown timing {timing!r}; expected one of {', '.join(TIMINGS)}")
         if record not in (None, "raster", "trace"):
             raise ValueError(f"unknown recording {record!r}")
-        B = batch or (bias.shape[0] if bias is not None else inputs.shape[1] if inputs is not None else 1)
+        lead = self._lead(bias, inputs, batch)
         dev = self.device
         first = self.layers[0]
         if inputs is not None and first.weights is None:
@@ -215,13 +274,13 @@ class ChipEngine:
         if bias is not None:
             bias = bias.to(device=dev, dtype=torch.int64)
         n_layers = len(self.layers)
-        zeros = [torch.zeros(B, n, dtype=torch.int64, device=dev) for n in self.widths]
+        zeros = [torch.zeros(*lead, n, dtype=torch.int64, device=dev) for n in self.widths]
         u, v = list(zeros), [z.clone() for z in zeros]
         buffers = [z.clone() for z in zeros]  # Dense outputs waiting for the next step (chip timing)
         spiking = [i for i, layer in enumerate(self.layers) if layer.vth_e is not None]
-        counts = {i: torch.zeros(B, self.widths[i], dtype=torch.int64, device=dev) for i in spiking}
-        sats = [torch.zeros(B, dtype=torch.int64, device=dev) for _ in self.layers]
-        wraps = [torch.zeros(B, dtype=torch.int64, device=dev) for _ in self.layers]
+        counts = {i: torch.zeros(*lead, self.widths[i], dtype=torch.int64, device=dev) for i in spiking}
+        sats = [torch.zeros(lead, dtype=torch.int64, device=dev) for _ in self.layers]
+        wraps = [torch.zeros(lead, dtype=torch.int64, device=dev) for _ in self.layers]
         raster = {i: [] for i in spiking} if record else None
         trace = [{"u": [], "v": [], "s": []} for _ in self.layers] if record == "trace" else None
         chip = timing == "chip"
@@ -260,39 +319,47 @@ class ChipEngine:
                 prev_spikes = s
             if chip:
                 buffers = [nb if nb is not None else buffers[i] for i, nb in enumerate(new_buffers)]
-        synops = torch.zeros(B, dtype=self.float_dtype, device=dev)
+        synops = torch.zeros(lead, dtype=torch.int64, device=dev)
         for li in spiking:
             if li + 1 < n_layers:
-                synops = synops + counts[li].to(self.float_dtype) @ self.layers[li].fanout
+                synops = synops + (counts[li] * self.layers[li].fanout).sum(dim=-1)
         rec = ChipRecord(
             spike_counts=[counts[i] for i in spiking],
-            synaptic_ops=synops.round().to(torch.int64),
+            synaptic_ops=synops,
             neuron_updates=steps * sum(self.widths),
             steps=steps,
             saturations=sats,
             wraps=wraps,
-            raster=[torch.stack(raster[i]) if raster[i] else torch.zeros(0, B, self.widths[i], dtype=torch.bool, device=dev)
+            raster=[torch.stack(raster[i]) if raster[i] else torch.zeros(0, *lead, self.widths[i], dtype=torch.bool, device=dev)
                     for i in spiking] if raster is not None else None,
             trace=[{k: torch.stack(x) for k, x in tr.items()} for tr in trace] if trace is not None else None,
         )
         return v[-1], rec
 
 
-def lif_step(u, v, a, bias, extra_bias, cu, cv, vth_e, wrap32: bool):
-    """One LIF update in the spec's order -> (u, v, spikes or None, saturations [B], wraps [B]).
+def decay(x: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
+    """x * factor / 4096 rounded toward zero, as shifts: torch's int64 division is several times slower.
+    (x >> 12 floors; adding 4095 first to a negative x makes it round toward zero.)"""
+    p = x * factor
+    return (p + ((p >> 63) & (DECAY_UNITY - 1))) >> DECAY_SHIFT
 
-    A pure tensor function, so that `torch.compile` can fuse it (ChipEngine(compile=True)).
+
+def lif_step(u, v, a, bias, extra_bias, cu, cv, vth_e, wrap32: bool):
+    """One LIF update in the spec's order -> (u, v, spikes or None, saturations [*lead], wraps [*lead]).
+
+    A pure tensor function, so that `torch.compile` can fuse it (ChipEngine(compile=True)). Masks
+    enter as 0/1 integers, not torch.where / masked_fill: those were ~10x slower on random masks.
     """
-    u = torch.div(u * cu, DECAY_UNITY, rounding_mode="trunc")  # decay rounds toward zero
+    u = decay(u, cu)
     if a is not None:
         u = u + (a << ACT_SHIFT)
         if wrap32:
             u = _wrap_int32(u)
-    over = u > UV_HALF
-    under = u <= -UV_HALF
-    u = torch.where(over, u - 2 * UV_HALF, torch.where(under, u + 2 * UV_HALF, u))
-    wrapped = (over | under).sum(dim=-1)
-    v = torch.div(v * cv, DECAY_UNITY, rounding_mode="trunc") + u
+    over = (u > UV_HALF).to(torch.int64)
+    under = (u <= -UV_HALF).to(torch.int64)
+    u = u + (under - over) * (2 * UV_HALF)  # 24-bit wrap, once each way
+    wrapped = (over + under).sum(dim=-1)
+    v = decay(v, cv) + u
     if bias is not None:
         v = v + bias
     if extra_bias is not None:
@@ -301,5 +368,5 @@ def lif_step(u, v, a, bias, extra_bias, cu, cv, vth_e, wrap32: bool):
     saturated = (clipped != v).sum(dim=-1)
     if vth_e is None:
         return u, clipped, None, saturated, wrapped
-    s = clipped > vth_e
-    return u, clipped.masked_fill(s, 0), s.to(torch.int64), saturated, wrapped
+    s = (clipped > vth_e).to(torch.int64)
+    return u, clipped * (1 - s), s, saturated, wrapped
