@@ -62,6 +62,8 @@ PLOT_CHECK_JS = r"""
       }
     }
     const scenes = Object.keys(el._fullLayout || {}).filter(k => /^scene\d*$/.test(k)).length;
+    const card = el.closest('section') || document.body;
+    const svg = el.querySelector('svg.main-svg');
     out.push({
       id: el.id,
       traces: data.length,
@@ -70,6 +72,12 @@ PLOT_CHECK_JS = r"""
       canvases: el.querySelectorAll('canvas').length,
       svgs: el.querySelectorAll('svg.main-svg').length,
       title: ((el._fullLayout || {}).title || {}).text || '',
+      names: data.map(t => t.name || ''),
+      types: data.map(t => t.type || ''),
+      markers: el.querySelectorAll('.scatterlayer .point').length,
+      // drawn width against the card holding it: a figure with a fixed pixel width overflows
+      right: svg ? svg.getBoundingClientRect().right : 0,
+      card_right: card.getBoundingClientRect().right,
     });
   }
   return JSON.stringify({
@@ -194,8 +202,8 @@ class Chromium:
         return res["result"].get("value")
 
     # --- pages --------------------------------------------------------------------------------
-    def load(self, url: str, settle_s: float = 1.0) -> PageReport:
-        """Open `url` in a new tab; wait for load and for every plot to be drawn; report."""
+    def load(self, url: str, settle_s: float = 1.0, width: int = 1400) -> PageReport:
+        """Open `url` in a new tab `width` CSS pixels wide; wait for load and for every plot to be drawn; report."""
         target = self._call("Target.createTarget", {"url": "about:blank"})["targetId"]
         session = self._call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
         self._events.clear()
@@ -203,7 +211,7 @@ class Chromium:
             self._call(domain, session=session)
         self._call(
             "Emulation.setDeviceMetricsOverride",
-            {"width": 1400, "height": 1000, "deviceScaleFactor": 1, "mobile": False},
+            {"width": width, "height": 1000, "deviceScaleFactor": 1, "mobile": False},
             session,
         )
         self._call("Page.navigate", {"url": url}, session)

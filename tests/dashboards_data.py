@@ -180,17 +180,19 @@ def build_optuna(engine, url: str, checkpoint_dir: Path) -> None:
         a = trial.suggest_float("alpha", 0.1, 1.0)
         th = trial.suggest_float("threshold", 0.5, 3.0)
         t = trial.suggest_int("sim_time", 3, 7)
-        value = -400 + 300 * a - 80 * abs(th - 1.5) + 10 * t
-        params.append((a, th, t, value))
+        sigma = trial.suggest_float("sigma", 0.0, 0.2)  # five parameters: Optuna's slice plot gets wide
+        enc = trial.suggest_categorical("encoding", ["one-neuron", "two-neuron"])
+        value = -400 + 300 * a - 80 * abs(th - 1.5) + 10 * t - 50 * sigma
+        params.append((a, th, t, sigma, enc, value))
         return value
 
     study.optimize(objective, n_trials=OPTUNA_TRIALS)
     trials = [_trial(i, algorithm="td3", env_id="Hopper-v5", variant="snn-uniform", alpha=a, beta=a, threshold=th,
-                     sim_time=t, encoding="two-neuron", seed=0, budget=1000, budget_unit="steps")
-              for i, (a, th, t, _) in enumerate(params)]
+                     sim_time=t, sigma=sigma, encoding=enc, seed=0, budget=1000, budget_unit="steps")
+              for i, (a, th, t, sigma, enc, _) in enumerate(params)]
     sid, ids = _create(engine, OPTUNA, "optuna", "td3", trials)
     records = []
-    for tr, (_, _, _, value) in zip(trials, params):
+    for tr, (*_, value) in zip(trials, params):
         rets = [float(value + v) for v in rng.normal(0, 20, 30)]
         records.append(TrialRecord(
             trial_id=ids[tr["key"]], status="completed", error=None, host="test", wall_time_s=1.0, env_steps=1000,
