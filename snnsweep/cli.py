@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 
 import typer
@@ -273,7 +274,10 @@ def emulate_command(
 ) -> None:
     """Score one stored spiking model on the fixed-point neuromorphic emulator (energy figures are estimates)."""
     from snnsweep.emulator.trials import score_trial
+    from snnsweep.params import check_option
 
+    for option, value in (("trial id", trial_id), ("--episodes", episodes), ("--seed", seed)):
+        check_option(option, value)
     result = score_trial(trial_id, episodes=episodes, timing=timing, db=db, save=save, seed=seed)
     _print_emulator_score(f"trial {trial_id} on the emulator", result, as_json)
 
@@ -291,7 +295,10 @@ def emulate_checkpoint_command(
     """Score a checkpoint file on the emulator without a results database."""
     from snnsweep.emulator import load_checkpoint, score_checkpoint
     from snnsweep.emulator.score import parse_config
+    from snnsweep.params import check_option
 
+    check_option("--episodes", episodes)
+    check_option("--seed", seed)
     result = score_checkpoint(load_checkpoint(path, sha256), parse_config(config), episodes=episodes,
                               timing=timing, seed=seed)
     _print_emulator_score(path, result, as_json)
@@ -324,18 +331,27 @@ def serve_command(
 ) -> None:
     """Serve the rendered dashboards over HTTP (default http://127.0.0.1:8000/) until Ctrl-C."""
     from snnsweep.dashboards import serve
+    from snnsweep.params import check_option
 
+    check_option("--port", port)
     serve(out, host, port)
 
 
 def main() -> None:
-    """Console entry point: user errors become one line on stderr and exit code 2."""
+    """Console entry point: user errors become one line on stderr and exit code 2; Ctrl-C is exit 130."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
-        app()
+        try:
+            app()  # typer turns a Ctrl-C inside a command into exit 130
+        finally:
+            # The command has ended. Python's exit resets SIGINT to its default action before it finishes,
+            # so a Ctrl-C in that window killed the process (exit -2, nothing said): ignore it from here on.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except KeyboardInterrupt:  # arrived after the command, before the line above
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -101,7 +101,7 @@ def _run_cli_main(argv: list[str], capsys) -> tuple[int, str]:  # noqa: ANN001
     """The console entry point in this process: (exit code, stderr)."""
     from snnsweep import cli
 
-    old = sys.argv
+    old, handler = sys.argv, signal.getsignal(signal.SIGINT)
     sys.argv = ["snnsweep", *argv]
     try:
         cli.main()
@@ -110,6 +110,7 @@ def _run_cli_main(argv: list[str], capsys) -> tuple[int, str]:  # noqa: ANN001
         code = exc.code if isinstance(exc.code, int) else 1
     finally:
         sys.argv = old
+        signal.signal(signal.SIGINT, handler)  # main() ignores Ctrl-C once its command ended: not pytest's
     return code, capsys.readouterr().err
 
 
@@ -542,7 +543,7 @@ def test_a_ray_client_address_is_one_clear_line(monkeypatch):
     from snnsweep.sweep.executors import make_executor
 
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
-    with pytest.raises(UserError, match=r"cannot join the Ray cluster at ray://127\.0\.0\.1:1: Ray Client requires") as err:
+    with pytest.raises(UserError, match=r"cannot join the Ray cluster at 'ray://127\.0\.0\.1:1': Ray Client requires") as err:
         make_executor("ray", "ray://127.0.0.1:1", 1)
     assert "\n" not in str(err.value)
 

@@ -13,13 +13,16 @@ from typing import Callable
 
 from sqlalchemy import Engine, create_engine, event, inspect, select
 from sqlalchemy.engine import make_url
-from sqlalchemy.exc import ArgumentError, DatabaseError, OperationalError
+from sqlalchemy.exc import (
+    ArgumentError, DatabaseError, IntegrityError, NoSuchModuleError, OperationalError, ProgrammingError,
+)
 from sqlalchemy.orm import Session
 
-from snnsweep.errors import UserError
+from snnsweep.errors import UserError, echo
 from snnsweep.results.schema import SCHEMA_VERSION, SNN_TABLES, Meta
 
 DEFAULT_DB = "storage/snnsweep.db"
+SCHEMA_TRIES = 10  # creating the schema races with other drivers on a fresh database (one loss per table at most)
 BUSY_TIMEOUT_MS = 30_000  # a reader (query, dashboards, optuna-dashboard) never sees "database is locked" quickly
 
 
@@ -29,9 +32,18 @@ def resolve_url(db: str | None) -> str:
     if "://" not in db:
         return f"sqlite:///{Path(db).expanduser().resolve()}"
     try:
-        make_url(db)
+        url = make_url(db)
     except ArgumentError as exc:
-        raise UserError(f"invalid database URL {db!r}: {exc}") from None
+        raise UserError(f"invalid database URL {echo(db)}: {exc}") from None
+    shown = echo(url.render_as_string(hide_password=True))
+    try:  # the dialect and its driver module, loaded here so that a missing one is one line, not a traceback
+        url.get_dialect().import_dbapi()
+    except NoSuchModuleError:
+        hint = "; for PostgreSQL use postgresql+psycopg://" if url.get_backend_name() == "postgres" else ""
+        raise UserError(f"database URL {shown}: SQLAlchemy has no dialect {echo(url.drivername)}{hint}") from None
+    except ImportError as exc:
+        raise UserError(f"database URL {shown}: its driver module {echo(exc.name or str(exc))} is not installed "
+                        "(PostgreSQL: pip install 'snnsweep[postgres]' and use postgresql+psycopg://)") from None
     return db
 
 
@@ -76,22 +88,38 @@ def _wrap_db_error(url: str, exc: Exception) -> UserError:
     return UserError(f"cannot open database {make_url(url).render_as_string(hide_password=True)}: {msg}")
 
 
+def _check_file(path: Path, create: bool) -> None:
+    """A SQLite file that exists (or, with `create`, a folder it can be created in); else one line."""
+    try:
+        if create:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        elif not path.exists():
+            raise UserError(f"no results database at {echo(str(path))} (run a sweep first, or pass --db)")
+    except OSError as exc:  # a name too long, a parent that is a file, no permission, ...
+        raise UserError(f"cannot open database {echo(str(path))}: {exc.strerror or exc}") from None
+
+
 def connect(db: str | None = None, create: bool = True) -> Engine:
     """Engine for reading and writing results; creates the `snn_` tables (only those) if missing."""
     url = resolve_url(db)
     path = sqlite_path(url)
     if path is not None:
-        if create:
-            path.parent.mkdir(parents=True, exist_ok=True)
-        elif not path.exists():
-            raise UserError(f"no results database at {path} (run a sweep first, or pass --db)")
+        _check_file(path, create)
     engine = create_engine(url, future=True)
     sqlite = engine.dialect.name == "sqlite"
     if sqlite:
         _sqlite_pragmas(engine, readonly=False)
 
     def check() -> None:
-        check_schema(engine, create=create)
+        for attempt in range(SCHEMA_TRIES):
+            try:
+                check_schema(engine, create=create)
+                break
+            except (OperationalError, IntegrityError, ProgrammingError):
+                # drivers started together on a fresh database: another one created a table (or the version
+                # row) between our look and our CREATE; look again, and give up only if it keeps failing
+                if attempt == SCHEMA_TRIES - 1:
+                    raise
         if sqlite and create:
             # WAL (readers never wait for the writer) is a property of the file: set it only after the
             # version check, so that a database from a newer snnsweep, or a reader, changes nothing
@@ -106,8 +134,7 @@ def connect_readonly(db: str | None = None) -> Engine:
     url = resolve_url(db)
     path = sqlite_path(url)
     if path is not None:
-        if not path.exists():
-            raise UserError(f"no results database at {path} (run a sweep first, or pass --db)")
+        _check_file(path, create=False)
         engine = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", future=True)
         _sqlite_pragmas(engine, readonly=True)
     else:

@@ -21,12 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from sqlalchemy import Engine, select, update
+from sqlalchemy import Engine, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from snnsweep import __version__
-from snnsweep.errors import UserError
+from snnsweep.errors import UserError, echo
 from snnsweep.files import write_atomic
 from snnsweep.results.schema import Artifact, EmulatorScore, Sweep, Trial, utcnow
 
@@ -92,7 +92,7 @@ def _create_or_verify(
         if existing is not None:
             if existing.spec_hash != spec_hash:
                 raise UserError(
-                    f"a sweep named {name!r} already exists with a different spec (hash {existing.spec_hash[:12]} vs "
+                    f"a sweep named {echo(name)} already exists with a different spec (hash {existing.spec_hash[:12]} vs "
                     f"{spec_hash[:12]}); choose a new --name, or `snnsweep resume {name}` to finish the old one"
                 )
             return existing.id
@@ -120,26 +120,43 @@ def _alive(host: str | None, pid: int | None, heartbeat) -> bool:  # noqa: ANN00
     return heartbeat is not None and (utcnow() - heartbeat).total_seconds() < STALE_HEARTBEAT_S
 
 
+CLAIM_TRIES = 5  # compare-and-swap rounds before giving up (each lost round means another driver moved the claim)
+
+
 def claim_sweep(engine: Engine, sweep_id: int) -> None:
     """Make this process the sweep's driver; refuse if another live driver holds it.
 
-    Trials a dead driver left `running` go back to `pending` (their work was lost with it).
+    The claim is one compare-and-swap: read who holds it, then one conditional UPDATE that takes it only
+    if the holder is still the one read, checked by its rowcount. Of drivers that race for a free (or a
+    dead driver's) claim, exactly one UPDATE matches; the others re-read, find a live driver, and are
+    refused. SQLite serialises the UPDATEs; PostgreSQL re-checks the WHERE on the row a concurrent
+    UPDATE committed. Trials a dead driver left `running` go back to `pending` (their work was lost).
     """
-    with Session(engine) as s, s.begin():
-        sweep = s.get_one(Sweep, sweep_id)
-        me = (socket.gethostname(), os.getpid())
-        if (sweep.driver_host, sweep.driver_pid) != me and _alive(sweep.driver_host, sweep.driver_pid, sweep.heartbeat_at):
+    me = (socket.gethostname(), os.getpid())
+    for _ in range(CLAIM_TRIES):
+        with Session(engine) as s:
+            sweep = s.get_one(Sweep, sweep_id)
+            name, holder, beat = sweep.name, (sweep.driver_host, sweep.driver_pid), sweep.heartbeat_at
+        if holder != me and _alive(holder[0], holder[1], beat):
             raise UserError(
-                f"sweep {sweep.name!r} is already being run by process {sweep.driver_pid} on {sweep.driver_host}; "
+                f"sweep {echo(name)} is already being run by process {holder[1]} on {holder[0]}; "
                 "wait for it to finish (or stop it) before starting another driver"
             )
-        sweep.driver_host, sweep.driver_pid, sweep.heartbeat_at = me[0], me[1], utcnow()
-        sweep.status = "running"
-        sweep.started_at = sweep.started_at or utcnow()
-        sweep.finished_at = None
-        s.execute(
-            update(Trial).where(Trial.sweep_id == sweep_id, Trial.status == "running").values(status="pending", host=None)
-        )
+        with Session(engine) as s, s.begin():
+            taken = s.execute(
+                update(Sweep)
+                .where(Sweep.id == sweep_id, Sweep.driver_host.is_not_distinct_from(holder[0]),
+                       Sweep.driver_pid.is_not_distinct_from(holder[1]))
+                .values(driver_host=me[0], driver_pid=me[1], heartbeat_at=utcnow(), status="running",
+                        started_at=func.coalesce(Sweep.started_at, utcnow()), finished_at=None)
+                .execution_options(synchronize_session=False)
+            ).rowcount
+            if taken == 1:
+                s.execute(update(Trial).where(Trial.sweep_id == sweep_id, Trial.status == "running")
+                          .values(status="pending", host=None))
+                return
+    raise UserError(f"sweep {echo(name)}: could not take the driver claim ({CLAIM_TRIES} drivers raced for it); "
+                    "try again")
 
 
 def heartbeat(engine: Engine, sweep_id: int) -> None:
@@ -148,15 +165,22 @@ def heartbeat(engine: Engine, sweep_id: int) -> None:
 
 
 def release_sweep(engine: Engine, sweep_id: int, status: str) -> None:
-    """Hand the sweep back: running trials become pending again, the driver claim is cleared."""
+    """Hand the sweep back: running trials become pending again, the driver claim is cleared.
+
+    Only the claim's holder releases it: a driver whose claim another one took over (its heartbeat went
+    stale) leaves the new driver's sweep and running trials alone.
+    """
+    host, pid = socket.gethostname(), os.getpid()
     with Session(engine) as s, s.begin():
-        sweep = s.get_one(Sweep, sweep_id)
-        s.execute(update(Trial).where(Trial.sweep_id == sweep_id, Trial.status == "running").values(status="pending"))
-        sweep.status = status
-        sweep.driver_host = sweep.driver_pid = None
-        sweep.heartbeat_at = utcnow()
-        if status in ("completed", "failed"):
-            sweep.finished_at = utcnow()
+        finished = utcnow() if status in ("completed", "failed") else None
+        held = s.execute(
+            update(Sweep).where(Sweep.id == sweep_id, Sweep.driver_host == host, Sweep.driver_pid == pid)
+            .values(status=status, driver_host=None, driver_pid=None, heartbeat_at=utcnow(),
+                    finished_at=func.coalesce(finished, Sweep.finished_at))
+            .execution_options(synchronize_session=False)
+        ).rowcount
+        if held:
+            s.execute(update(Trial).where(Trial.sweep_id == sweep_id, Trial.status == "running").values(status="pending"))
 
 
 def todo_trials(engine: Engine, sweep_id: int, retry_failed: bool = False) -> dict[str, int]:
@@ -242,6 +266,6 @@ def sweep_by_name(engine: Engine, name: str) -> Sweep:
         if sweep is None:
             known = s.scalars(select(Sweep.name).order_by(Sweep.created_at)).all()
             hint = f"; known sweeps: {', '.join(known[-10:])}" if known else "; the database has no sweeps yet"
-            raise UserError(f"no sweep named {name!r}{hint}")
+            raise UserError(f"no sweep named {echo(name)}{hint}")
         s.expunge(sweep)
         return sweep

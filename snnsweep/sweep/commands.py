@@ -17,7 +17,8 @@ import pandas as pd
 from rich.console import Console
 from rich.table import Table
 
-from snnsweep.errors import UserError
+from snnsweep import params
+from snnsweep.errors import UserError, echo
 
 EXIT_INTERRUPTED = 130
 QUERY_FORMATS = ("table", "csv", "json")
@@ -84,25 +85,26 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
          compile_mode: bool | None = None) -> int:
     from snnsweep.agents.compiling import use_cache_under
     from snnsweep.results import connect, resolve_url
-    from snnsweep.spec import check_sweep_name
     from snnsweep.sweep.driver import SweepInterrupted, default_sweep_name, run_sweep
     from snnsweep.sweep.progress import RichReporter
 
-    if workers is not None and workers < 1:
-        raise UserError(f"--workers must be >= 1, got {workers}")
+    params.check_option("--workers", workers)
     if executor not in EXECUTORS:
-        raise UserError(f"unknown --executor {executor!r}; expected one of {', '.join(EXECUTORS)}")
-    label = check_sweep_name(name or default_sweep_name(spec))  # before the database file is created
+        raise UserError(f"unknown --executor {echo(executor)}; expected one of {', '.join(EXECUTORS)}")
+    label, address = preflight(name, default_sweep_name(spec), address if executor == "ray" else None, device)
     if compile_mode is not None:  # --compile / --no-compile: how it runs, so the sweep's identity is unchanged
         spec = dataclasses.replace(spec, execution=dataclasses.replace(spec.execution, compile=compile_mode))
     _sigterm_as_interrupt()
     engine = connect(db)
-    use_cache_under(storage)  # before Ray starts: its workers inherit the compile cache's place
     err = Console(stderr=True, highlight=False)
+
+    def on_claimed() -> None:  # this driver holds the sweep: a refusal before here was one line, and wrote no folder
+        err.print(f"sweep {label}: {spec.description or spec.name} (preset {spec.preset or '-'})", soft_wrap=True)
+        use_cache_under(storage)  # before Ray starts: its workers inherit the compile cache's place
+
     try:
-        err.print(f"sweep {label}: {spec.description or spec.name} (preset {spec.preset or '-'})")
-        outcome = run_sweep(engine, spec, storage, name=name, executor=executor, address=address, workers=workers,
-                            reporter=RichReporter(err), retry_failed=retry_failed, device=device)
+        outcome = run_sweep(engine, spec, storage, name=label, executor=executor, address=address, workers=workers,
+                            reporter=RichReporter(err), retry_failed=retry_failed, device=device, on_claimed=on_claimed)
     except SweepInterrupted as exc:
         err.print(f"interrupted: {exc.done}/{exc.total} trials have results; nothing was lost.")
         err.print(f"resume with: {_resume_hint(label, db, storage)}")
@@ -120,6 +122,18 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     if page is not None:
         out.print(f"dashboards:  {page}")
     return 0
+
+
+def preflight(name: str | None, default_name: str, address: str | None, device: str | None) -> tuple[str, str | None]:
+    """What a sweep or search command checks before it opens the database (nothing is written if one fails):
+    the sweep name (`--name ""` is refused, not the default), the torch device, and the cluster address
+    (--address or $RAY_ADDRESS; bounded by CONNECT_TIMEOUT_S). Returns (sweep name, cluster address or None)."""
+    from snnsweep.spec import check_sweep_name
+    from snnsweep.sweep.executors import check_address, check_device
+
+    label = check_sweep_name(name if name is not None else default_name)
+    check_device(device, local=not address)
+    return label, check_address(address) if address else None
 
 
 def _render_dashboards(url: str, sweep: str, out_dir: Path | None) -> Path | None:
@@ -194,7 +208,7 @@ def query(sql: str, db: str | None, fmt: str) -> int:
     from snnsweep.results import run_query
 
     if fmt not in QUERY_FORMATS:
-        raise UserError(f"unknown --format {fmt!r}; expected one of {', '.join(QUERY_FORMATS)}")
+        raise UserError(f"unknown --format {echo(fmt)}; expected one of {', '.join(QUERY_FORMATS)}")
     df = run_query(db, sql)
     if fmt == "csv":
         sys.stdout.write(df.to_csv(index=False))

@@ -13,7 +13,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
@@ -130,7 +130,7 @@ def _interrupt_like(exc: BaseException) -> bool:
 
 def prepare(engine: Engine, spec: SweepSpec, name: str | None = None) -> tuple[int, str, list[TrialPlan]]:
     """Record the sweep and all its trials (or verify an existing one has the same spec)."""
-    name = check_sweep_name(name or default_sweep_name(spec))
+    name = check_sweep_name(name if name is not None else default_sweep_name(spec))
     plans = expand(spec)
     sweep_id = store.create_or_verify_sweep(
         engine, name=name, kind=spec.kind, algorithm=spec.algorithm, preset=spec.preset, spec_path=spec.path,
@@ -142,10 +142,13 @@ def prepare(engine: Engine, spec: SweepSpec, name: str | None = None) -> tuple[i
 def run_sweep(
     engine: Engine, spec: SweepSpec, storage: Path, *, name: str | None = None, executor: str = "ray",
     address: str | None = None, workers: int | None = None, reporter: Reporter | None = None,
-    retry_failed: bool = False, device: str | None = None,
+    retry_failed: bool = False, device: str | None = None, on_claimed: Callable[[], None] | None = None,
 ) -> SweepOutcome:
+    """Record (or verify) the sweep, claim it, then train what has no result; `on_claimed` runs once the claim is ours."""
     sweep_id, name, plans = prepare(engine, spec, name)
     store.claim_sweep(engine, sweep_id)
+    if on_claimed is not None:
+        on_claimed()
     status = "interrupted"
     try:
         outcome = _drive(engine, spec, storage, sweep_id, name, plans, executor, address, workers, reporter,
@@ -159,8 +162,8 @@ def run_sweep(
         status = "interrupted"
         total, completed, failed = _counts(engine, sweep_id)
         raise SweepInterrupted(name, completed + failed, total) from None
-    except StorageError:
-        status = "interrupted"  # nothing is wrong with the sweep itself: resume it once there is space
+    except UserError:  # a full disk (StorageError), a cluster that cannot be joined, ...
+        status = "interrupted"  # nothing is wrong with the sweep itself: resume it once the cause is fixed
         raise
     except BaseException:
         status = "failed"

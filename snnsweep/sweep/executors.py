@@ -14,12 +14,15 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
+import subprocess
+import sys
 import tempfile
 import threading
 import time
 from typing import Any, Callable, Protocol
 
-from snnsweep.errors import UserError
+from snnsweep.errors import UserError, echo
 from snnsweep.sweep import reaper
 from snnsweep.sweep.populations import Population
 from snnsweep.sweep.worker import WorkerOutcome, run_population
@@ -29,6 +32,8 @@ OBJECT_STORE_BYTES = 256 * 2**20  # results are a few MB per population (checkpo
 MEMORY_PER_WORKER = 2 * 2**30
 PROGRESS_EVERY_S = 1.0
 SLOTS_EVERY_S = 5.0  # how often a driver on a cluster re-reads its CPU count (nodes join and leave)
+CONNECT_TIMEOUT_S = 5.0  # a cluster address must answer (TCP, then the GCS) within this, or is refused
+SESSION_ENV = "SNNSWEEP_RAY_SESSION"  # marks the embedded instance's processes for the watchdog (reaper.py)
 
 Finished = tuple[Population, "list[WorkerOutcome] | BaseException"]
 
@@ -105,6 +110,98 @@ def _is_loopback(address: str) -> bool:
     return host in ("127.0.0.1", "localhost", "::1")
 
 
+def _host_port(address: str) -> tuple[str, int]:
+    """HOST:PORT (or [IPv6]:PORT), the form of a Ray head's GCS address; anything else is one line."""
+    host, sep, port = address.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65_535 or any(c.isspace() for c in host):
+        raise UserError(f"invalid Ray cluster address {echo(address)}: expected HOST:PORT of the head's GCS, "
+                        "e.g. 10.0.0.5:6379 (or ray://HOST:PORT with the Ray Client extra)")
+    return host, int(port)
+
+
+# Run in a child process: the GCS client blocks in C++ with its own endless retries, so the parent bounds it
+# by a clock that starts after the (slow) import, and by killing the child.
+_GCS_PROBE = """
+import os, sys, threading
+from ray._raylet import GcsClient
+threading.Timer(float(sys.argv[2]), lambda: os._exit(3)).start()
+try:
+    GcsClient(address=sys.argv[1]).cluster_id
+except Exception as exc:
+    print(f"{type(exc).__name__}: {exc}".splitlines()[0], file=sys.stderr)
+    os._exit(4)
+os._exit(0)
+"""
+_answered: set[str] = set()  # addresses that answered in this process (the CLI checks before the executor)
+
+
+def check_address(address: str) -> str:
+    """Refuse, within CONNECT_TIMEOUT_S and before anything is written, a cluster address that is malformed or
+    where no Ray head answers; the address to pass to ray.init.
+
+    Without this, ray.init on an address where nothing listens retries "Failed to connect to GCS" for ten
+    minutes and more. HOST:PORT gets a TCP connect, then a GCS handshake (Ray's own client, in a child process
+    killed at the timeout); ray:// needs the Ray Client extra and gets the TCP connect.
+    """
+    address = address.strip()
+    where = f"cannot join the Ray cluster at {echo(address)}"
+    if address in _answered:
+        return address
+    if address in ("auto", "local"):
+        raise UserError(f"{where}: give the head's HOST:PORT (without --address or RAY_ADDRESS, snnsweep starts "
+                        "its own local Ray instance)")
+    client = address.startswith("ray://")
+    if client:
+        from ray._private.utils import get_ray_client_dependency_error
+
+        if get_ray_client_dependency_error() is not None:
+            raise UserError(f"{where}: Ray Client requires pip package `ray[client]` (not installed); give the head's "
+                            "GCS address HOST:PORT instead")
+    host, port = _host_port(address.removeprefix("ray://"))
+    try:
+        socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        why = "nothing answered" if isinstance(exc, TimeoutError) else (exc.strerror or str(exc)).lower()
+        raise UserError(f"{where}: {why} (connect timeout {CONNECT_TIMEOUT_S:g} s)") from None
+    if not client:
+        env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+        if _is_loopback(address):
+            env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
+        probe = subprocess.run([sys.executable, "-c", _GCS_PROBE, address, str(CONNECT_TIMEOUT_S)], env=env,
+                               capture_output=True, text=True, timeout=CONNECT_TIMEOUT_S + 120)
+        if probe.returncode == 3:
+            raise UserError(f"{where}: something listens there, but no Ray GCS answered within {CONNECT_TIMEOUT_S:g} s "
+                            "(connect timeout); is it the head's GCS port (ray start --head --port)?")
+        if probe.returncode != 0:
+            lines = probe.stderr.strip().splitlines()
+            raise UserError(f"{where}: {lines[-1] if lines else f'the GCS check failed (exit {probe.returncode})'}")
+    _answered.add(address)
+    return address
+
+
+def check_device(device: str | None, local: bool) -> None:
+    """Refuse a --device torch does not know, or (training here, not on a cluster) one this machine lacks:
+    otherwise every trial would start, fail and be recorded as failed."""
+    if device is None:
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        dev = None
+    if dev is None or dev.type not in ("cpu", "cuda"):
+        raise UserError(f"unknown --device {echo(device)}: expected cpu, cuda or cuda:N")
+    if dev.type == "cuda" and local:
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise UserError(f"--device {echo(device)}: this machine has no CUDA device (torch.cuda.is_available() is "
+                            "False); train on cpu, or on a cluster with GPUs via --address")
+        if dev.index is not None and dev.index >= count:
+            raise UserError(f"--device {echo(device)}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+
+
 def _memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
@@ -140,6 +237,7 @@ class RayExecutor:
                 self.shutdown()
                 raise UserError(f"cannot start the local Ray instance: {str(exc).splitlines()[0]}") from None
         else:
+            address = check_address(address)  # bounded: ray.init alone waits for ever on an address that never answers
             try:
                 ray.init(address=address, log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as exc:

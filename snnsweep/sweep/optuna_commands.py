@@ -21,14 +21,19 @@ out = Console(highlight=False)
 
 
 class SearchProgress:
-    """Implements optuna_search.SearchReporter on the terminal (rich)."""
+    """Implements optuna_search.SearchReporter on the terminal (rich); `header` is printed when the search starts
+    (after the sweep is claimed and Ray is up, so that a refusal before it is one line on its own)."""
 
-    def __init__(self, console: Console | None = None) -> None:
+    def __init__(self, console: Console | None = None, header: str | None = None) -> None:
         self.console = console or Console(stderr=True, highlight=False)
+        self.header = header
         self.progress: Progress | None = None
         self.task: Any = None
 
     def start(self, sweep: str, total: int, done: int) -> None:
+        if self.header is not None:
+            self.console.print(self.header, soft_wrap=True)
+            self.header = None
         self.progress = Progress(
             TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} trials"),
             TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=self.console, refresh_per_second=2,
@@ -81,20 +86,20 @@ def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Pa
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, device: str | None,
          dashboards: Path | None) -> int:
     from snnsweep.results import connect, resolve_url
-    from snnsweep.sweep.commands import EXIT_INTERRUPTED, _render_dashboards, _sigterm_as_interrupt
+    from snnsweep.sweep.commands import EXIT_INTERRUPTED, _render_dashboards, _sigterm_as_interrupt, preflight
     from snnsweep.sweep.optuna_search import SearchInterrupted, default_sweep_name, run_search
 
+    label, address = preflight(name, default_sweep_name(spec), address, device)  # before the database is opened
     _sigterm_as_interrupt()
-    label = name or default_sweep_name(spec)
     url = resolve_url(db)
     engine = connect(db)
     err = Console(stderr=True, highlight=False)
+    mode = "objectives " + " vs ".join(spec.objectives) + (", ASHA pruning" if spec.pruning.enabled else "")
+    header = (f"search {label}: {spec.description or spec.name} (preset {spec.preset or '-'}; {spec.trials} trials "
+              f"x {len(spec.seeds)} seeds; {mode})")
     try:
-        mode = "objectives " + " vs ".join(spec.objectives) + (", ASHA pruning" if spec.pruning.enabled else "")
-        err.print(f"search {label}: {spec.description or spec.name} (preset {spec.preset or '-'}; {spec.trials} trials "
-                  f"x {len(spec.seeds)} seeds; {mode})")
-        outcome = run_search(engine, spec, storage, url, name=name, address=address, reporter=SearchProgress(err),
-                             device=device)
+        outcome = run_search(engine, spec, storage, url, name=label, address=address,
+                             reporter=SearchProgress(err, header), device=device)
     except SearchInterrupted as exc:
         err.print(f"interrupted: {exc.done}/{exc.total} trials finished and are in the study; unfinished ones were "
                   "failed as interrupted and will be replaced.")
