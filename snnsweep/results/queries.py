@@ -6,8 +6,11 @@ episodes_to_solve, firing_rate_l1, firing_rate_l2, returns (list), extra (dict),
 """
 from __future__ import annotations
 
+import contextlib
+import itertools
 import sqlite3
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Iterator
 
 import pandas as pd
 from sqlalchemy import Engine, func, select
@@ -59,6 +62,11 @@ def load_trials(db: Engine | str | None, sweep: str) -> pd.DataFrame:
     finally:
         if owned:
             engine.dispose()
+    return trials_frame(records)
+
+
+def trials_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
+    """The frame `load_trials` returns, from one plain dict per trial (also how exports read back)."""
     df = pd.DataFrame.from_records(records, columns=TRIAL_COLUMNS)
     for col in ("alpha", "beta", "threshold", "sigma", "metric", "firing_rate_l1", "firing_rate_l2", "emulator_retention"):
         df[col] = pd.to_numeric(df[col], errors="coerce").astype("float64")
@@ -155,22 +163,65 @@ def emulator_summary(trials: pd.DataFrame) -> pd.DataFrame:
     }).reset_index()
 
 
-def run_query(db: str | None, sql: str) -> pd.DataFrame:
-    """Run one user statement on a read-only connection; writing is refused with a clear error."""
+QUERY_BATCH = 1000  # rows fetched from the database at a time: memory stays bounded however large the result
+
+
+@dataclass
+class QueryResult:
+    """A user statement's result: its column names, and its rows as they come (never all in memory)."""
+
+    columns: list[str]
+    rows: Iterator[tuple[Any, ...]]
+
+
+@contextlib.contextmanager
+def open_query(db: str | None, sql: str) -> Iterator[QueryResult]:
+    """Run one user statement on a read-only connection; its rows stream from the database as they are read
+    (SQLite: fetchmany; PostgreSQL: psycopg's single-row mode). Writing is refused, and a database error,
+    raised running the statement or while reading its rows, is one UserError line."""
     engine = connect_readonly(db)
+    errors = (sqlite3.Error, DBAPIError, engine.dialect.loaded_dbapi.Error)  # the raw cursor raises the driver's own
     try:
         with engine.connect() as conn:
-            raw = conn.connection.driver_connection
-            cur = raw.cursor()
-            cur.execute(sql)
-            cols = [d[0] for d in cur.description] if cur.description else []
-            rows = cur.fetchall() if cols else []
-            cur.close()
-            return pd.DataFrame.from_records(rows, columns=cols)
-    except (sqlite3.Error, DBAPIError, engine.dialect.loaded_dbapi.Error) as exc:  # the raw cursor raises the driver's own
-        msg = str(getattr(exc, "orig", exc)).splitlines()[0]
-        if "readonly" in msg or "read-only" in msg or "not authorized" in msg or "query_only" in msg:
-            raise UserError(f"query refused: the results database is opened read-only ({msg})") from None
-        raise UserError(f"query failed: {msg}") from None
+            cur = conn.connection.driver_connection.cursor()
+            try:
+                if hasattr(cur, "stream"):  # psycopg 3: a plain execute would buffer the whole result client-side
+                    stream = cur.stream(sql)
+                    rows: Iterator[tuple[Any, ...]] = itertools.chain(list(itertools.islice(stream, 1)), stream)
+                else:
+                    cur.execute(sql)
+                    rows = _batches(cur)
+                columns = [d[0] for d in cur.description] if cur.description else []
+            except errors as exc:
+                raise _query_error(exc) from None
+            try:
+                yield QueryResult(columns, _guarded(rows if columns else iter(()), errors))
+            finally:
+                cur.close()
     finally:
         engine.dispose()
+
+
+def _batches(cur: Any) -> Iterator[tuple[Any, ...]]:
+    while batch := cur.fetchmany(QUERY_BATCH):
+        yield from batch
+
+
+def _guarded(rows: Iterator[tuple[Any, ...]], errors: tuple[type[BaseException], ...]) -> Iterator[tuple[Any, ...]]:
+    try:
+        yield from rows
+    except errors as exc:
+        raise _query_error(exc) from None
+
+
+def _query_error(exc: BaseException) -> UserError:
+    msg = str(getattr(exc, "orig", exc)).splitlines()[0]
+    if "readonly" in msg or "read-only" in msg or "not authorized" in msg or "query_only" in msg:
+        return UserError(f"query refused: the results database is opened read-only ({msg})")
+    return UserError(f"query failed: {msg}")
+
+
+def run_query(db: str | None, sql: str) -> pd.DataFrame:
+    """One user statement's whole result as a frame, for results that fit in memory (`query` streams instead)."""
+    with open_query(db, sql) as result:
+        return pd.DataFrame.from_records(list(result.rows), columns=result.columns)
