@@ -210,13 +210,14 @@ def results_command(
 @app.command("query")
 def query_command(
     sql: str = typer.Argument(..., help="One SQL statement, e.g. \"SELECT alpha, metric FROM snn_trials\"."),
-    fmt: str = typer.Option("table", "--format", help="table | csv | json."),
+    fmt: str = typer.Option("table", "--format", help="table | csv | json (csv and json stream every row)."),
+    limit: int = typer.Option(None, "--limit", help="Rows the table shows (default 1000); it says how many it left out."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Run one SQL statement on the results database, opened read-only (writes are refused); tables: snn_sweeps, snn_trials, snn_emulator_scores, snn_artifacts, snn_meta."""
     from snnsweep.sweep import commands
 
-    _run_exit(commands.query(sql, db, fmt))
+    _run_exit(commands.query(sql, db, fmt, limit))
 
 
 # --- optuna (snnsweep.sweep.optuna_commands, snnsweep.sweep.optuna_search) ---

@@ -5,7 +5,12 @@ process exit code (0; 130 after Ctrl-C). Bad input raises UserError (the CLI pri
 """
 from __future__ import annotations
 
+import csv
 import dataclasses
+import datetime as dt
+import decimal
+import itertools
+import json
 import math
 import shlex
 import signal
@@ -22,6 +27,7 @@ from snnsweep.errors import UserError, echo
 
 EXIT_INTERRUPTED = 130
 QUERY_FORMATS = ("table", "csv", "json")
+QUERY_TABLE_ROWS = 1000  # rows the table form of `query` shows (--limit); csv and json stream every row
 EXECUTORS = ("ray", "inline")
 out = Console(highlight=False)
 
@@ -204,16 +210,48 @@ def show_results(sweep: str, db: str | None, top: int) -> int:
     return 0
 
 
-def query(sql: str, db: str | None, fmt: str) -> int:
-    from snnsweep.results import run_query
+def query(sql: str, db: str | None, fmt: str, limit: int | None = None) -> int:
+    """Print one read-only statement's result. CSV and JSON are written row by row as the database sends them
+    (memory stays bounded however large the result); the table shows the first `limit` rows, then says how
+    many it left out."""
+    from snnsweep.results.queries import open_query
 
     if fmt not in QUERY_FORMATS:
         raise UserError(f"unknown --format {echo(fmt)}; expected one of {', '.join(QUERY_FORMATS)}")
-    df = run_query(db, sql)
-    if fmt == "csv":
-        sys.stdout.write(df.to_csv(index=False))
-    elif fmt == "json":
-        sys.stdout.write(df.to_json(orient="records", date_format="iso") + "\n")
-    else:
-        print_frame(df)
+    params.check_option("--limit", limit)
+    limit = limit or QUERY_TABLE_ROWS
+    with open_query(db, sql) as result:
+        if fmt == "csv":
+            writer = csv.writer(sys.stdout, lineterminator="\n")
+            writer.writerow(result.columns)
+            writer.writerows(result.rows)
+        elif fmt == "json":
+            _write_json(result.columns, result.rows)
+        else:
+            shown = list(itertools.islice(result.rows, limit))
+            left = sum(1 for _ in result.rows)  # counted as they stream past, not kept
+            print_frame(pd.DataFrame.from_records(shown, columns=result.columns))
+            if left:
+                out.print(f"... {left:,} more rows not shown (the table shows the first {limit:,}: --limit N, or "
+                          "--format csv / json for every row)", soft_wrap=True)
     return 0
+
+
+def _write_json(columns: list[str], rows: Any) -> None:
+    """A JSON array of one object per row, written as the rows come; NaN and inf become null (JSON has neither)."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, (dt.date, dt.time)):
+            return v.isoformat()
+        if isinstance(v, (bytes, memoryview)):
+            return bytes(v).hex()
+        if isinstance(v, decimal.Decimal):  # PostgreSQL numeric
+            return float(v)
+        return v if isinstance(v, (str, int, float, bool, type(None))) else str(v)  # UUID, intervals, ...
+
+    sys.stdout.write("[")
+    for i, row in enumerate(rows):
+        sys.stdout.write(("," if i else "") + json.dumps({c: plain(v) for c, v in zip(columns, row)}))
+    sys.stdout.write("]\n")
