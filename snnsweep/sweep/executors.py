@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -33,7 +34,7 @@ MEMORY_PER_WORKER = 2 * 2**30
 PROGRESS_EVERY_S = 1.0
 SLOTS_EVERY_S = 5.0  # how often a driver on a cluster re-reads its CPU count (nodes join and leave)
 CONNECT_TIMEOUT_S = 5.0  # a cluster address must answer (TCP, then the GCS) within this, or is refused
-SESSION_ENV = "SNNSWEEP_RAY_SESSION"  # marks the embedded instance's processes for the watchdog (reaper.py)
+SESSION_ENV = reaper.MARK_ENV  # marks the embedded instance's processes for the watchdog
 
 Finished = tuple[Population, "list[WorkerOutcome] | BaseException"]
 
@@ -221,12 +222,18 @@ class RayExecutor:
         self.watchdog = None
         if ray.is_initialized():
             ray.shutdown()
+        # ray.init installs the core worker's own SIGTERM handler in the driver, which aborts the process
+        # (exit 134, no resume hint); the command's handler (SIGTERM = Ctrl-C) is put back after it
+        sigterm = signal.getsignal(signal.SIGTERM)
         if address is None:
             workers = workers or os.cpu_count() or 1
             # short path (Ray's socket paths must fit 107 bytes); tests point SNNSWEEP_RAY_TMPDIR at their own
             self.temp_dir = tempfile.mkdtemp(prefix="snnsweep-ray-", dir=os.environ.get("SNNSWEEP_RAY_TMPDIR", "/tmp"))
             memory = min(workers * MEMORY_PER_WORKER, int(_memory_bytes() * 0.6))
-            self.watchdog = reaper.start()  # Ray's processes die with the driver, even a SIGKILLed one
+            # every process Ray starts inherits this mark, so the watchdog finds even those that left the
+            # driver's process tree (an agent whose raylet died before the watchdog's next look)
+            os.environ[SESSION_ENV] = self.temp_dir
+            self.watchdog = reaper.start(marker=self.temp_dir)  # Ray's processes die with the driver, even a SIGKILLed one
             try:
                 ray.init(
                     num_cpus=workers, _memory=memory, object_store_memory=OBJECT_STORE_BYTES,
@@ -236,12 +243,17 @@ class RayExecutor:
             except (ConnectionError, RuntimeError, ValueError, OSError) as exc:
                 self.shutdown()
                 raise UserError(f"cannot start the local Ray instance: {str(exc).splitlines()[0]}") from None
+            except KeyboardInterrupt:  # Ctrl-C while Ray starts: stop what it started before the driver goes
+                self.shutdown()
+                raise
         else:
             address = check_address(address)  # bounded: ray.init alone waits for ever on an address that never answers
             try:
                 ray.init(address=address, log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise UserError(f"cannot join the Ray cluster at {address}: {str(exc).splitlines()[0]}") from None
+        if callable(sigterm):
+            signal.signal(signal.SIGTERM, sigterm)
         # on a cluster without --workers, the in-flight limit follows the cluster's CPUs as nodes join
         self.elastic = address is not None and not workers
         self._slots_read_at = time.monotonic()
@@ -302,8 +314,11 @@ class RayExecutor:
         finally:
             if self.watchdog is not None:
                 reaper.stop(self.watchdog)
+                self.watchdog = None
             if self.temp_dir is not None:
                 shutil.rmtree(self.temp_dir, ignore_errors=True)
+                if os.environ.get(SESSION_ENV) == self.temp_dir:
+                    del os.environ[SESSION_ENV]
 
 
 def _ray_population(pop: Population, board: Any, device: str | None) -> list[WorkerOutcome]:

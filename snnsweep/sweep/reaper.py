@@ -7,7 +7,13 @@ second, and when the pipe closes (a clean shutdown, or the driver's death) it ki
 alive, identified by pid and start time so that a reused pid is never hit. It ignores SIGINT: a
 Ctrl-C in the terminal reaches it too, and it must outlive the driver.
 
-    python -m snnsweep.sweep.reaper <driver pid>
+A descendant can leave the tree before it is noted: after a double Ctrl-C during Ray's start, the
+raylet died and the agents it had just started were re-parented to init within the half second,
+and outlived the driver for 60-90 s. So the driver also marks every process Ray starts, through an
+environment variable they inherit (`--marker`: its value, the instance's own temp dir); at the end
+the watchdog kills the marked processes too, in rounds until none is left.
+
+    python -m snnsweep.sweep.reaper <driver pid> [--marker VALUE]
 """
 from __future__ import annotations
 
@@ -16,8 +22,12 @@ import select
 import signal
 import subprocess
 import sys
+import time
 
 POLL_S = 0.5
+MARK_ENV = "SNNSWEEP_RAY_SESSION"  # set by snnsweep.sweep.executors.RayExecutor before Ray starts
+REAP_ROUNDS = 20  # at most; a round that finds nothing ends the reaping
+REAP_PAUSE_S = 0.1  # between rounds: a process that was starting a child when killed has left it by then
 
 
 def _stat(pid: int) -> tuple[int, int] | None:
@@ -29,14 +39,17 @@ def _stat(pid: int) -> tuple[int, int] | None:
     return int(fields[1]), int(fields[19])
 
 
+def _pids() -> list[int]:
+    return [int(e) for e in os.listdir("/proc") if e.isdigit()]
+
+
 def descendants(root: int) -> dict[int, int]:
     """pid -> start time of every descendant of `root`."""
     children: dict[int, list[tuple[int, int]]] = {}
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            st = _stat(int(entry))
-            if st is not None:
-                children.setdefault(st[0], []).append((int(entry), st[1]))
+    for pid in _pids():
+        st = _stat(pid)
+        if st is not None:
+            children.setdefault(st[0], []).append((pid, st[1]))
     out: dict[int, int] = {}
     todo = [root]
     while todo:
@@ -44,6 +57,23 @@ def descendants(root: int) -> dict[int, int]:
             if pid not in out:
                 out[pid] = start
                 todo.append(pid)
+    return out
+
+
+def marked(marker: str) -> dict[int, int]:
+    """pid -> start time of every process started with MARK_ENV=marker in its environment (ours only:
+    another user's environment cannot be read)."""
+    needle = f"{MARK_ENV}={marker}".encode()
+    out: dict[int, int] = {}
+    for pid in _pids():
+        try:
+            with open(f"/proc/{pid}/environ", "rb") as f:
+                found = needle in f.read().split(b"\0")
+        except OSError:
+            continue
+        st = _stat(pid)
+        if found and st is not None:
+            out[pid] = st[1]
     return out
 
 
@@ -60,21 +90,29 @@ def reap(known: dict[int, int]) -> list[int]:
     return killed
 
 
-def main(driver: int) -> None:
+def main(driver: int, marker: str | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     me = os.getpid()
+    spare = {me, driver}  # a clean shutdown: the driver is alive and waits for us
     known: dict[int, int] = {}
     while True:
         known.update({p: s for p, s in descendants(driver).items() if p != me})
         ready, _, _ = select.select([sys.stdin], [], [], POLL_S)
         if ready and not os.read(sys.stdin.fileno(), 4096):
             break  # EOF: the driver closed the pipe or died
-    reap(known)
+    for _ in range(REAP_ROUNDS):
+        found = {**known, **(marked(marker) if marker else {})}
+        killed = reap({p: s for p, s in found.items() if p not in spare})
+        known = {}
+        if not killed:
+            break
+        time.sleep(REAP_PAUSE_S)
 
 
-def start(driver: int | None = None) -> subprocess.Popen:
+def start(driver: int | None = None, marker: str | None = None) -> subprocess.Popen:
     """Start the watchdog for this process; close its stdin (stop()) after Ray has shut down."""
-    return subprocess.Popen([sys.executable, "-m", "snnsweep.sweep.reaper", str(driver or os.getpid())],
+    args = [str(driver or os.getpid())] + (["--marker", marker] if marker else [])
+    return subprocess.Popen([sys.executable, "-m", "snnsweep.sweep.reaper", *args],
                             stdin=subprocess.PIPE, start_new_session=True)
 
 
@@ -90,4 +128,4 @@ def stop(proc: subprocess.Popen) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]))
+    main(int(sys.argv[1]), sys.argv[3] if len(sys.argv) > 3 and sys.argv[2] == "--marker" else None)
