@@ -203,7 +203,9 @@ def results_command(
 ) -> None:
     """Best configurations of a sweep and, for grids, the reward-threshold crossings per simulation time and encoding (the paper's Table 1)."""
     from snnsweep.dashboards.text import show_results
+    from snnsweep.params import check_option
 
+    check_option("--top", top)  # --top 0 or -5 printed "no completed trials yet"
     _run_exit(show_results(sweep, db, top, fmt))
 
 

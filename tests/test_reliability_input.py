@@ -164,6 +164,7 @@ def test_a_cuda_device_where_there_is_none_is_refused_at_the_start(tmp_path, cap
     (["emulate", "1", "--episodes", "99999999999999999999"], "--episodes 99999999999999999999 is out of range"),  # hung
     (["emulate", "0"], "trial id = 0 is out of range (allowed: an integer from 1 to 2,147,483,647)"),
     (["serve", "--port", "99999"], "--port 99999 is out of range (allowed: an integer from 0 to 65,535)"),  # was OverflowError
+    (["results", "s", "--top", "-5"], "--top -5 is out of range (allowed: an integer from 1 to 1,000,000)"),  # said "no completed trials"
 ])
 def test_numbers_out_of_range_for_an_option_or_an_id_are_one_line(argv, message, tmp_path, capsys):
     code, err = _run_cli_main([*argv, *(["--db", str(tmp_path / "r.db")] if argv[0] == "emulate" else [])], capsys)
