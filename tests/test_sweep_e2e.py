@@ -206,7 +206,7 @@ def _interrupt_then_resume(tmp_path: Path, sig: int, resume_executor: str) -> No
             proc.wait()
     before = _statuses(db)
     assert before.get("completed", 0) < 4, "the sweep finished before it was interrupted"
-    if sig == signal.SIGINT:
+    if sig in (signal.SIGINT, signal.SIGTERM):  # `kill` stops a sweep as cleanly as Ctrl-C
         assert proc.returncode == 130, stderr
         assert "resume with: snnsweep resume resume-test" in stderr
         assert "running" not in before  # trials in flight went back to pending
@@ -239,6 +239,11 @@ def _interrupt_then_resume(tmp_path: Path, sig: int, resume_executor: str) -> No
 
 def test_resume_after_sigint(tmp_path, ray_tmp):
     _interrupt_then_resume(tmp_path, signal.SIGINT, "ray")
+
+
+def test_resume_after_sigterm(tmp_path, ray_tmp):
+    """Ray's core worker installs its own SIGTERM handler in the driver (it aborted with exit 134, no resume hint)."""
+    _interrupt_then_resume(tmp_path, signal.SIGTERM, "ray")
 
 
 def test_resume_after_sigkill(tmp_path, ray_tmp):
