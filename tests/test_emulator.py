@@ -266,3 +266,33 @@ def test_score_checkpoint_td3_pendulum_integrating_readout():
     chip = score_checkpoint(state, config, episodes=1)  # default: chip timing
     assert chip["timing"] == "chip" and chip["trained_timing"] == "reference"
     assert chip["float_return_mean"] == r["float_return_mean"]  # same seeds, same float model
+
+
+def test_range_checks_the_engine_skips_could_not_have_fired():
+    """ChipEngine skips a layer's wrap / saturation check when its bounds say it cannot fire: over
+    random chains, with wrapping and saturating ones among them, skipping changes no integer."""
+    g = np.random.default_rng(0)
+    skipped = fired = 0
+    for case in range(40):
+        widths = [int(n) for n in g.integers(3, 12, size=3)]
+        layers = []
+        for li, n in enumerate(widths):
+            w = None if li == 0 else g.integers(-256, 255, size=(widths[li - 1], n)) // 2 * 2
+            layers.append(ChipLayer(du=g.integers(-1, 4096, n), dv=g.integers(0, 4097, n),
+                                    vth=None if li == len(widths) - 1 else g.integers(0, 3000, n), weights=w,
+                                    weight_exp=int(g.integers(-3, 8)) if li else 0, bias=g.integers(-2000, 2000, n)))
+        bias = torch.as_tensor(g.integers(-(2**19), 2**19, size=(4, widths[0]))) << int(g.integers(0, 5))
+        engine = ChipEngine(layers)
+        checks = engine._checks(7, bias)
+        skipped += sum(not c for pair in checks for c in pair)
+        every = ChipEngine(layers)
+        every._checks = lambda steps, bias: [(True, True)] * len(layers)
+        for timing in ("chip", "reference"):
+            (v, rec), (v1, rec1) = (e.run(7, bias=bias, timing=timing, record="trace") for e in (engine, every))
+            assert torch.equal(v, v1) and torch.equal(rec.synaptic_ops, rec1.synaptic_ops)
+            for a, b in [(rec.spike_counts, rec1.spike_counts), (rec.saturations, rec1.saturations), (rec.wraps, rec1.wraps)]:
+                assert all(torch.equal(x, y) for x, y in zip(a, b))
+            for a, b in zip(rec.trace, rec1.trace):
+                assert all(torch.equal(a[k], b[k]) for k in ("u", "v", "s"))
+            fired += int(sum(x.sum() for x in rec1.wraps) > 0) + int(sum(x.sum() for x in rec1.saturations) > 0)
+    assert skipped > 20 and fired > 20, (skipped, fired)  # both happen: the comparison is not vacuous

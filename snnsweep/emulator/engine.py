@@ -12,7 +12,9 @@ below 2**24 (float32; fan-in < 65536) or 2**53 (float64, used off-CPU so that TF
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import copy
+import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -124,6 +126,10 @@ class _DeviceLayer:
     weights: torch.Tensor | None  # [in, out] ([P, in, out]) float (exact integers)
     weight_exp: int | torch.Tensor  # an int, or [P, 1, 1] when the stacked members' exponents differ
     wrap32: bool  # activations can leave int32 (Lava holds them in int32): emulate its wrap
+    input_bound: int  # largest |a << 6| one step's synaptic input can have (0: no Dense feeds this layer)
+    cu_max: int  # largest current / voltage decay factor (of 4096) and |static bias|: with input_bound
+    cv_max: int  # they bound |u| and |v|, so a run can skip wrap and saturation checks that cannot fire
+    bias_bound: int
     fanout: torch.Tensor | None = None  # [out] int64: non-zero weights leaving each neuron of THIS layer
 
 
@@ -178,6 +184,21 @@ class ChipEngine:
             fanout = [(np.asarray(net[li + 1].weights) != 0).sum(axis=1) for net in networks]
             self.layers[li].fanout = self._per_neuron(fanout)
 
+    def select(self, members: list[int]) -> "ChipEngine":
+        """The stacked engine of some of its members, in the given order (same integers, fewer rows)."""
+        if self.members is None:
+            raise ValueError("select needs a stacked engine")
+        index = torch.as_tensor(members, dtype=torch.long, device=self.device)
+
+        def pick(value):
+            return value.index_select(0, index) if isinstance(value, torch.Tensor) else value
+
+        sub = copy.copy(self)
+        sub.members = len(members)
+        sub.layers = [dataclasses.replace(layer, **{f.name: pick(getattr(layer, f.name)) for f in dataclasses.fields(layer)})
+                      for layer in self.layers]
+        return sub
+
     def _per_neuron(self, values: list) -> torch.Tensor:
         """One [N] vector per member -> [N] (one network) or [P, 1, N] (stacked), int64 on the device."""
         t = torch.as_tensor(np.stack([np.asarray(v, dtype=np.int64) for v in values]), device=self.device)
@@ -191,7 +212,7 @@ class ChipEngine:
 
         if len({layer.vth is None for layer in position}) > 1:
             raise ValueError("stacked networks disagree on which layers spike")
-        weights, wrap32 = None, False
+        weights, wrap32, input_bound = None, False, 0
         if position[0].weights is not None:
             limit = 2**24 if self.float_dtype == torch.float32 else 2**53
             mats = []
@@ -202,6 +223,7 @@ class ChipEngine:
                     raise ValueError("fan-in too large for an exact float accumulation")
                 bound = col << layer.weight_exp if layer.weight_exp > 0 else col >> -layer.weight_exp
                 wrap32 = wrap32 or (bound << ACT_SHIFT) + UV_HALF >= 2**31  # wrapping is the identity where it cannot happen
+                input_bound = max(input_bound, int(bound) << ACT_SHIFT)
                 mats.append(w)
             weights = torch.as_tensor(np.stack(mats), dtype=self.float_dtype, device=self.device)
             weights = weights[0] if self.members is None else weights
@@ -209,14 +231,21 @@ class ChipEngine:
         weight_exp: int | torch.Tensor = exps.pop() if len(exps) == 1 else torch.as_tensor(
             [int(layer.weight_exp) for layer in position], device=self.device).view(-1, 1, 1)
         has_bias = any(layer.bias is not None for layer in position)
+        cu = DECAY_UNITY - (ints(lambda layer: layer.du) + 1)
+        cv = DECAY_UNITY - ints(lambda layer: layer.dv)
+        bias = ints(lambda layer: 0 if layer.bias is None else layer.bias) if has_bias else None
         return _DeviceLayer(
-            cu=DECAY_UNITY - (ints(lambda layer: layer.du) + 1),
-            cv=DECAY_UNITY - ints(lambda layer: layer.dv),
+            cu=cu,
+            cv=cv,
             vth_e=None if position[0].vth is None else ints(lambda layer: layer.vth) << VTH_SHIFT,
-            bias=ints(lambda layer: 0 if layer.bias is None else layer.bias) if has_bias else None,
+            bias=bias,
             weights=weights,
             weight_exp=weight_exp,
             wrap32=bool(wrap32),
+            input_bound=2**31 if wrap32 else input_bound,
+            cu_max=int(cu.max()),
+            cv_max=int(cv.max()),
+            bias_bound=0 if bias is None else int(bias.abs().max()),
         )
 
     def _dense(self, layer: _DeviceLayer, spikes: torch.Tensor) -> torch.Tensor:
@@ -228,6 +257,20 @@ class ChipEngine:
         else:
             out = acc << e if e > 0 else (acc >> -e if e < 0 else acc)
         return _wrap_int32(out) if layer.wrap32 else out
+
+    def _checks(self, steps: int, bias: torch.Tensor | None) -> list[tuple[bool, bool]]:
+        """Per layer, over a run of `steps` from zero state: can the current wrap, can the voltage
+        saturate? Bounds: |u_t| <= input_bound * sum_k (cu/4096)^k, |v_t| <= (|u| + |bias|) * sum_k (cv/4096)^k
+        (the decays truncate toward zero, so they only shrink); a 1e-6 margin covers the float sums."""
+        extra = int(bias.abs().max()) if bias is not None and bias.numel() else 0
+        checks = []
+        for li, layer in enumerate(self.layers):
+            u_max = min(layer.input_bound * _growth(layer.cu_max, steps), UV_HALF)
+            b_max = layer.bias_bound + (extra if li == 0 else 0)
+            v_max = (u_max + b_max) * _growth(layer.cv_max, steps)
+            checks.append((layer.input_bound * _growth(layer.cu_max, steps) * (1 + 1e-6) >= UV_HALF,
+                           v_max * (1 + 1e-6) >= V_LIMIT))
+        return checks
 
     def _lead(self, bias: torch.Tensor | None, inputs: torch.Tensor | None, batch: int | None) -> tuple[int, ...]:
         if batch is not None:
@@ -284,6 +327,7 @@ class ChipEngine:
         raster = {i: [] for i in spiking} if record else None
         trace = [{"u": [], "v": [], "s": []} for _ in self.layers] if record == "trace" else None
         chip = timing == "chip"
+        checks = self._checks(steps, bias)
         for t in range(steps):
             prev_spikes: torch.Tensor | None = None
             new_buffers: list[torch.Tensor | None] = [None] * n_layers
@@ -302,10 +346,13 @@ class ChipEngine:
                 else:
                     a = self._dense(layer, prev_spikes)
                 extra_bias = bias if li == 0 else None
+                may_wrap, may_saturate = checks[li]
                 u[li], v[li], s, sat, wrapped = self._lif_fn(u[li], v[li], a, layer.bias, extra_bias, layer.cu, layer.cv,
-                                                             layer.vth_e, layer.wrap32)
-                sats[li] += sat
-                wraps[li] += wrapped
+                                                             layer.vth_e, layer.wrap32, may_wrap, may_saturate)
+                if sat is not None:
+                    sats[li] += sat
+                if wrapped is not None:
+                    wraps[li] += wrapped
                 if s is not None:
                     counts[li] += s
                     if raster is not None:
@@ -337,36 +384,42 @@ class ChipEngine:
         return v[-1], rec
 
 
-def decay(x: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
-    """x * factor / 4096 rounded toward zero, as shifts: torch's int64 division is several times slower.
-    (x >> 12 floors; adding 4095 first to a negative x makes it round toward zero.)"""
-    p = x * factor
-    return (p + ((p >> 63) & (DECAY_UNITY - 1))) >> DECAY_SHIFT
+def _growth(factor: int, steps: int) -> float:
+    """sum_{k < steps} (factor / 4096)^k: how far a per-step input can pile up under this decay."""
+    r = factor / DECAY_UNITY
+    return float(steps) if r >= 1 else (1 - r**steps) / (1 - r)
 
 
-def lif_step(u, v, a, bias, extra_bias, cu, cv, vth_e, wrap32: bool):
+def lif_step(u, v, a, bias, extra_bias, cu, cv, vth_e, wrap32: bool, may_wrap: bool = True, may_saturate: bool = True):
     """One LIF update in the spec's order -> (u, v, spikes or None, saturations [*lead], wraps [*lead]).
 
-    A pure tensor function, so that `torch.compile` can fuse it (ChipEngine(compile=True)). Masks
-    enter as 0/1 integers, not torch.where / masked_fill: those were ~10x slower on random masks.
+    A pure tensor function, so that `torch.compile` can fuse it (ChipEngine(compile=True)). A wrap
+    or saturation check that cannot fire (`may_wrap` / `may_saturate` False, from the run's bounds)
+    is skipped and its count is None. The reset multiplies by the negated spike mask: torch.where
+    and masked_fill were ~10x slower than a multiply on large random masks.
     """
-    u = decay(u, cu)
+    u = torch.div(u * cu, DECAY_UNITY, rounding_mode="trunc")  # decay rounds toward zero
     if a is not None:
         u = u + (a << ACT_SHIFT)
         if wrap32:
             u = _wrap_int32(u)
-    over = (u > UV_HALF).to(torch.int64)
-    under = (u <= -UV_HALF).to(torch.int64)
-    u = u + (under - over) * (2 * UV_HALF)  # 24-bit wrap, once each way
-    wrapped = (over + under).sum(dim=-1)
-    v = decay(v, cv) + u
+    wrapped = None
+    if may_wrap:
+        over = u > UV_HALF
+        under = u <= -UV_HALF
+        u = u + under * (2 * UV_HALF) - over * (2 * UV_HALF)  # 24-bit wrap, once each way
+        wrapped = (over | under).sum(dim=-1)
+    v = torch.div(v * cv, DECAY_UNITY, rounding_mode="trunc") + u
     if bias is not None:
         v = v + bias
     if extra_bias is not None:
         v = v + extra_bias
-    clipped = v.clamp(-V_LIMIT, V_LIMIT)
-    saturated = (clipped != v).sum(dim=-1)
+    saturated = None
+    if may_saturate:
+        clipped = v.clamp(-V_LIMIT, V_LIMIT)
+        saturated = (clipped != v).sum(dim=-1)
+        v = clipped
     if vth_e is None:
-        return u, clipped, None, saturated, wrapped
-    s = (clipped > vth_e).to(torch.int64)
-    return u, clipped * (1 - s), s, saturated, wrapped
+        return u, v, None, saturated, wrapped
+    s = v > vth_e
+    return u, v * ~s, s.to(torch.int64), saturated, wrapped
