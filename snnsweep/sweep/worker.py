@@ -1,4 +1,4 @@
-"""What runs on a worker: train one population, then (optionally) score it on the emulator.
+"""What runs on a worker: train one population, then score its spiking members on the emulator.
 
 Workers never open the database: they return plain data (MemberResult per member, the emulator's
 dict where one was computed, the host name), and the driver records it. So the same function runs
@@ -26,7 +26,7 @@ class WorkerOutcome:
 
     result: Any  # snnsweep.agents.common.MemberResult
     host: str
-    emulator: dict[str, Any] | None = None  # score_checkpoint's dict, or {"error": ...}
+    emulator: dict[str, Any] | None = None  # snnsweep.emulator's score dict, or {"error": ...}; both carry emulator_wall_s
 
 
 def run_population(
@@ -68,26 +68,40 @@ def emulator_config(pop: Population, i: int) -> dict[str, Any]:
 
 
 def emulator_scores(pop: Population, results: list[Any], device: str | None) -> list[dict[str, Any] | None]:
-    """The hook: score each completed spiking member with snnsweep.emulator.score_checkpoint, when it exists."""
-    none: list[dict[str, Any] | None] = [None] * len(results)
-    if pop.emulator_episodes <= 0:
-        return none
-    try:
-        from snnsweep.emulator import score_checkpoint
-    except ImportError:
-        return none
-    from snnsweep.agents.common import load_state_dict_bytes
+    """Score every completed spiking member of the population on the emulator, as one batch.
 
-    out = list(none)
+    Every dict (score or error) carries `emulator_wall_s`, the wall time of this population's whole
+    scoring (checkpoint loading, conversion, all rollouts), and `emulator_members`, how many members
+    it scored: a sweep's emulator time is the sum over its scored trials of the ratio.
+    """
+    out: list[dict[str, Any] | None] = [None] * len(results)
+    if pop.emulator_episodes <= 0:
+        return out
+    from snnsweep.agents.common import load_state_dict_bytes
+    from snnsweep.emulator.score import prepare_member, score_prepared
+
+    start = time.perf_counter()
+    ready: list[tuple[int, Any]] = []
     for i, res in enumerate(results):
         if pop.plans[i].network != "snn" or res.status != "completed" or res.checkpoint is None:
             continue
-        start = time.perf_counter()
+        try:  # one member that cannot be scored must not stop the others
+            ready.append((i, prepare_member(load_state_dict_bytes(res.checkpoint), emulator_config(pop, i))))
+        except Exception as exc:
+            out[i] = scoring_error(exc)
+    if ready:
         try:
-            score = score_checkpoint(
-                load_state_dict_bytes(res.checkpoint), emulator_config(pop, i), pop.emulator_episodes, device=device
-            )
-            out[i] = {**score, "scoring_time_s": time.perf_counter() - start}
-        except Exception as exc:  # a scoring failure must not lose the trained result
-            out[i] = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
+            scores = score_prepared([m for _, m in ready], pop.emulator_episodes, device=device)
+        except Exception as exc:  # a scoring failure must not lose the trained results
+            scores = [scoring_error(exc)] * len(ready)
+        for (i, _), score in zip(ready, scores, strict=True):
+            out[i] = dict(score)
+    wall = time.perf_counter() - start
+    scored = [d for d in out if d is not None]
+    for d in scored:
+        d.update(emulator_wall_s=wall, emulator_members=len(scored))
     return out
+
+
+def scoring_error(exc: Exception) -> dict[str, Any]:
+    return {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=5)}
