@@ -157,7 +157,7 @@ def _rows_per_env(trials: pd.DataFrame) -> list[tuple[str, str | None]]:
     """(paper env name, our env id or None): the paper's four rows, then environments it did not run."""
     ours = {paper_values.env_name(e): e for e in study_envs(trials)}
     rows = [(name, ours.get(name)) for name in paper_values.TD3_ENVS]
-    return rows + [(name, e) for name, e in ours.items() if name not in paper_values.TABLE3_T]
+    return rows + [(name, e) for name, e in ours.items() if name not in paper_values.TD3_ENVS]
 
 
 def table3_vs_paper(trials: pd.DataFrame, a: str = "snn-uniform", b: str = "snn-random") -> Table:
