@@ -43,7 +43,8 @@ def train_cartpole(
     network: str = typer.Option("snn", help="snn | ann (ReLU MLP baseline)."),
     env_id: str = typer.Option("CartPole-v0", "--env-id", help="CartPole-v0 (200 steps) | CartPole-v1 (500)."),
     bf16: bool = typer.Option(False, "--bf16", help="bfloat16 matmuls (fp32 state and master weights)."),
-    compile_: bool = typer.Option(False, "--compile", help="torch.compile the loss (seconds of compile time)."),
+    compile_: bool = typer.Option(None, "--compile/--no-compile",
+                                  help="torch.compile the update (default: when the training outlasts compiling)."),
     out: str = typer.Option(None, "--out", help="Run folder (default runs/<timestamp>)."),
 ) -> None:
     """DQN on CartPole: one membrane configuration, its seeds trained together as one population."""
@@ -60,7 +61,7 @@ def train_cartpole(
     try:
         settings = DQNSettings(env_id=env_id, episodes=episodes, network=network, sim_time=sim_time,
                                encoding=encoding, timing=timing, matmul_dtype="bfloat16" if bf16 else "float32",
-                               compile=compile_)
+                               compile="auto" if compile_ is None else compile_)
         settings.validate()
         membrane = Membrane(alpha, beta, threshold, run_folder.resolve_sigma(sigma, randomised))
     except ValueError as exc:
@@ -126,6 +127,9 @@ _RUN_OPTIONS = dict(
     workers=typer.Option(None, "--workers", help="Populations trained at once (default: all CPUs)."),
     device=typer.Option(None, "--device", help="Torch device for training (default cpu; e.g. cuda)."),
     dashboards=typer.Option("dashboards", "--dashboards", help="Where the sweep's dashboards are rendered."),
+    compile_mode=typer.Option(None, "--compile/--no-compile",
+                              help="torch.compile training (default: the spec's execution.compile, \"auto\": "
+                                   "where a population trains longer than it compiles)."),
 )
 
 
@@ -143,7 +147,7 @@ def _study_command(kind: str, target_help: str, metavar: str, preset_help: str, 
         name: str = _RUN_OPTIONS["name"], db: str = _RUN_OPTIONS["db"], storage: str = _RUN_OPTIONS["storage"],
         address: str = _RUN_OPTIONS["address"], executor: str = _RUN_OPTIONS["executor"],
         workers: int = _RUN_OPTIONS["workers"], device: str = _RUN_OPTIONS["device"],
-        dashboards: str = _RUN_OPTIONS["dashboards"],
+        dashboards: str = _RUN_OPTIONS["dashboards"], compile_mode: bool = _RUN_OPTIONS["compile_mode"],
     ) -> None:
         from pathlib import Path
 
@@ -151,7 +155,7 @@ def _study_command(kind: str, target_help: str, metavar: str, preset_help: str, 
 
         _run_exit(commands.run_study(kind, study, preset=preset, name=name, db=db, storage=Path(storage),
                                      address=address, executor=executor, workers=workers, device=device,
-                                     dashboards=Path(dashboards)))
+                                     dashboards=Path(dashboards), compile_mode=compile_mode))
 
     command.__doc__ = doc
     return command
@@ -176,6 +180,7 @@ def resume_command(
     db: str = _RUN_OPTIONS["db"], storage: str = _RUN_OPTIONS["storage"], address: str = _RUN_OPTIONS["address"],
     executor: str = _RUN_OPTIONS["executor"], workers: int = _RUN_OPTIONS["workers"],
     device: str = _RUN_OPTIONS["device"], dashboards: str = _RUN_OPTIONS["dashboards"],
+    compile_mode: bool = _RUN_OPTIONS["compile_mode"],
 ) -> None:
     """Finish an interrupted sweep from its stored spec: trains only the trials without a result."""
     from pathlib import Path
@@ -183,7 +188,8 @@ def resume_command(
     from snnsweep.sweep import commands
 
     _run_exit(commands.resume(sweep, db=db, storage=Path(storage), address=address, executor=executor,
-                              workers=workers, device=device, dashboards=Path(dashboards), retry_failed=retry_failed))
+                              workers=workers, device=device, dashboards=Path(dashboards), retry_failed=retry_failed,
+                              compile_mode=compile_mode))
 
 
 @app.command("sweeps")
@@ -207,6 +213,19 @@ def results_command(
 
     check_option("--top", top)  # --top 0 or -5 printed "no completed trials yet"
     _run_exit(show_results(sweep, db, top, fmt))
+
+
+@app.command("export")
+def export_command(
+    sweep: str = typer.Argument(..., help="Name of a recorded sweep (see `snnsweep sweeps`)."),
+    out: str = typer.Option(..., "--out", help="File to write: <name>.csv.gz (every trial's parameters and outcomes, no checkpoints)."),
+    db: str = _RUN_OPTIONS["db"],
+) -> None:
+    """Write a sweep's results to one compact file that snnsweep reads back like the database (results.load_export)."""
+    from snnsweep.results.export import export_sweep
+
+    path = export_sweep(db, sweep, out)
+    print(f"exported {sweep} to {path}")
 
 
 @app.command("query")
