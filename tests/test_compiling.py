@@ -118,3 +118,26 @@ def test_compiled_learning_equals_eager_learning():
         assert e.extra["updates"] > 50
         np.testing.assert_allclose(c.episode_returns, e.episode_returns)
         assert c.env_steps == e.env_steps
+
+
+@pytest.mark.slow
+def test_compile_flag_reaches_the_workers_and_keeps_the_sweep(tmp_path):
+    """`grid --compile` trains compiled (stored per trial); the same sweep without the flag is the same sweep."""
+    from snnsweep.results import load_trials
+
+    def grid(*flags: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "snnsweep.cli", "grid", "cartpole", "--preset", "smoke", "--executor", "inline",
+               "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "d"),
+               *flags]
+        env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}  # the sweep picks the cache
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
+
+    first = grid("--compile")
+    assert first.returncode == 0, first.stderr[-2000:]
+    trials = load_trials(f"sqlite:///{tmp_path / 'r.db'}", "cartpole-grid-smoke")
+    assert len(trials) == 4 and (trials["status"] == "completed").all()
+    assert all(e["compiled"] is True and e["compile_s"] > 0 for e in trials["extra"])
+    assert (tmp_path / "st" / "compile-cache").is_dir() and any((tmp_path / "st" / "compile-cache").iterdir())
+    again = grid("--no-compile")
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "(0 trained now)" in again.stdout  # a hash-free choice: the finished sweep is found, nothing retrains
