@@ -114,6 +114,12 @@ def _run_cli_main(argv: list[str], capsys) -> tuple[int, str]:  # noqa: ANN001
     return code, capsys.readouterr().err
 
 
+def default_sigint() -> None:
+    """preexec_fn: the child starts with SIGINT's default action. A shell runs a background job (`pytest &`,
+    a CI step) with SIGINT ignored, the child would inherit that, and a Python child then ignores Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _one_error_line(stderr: str) -> str:
     lines = [ln for ln in stderr.strip().splitlines() if ln.strip()]
     assert len(lines) >= 1 and lines[-1].startswith("error: ") and "Traceback" not in stderr, stderr
@@ -449,7 +455,8 @@ def test_sigint_while_report_renders_leaves_a_whole_page_and_can_be_rerun(tmp_pa
     for seed in (0, 1):
         delay = random.Random(seed).uniform(0.0, 1.0)
         proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "report", BIG, "--db", str(db), "--out", str(out)],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=default_sigint)
         try:
             _wait_for(proc, lambda: _holds_open(proc.pid, db), "the report to open the database")
             time.sleep(delay)

@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from reliability_data import BIG, big_grid_db
+from test_reliability import default_sigint
 from test_sweep_e2e import _alive, _children, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
 
 pytestmark = pytest.mark.timeout(300)
@@ -49,7 +50,7 @@ def test_sigint_as_report_exits_is_exit_0_or_130_never_a_kill(tmp_path):
     for _ in range(4):
         proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "report", BIG, "--db", db, "--out",
                                  str(tmp_path / "dash")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=default_sigint)
         try:
             line = proc.stdout.readline()
             proc.send_signal(signal.SIGINT)
@@ -114,7 +115,7 @@ def test_a_double_ctrl_c_while_ray_starts_exits_130_and_leaves_no_ray_process(se
     proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "grid", "cartpole", "--preset", "smoke", "--workers",
                              "1", "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards",
                              str(tmp_path / "dash")], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=default_sigint)
     try:
         deadline = time.monotonic() + 120
         while not _raylet_started(proc.pid):

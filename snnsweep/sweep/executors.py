@@ -12,7 +12,6 @@ training is not retried (it would fail the same way) and fails the population's 
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 import signal
@@ -22,7 +21,7 @@ import sys
 import tempfile
 import threading
 import time
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Callable, Protocol
 
 from snnsweep.errors import UserError, echo
 from snnsweep.sweep import reaper
@@ -204,32 +203,6 @@ def check_device(device: str | None, local: bool) -> None:
             raise UserError(f"--device {echo(device)}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
 
 
-@contextlib.contextmanager
-def _ctrl_c_after_start() -> Iterator[None]:
-    """Ctrl-C during ray.init, raised when it returns: inside it, Ray's core worker can take the
-    KeyboardInterrupt for its own (its signal check turns it into a status that its start does not act on),
-    and the sweep then ran on as if nothing was pressed. The first Ctrl-C is noted and raised as soon as
-    ray.init returns; a second one is raised at once (if Ray takes that one too, the first still counts)."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield  # not ours to change (a thread, or SIGINT ignored or handled by the caller)
-        return
-    pressed = []
-
-    def note(signum: int, frame: Any) -> None:  # noqa: ARG001
-        pressed.append(signum)
-        if len(pressed) > 1:
-            raise KeyboardInterrupt
-
-    signal.signal(signal.SIGINT, note)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    if pressed:
-        raise KeyboardInterrupt
-
-
 def _memory_bytes() -> int:
     return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
@@ -262,12 +235,11 @@ class RayExecutor:
             os.environ[SESSION_ENV] = self.temp_dir
             self.watchdog = reaper.start(marker=self.temp_dir)  # Ray's processes die with the driver, even a SIGKILLed one
             try:
-                with _ctrl_c_after_start():
-                    ray.init(
-                        num_cpus=workers, _memory=memory, object_store_memory=OBJECT_STORE_BYTES,
-                        _temp_dir=self.temp_dir, _node_ip_address="127.0.0.1", include_dashboard=False,
-                        log_to_driver=False, configure_logging=False,
-                    )
+                ray.init(
+                    num_cpus=workers, _memory=memory, object_store_memory=OBJECT_STORE_BYTES,
+                    _temp_dir=self.temp_dir, _node_ip_address="127.0.0.1", include_dashboard=False,
+                    log_to_driver=False, configure_logging=False,
+                )
             except (ConnectionError, RuntimeError, ValueError, OSError) as exc:
                 self.shutdown()
                 raise UserError(f"cannot start the local Ray instance: {str(exc).splitlines()[0]}") from None
@@ -277,11 +249,10 @@ class RayExecutor:
         else:
             address = check_address(address)  # bounded: ray.init alone waits for ever on an address that never answers
             try:
-                with _ctrl_c_after_start():
-                    ray.init(address=address, log_to_driver=False, configure_logging=False)
+                ray.init(address=address, log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise UserError(f"cannot join the Ray cluster at {address}: {str(exc).splitlines()[0]}") from None
-            except KeyboardInterrupt:
+            except KeyboardInterrupt:  # Ctrl-C while joining: leave the cluster before the driver goes
                 self.shutdown()
                 raise
         if callable(sigterm):
