@@ -45,6 +45,7 @@ NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789
 SECTIONS = ("sweep", "agent", "grid", "variants", "execution", "presets")
 SWEEP_KEYS = ("name", "kind", "algorithm", "description", "default_preset")
 EXECUTION_KEYS = ("population_size", "max_trials", "emulator_episodes", "compile")
+DEFAULT_EMULATOR_EPISODES = 10  # a retention estimate for every model, at a few seconds per population
 VARIANT_KEYS = ("network", "sigma")
 RANGE_KEYS = ("start", "stop", "step")
 # how trials are packed never changes a result: tuning these keeps the sweep (and its results)
@@ -107,7 +108,8 @@ class Variant:
 class Execution:
     population_size: int = 64  # members per population (one Ray task); caps memory per task
     max_trials: int = DEFAULT_MAX_TRIALS
-    emulator_episodes: int = 0  # > 0: score every trained spiking member on the emulator with this many episodes
+    # every trained spiking member is scored on the emulator with this many episodes (0: not scored)
+    emulator_episodes: int = DEFAULT_EMULATOR_EPISODES
     compile: bool | str = "auto"  # torch.compile training: true, false, or "auto" (snnsweep.agents.compiling)
 
 

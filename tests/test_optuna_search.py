@@ -110,7 +110,7 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
 
     # 5. `results` shows the study
     shown = subprocess.run(_cli("results", STUDY, "--db", str(db)), env=env, capture_output=True, text=True, timeout=120)
-    assert shown.returncode == 0 and "best:" in shown.stdout and "pruned" in shown.stdout, shown.stderr
+    assert shown.returncode == 0 and "best trial" in shown.stdout and " pruned, " in shown.stdout, shown.stderr
 
     # 6. optuna-dashboard lists the study (loopback only)
     port = free_port()

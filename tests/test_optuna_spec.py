@@ -144,7 +144,6 @@ def test_multi_objective_turns_pruning_off() -> None:
         (["sweep.kind = \"grid\""], "kind \"optuna\""),
         (["optuna.seeds = [0, 0]"], "repeated seeds"),
         (["optuna.objectives = [\"spikes\"]"], "starting with \"return\""),
-        (["optuna.objectives = [\"return\", \"energy\"]"], "needs the emulator"),
         (["optuna.objectives = [\"return\", \"watts\"]"], "unknown objective 'watts'"),
         (["optuna.trials = 0"], "optuna.trials = 0 is out of range"),
         (["agent.sim_time = 5"], "decided per trial"),
@@ -157,6 +156,15 @@ def test_bad_specs_fail_with_one_clear_line(lines: list[str], message: str) -> N
     with pytest.raises(UserError) as err:
         parse_optuna_spec(with_lines(*lines), "optuna-test.toml")
     assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_energy_objective_needs_the_emulator() -> None:
+    """Scoring is on by default; an energy objective with scoring switched off is refused in one line."""
+    text = with_lines("optuna.objectives = [\"return\", \"energy\"]") + "\n[execution]\nemulator_episodes = 0\n"
+    with pytest.raises(UserError, match="needs the emulator") as err:
+        parse_optuna_spec(text, "optuna-test.toml")
+    assert "\n" not in str(err.value)
+    assert parse_optuna_spec(with_lines("optuna.objectives = [\"return\", \"energy\"]")).execution.emulator_episodes == 10
 
 
 def test_malformed_toml_and_unknown_study() -> None:

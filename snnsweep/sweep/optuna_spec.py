@@ -28,6 +28,7 @@ from snnsweep.errors import UserError, echo
 from snnsweep.spec import (
     apply_preset,
     read_toml,
+    DEFAULT_EMULATOR_EPISODES,
     Execution,
     SpecCommon,
     _check_agent,
@@ -248,7 +249,7 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
     ex_raw = _table(f"{where}: [execution]", doc.get("execution", {}))
     _check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
     execution = Execution(emulator_episodes=_setting(where, "execution", "emulator_episodes",
-                                                     ex_raw.get("emulator_episodes", 0)))
+                                                     ex_raw.get("emulator_episodes", DEFAULT_EMULATOR_EPISODES)))
     if "energy" in objectives and execution.emulator_episodes == 0:
         raise UserError(f"{where}: the energy objective needs the emulator: set execution.emulator_episodes > 0")
 
