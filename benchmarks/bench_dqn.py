@@ -95,9 +95,9 @@ class Row:
 
 
 def measure(variant: str, members: list[DQNMember], sim_time: int, steps: int, update_reps: int,
-            peak: float) -> Row:
+            peak: float, chunk: int) -> Row:
     dtype, compiled = VARIANTS[variant]
-    settings = DQNSettings(episodes=10**9, sim_time=sim_time, matmul_dtype=dtype, compile=compiled)
+    settings = DQNSettings(episodes=10**9, sim_time=sim_time, matmul_dtype=dtype, compile=compiled, member_chunk=chunk)
     pop = DQNPopulation(settings, members)
     t = time.perf_counter()
     while pop.updates[0] < 3:  # replay past one batch (the published start condition), first updates compiled
@@ -132,6 +132,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200, help="timed environment steps per measurement")
     ap.add_argument("--update-reps", type=int, default=10, help="timed updates per measurement")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1: as the published code runs)")
+    ap.add_argument("--chunk", type=int, default=DQNSettings.member_chunk,
+                    help="members per update call (DQNSettings.member_chunk; 0: the whole population at once)")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -149,11 +151,11 @@ def main() -> None:
         for T in times:
             # the one-by-one baseline: P = 1 populations, two different members, same run
             solo = [measure(variant, population_members(1, offset=k), T, args.steps, args.update_reps,
-                            peaks[(1, dtype)]) for k in (0, 13)]
+                            peaks[(1, dtype)], args.chunk) for k in (0, 13)]
             solo_rate = float(np.mean([r.env_steps_per_s for r in solo]))
             for P in sizes:
                 row = solo[0] if P == 1 else measure(variant, population_members(P), T, args.steps,
-                                                     args.update_reps, peaks[(P, dtype)])
+                                                     args.update_reps, peaks[(P, dtype)], args.chunk)
                 row.speedup_vs_one_by_one = row.env_steps_per_s / solo_rate
                 rows.append(row)
                 print(f"{variant:13s} P={P:4d} T={T:2d}  {row.env_steps_per_s:9.0f} env-steps/s "
