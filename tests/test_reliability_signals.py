@@ -75,22 +75,28 @@ parent = subprocess.run([sys.executable, "-c", "import subprocess, sys; "
                          "stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL).pid)"],
                         capture_output=True, text=True)
 open(pid_file, "w").write(parent.stdout)
-watchdog = reaper.start(marker=marker)
+watchdog = reaper.start(session_dir=marker)
 time.sleep(1.0)  # the watchdog looks at the driver's tree at least once
 os._exit(0)  # the driver dies without stopping it
 """
 
 
 def test_the_watchdog_takes_a_marked_ray_process_that_left_the_driver_tree(tmp_path):
+    """...and removes the instance's temp dir once its processes are dead (a double Ctrl-C can cut the
+    driver's own clean-up short: the folder was left in 1 of 8 runs of the test below)."""
     pid_file = tmp_path / "agent.pid"
-    marker = str(tmp_path / "snnsweep-ray-x")
-    subprocess.run([sys.executable, "-c", FAKE_DRIVER, marker, str(pid_file)], timeout=60, check=True)
+    marker = tmp_path / "snnsweep-ray-x"
+    (marker / "session_latest").mkdir(parents=True)
+    subprocess.run([sys.executable, "-c", FAKE_DRIVER, str(marker), str(pid_file)], timeout=60, check=True)
     agent = int(pid_file.read_text())
     try:
         deadline = time.monotonic() + 10
         while _alive({agent}) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert _alive({agent}) == [], "the orphaned agent outlived the driver"
+        while marker.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not marker.exists(), "the instance's temp dir was left behind"
     finally:
         if _alive({agent}):
             os.kill(agent, signal.SIGKILL)

@@ -233,7 +233,7 @@ class RayExecutor:
             # every process Ray starts inherits this mark, so the watchdog finds even those that left the
             # driver's process tree (an agent whose raylet died before the watchdog's next look)
             os.environ[SESSION_ENV] = self.temp_dir
-            self.watchdog = reaper.start(marker=self.temp_dir)  # Ray's processes die with the driver, even a SIGKILLed one
+            self.watchdog = reaper.start(session_dir=self.temp_dir)  # Ray's processes die with the driver, even a SIGKILLed one
             try:
                 ray.init(
                     num_cpus=workers, _memory=memory, object_store_memory=OBJECT_STORE_BYTES,

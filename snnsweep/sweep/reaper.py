@@ -10,24 +10,28 @@ Ctrl-C in the terminal reaches it too, and it must outlive the driver.
 A descendant can leave the tree before it is noted: after a double Ctrl-C during Ray's start, the
 raylet died and the agents it had just started were re-parented to init within the half second,
 and outlived the driver for 60-90 s. So the driver also marks every process Ray starts, through an
-environment variable they inherit (`--marker`: its value, the instance's own temp dir); at the end
-the watchdog kills the marked processes too, in rounds until none is left.
+environment variable they inherit (its value: the instance's own temp dir, `--session-dir`); at the
+end the watchdog kills the marked processes too, in rounds until none is left, and then removes that
+folder (a second Ctrl-C can cut the driver's own clean-up short).
 
-    python -m snnsweep.sweep.reaper <driver pid> [--marker VALUE]
+    python -m snnsweep.sweep.reaper <driver pid> [--session-dir DIR]
 """
 from __future__ import annotations
 
 import os
 import select
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 POLL_S = 0.5
 MARK_ENV = "SNNSWEEP_RAY_SESSION"  # set by snnsweep.sweep.executors.RayExecutor before Ray starts
 REAP_ROUNDS = 20  # at most; a round that finds nothing ends the reaping
 REAP_PAUSE_S = 0.1  # between rounds: a process that was starting a child when killed has left it by then
+SESSION_PREFIX = "snnsweep-ray-"  # the only folders the watchdog removes (RayExecutor's temp dirs)
 
 
 def _stat(pid: int) -> tuple[int, int] | None:
@@ -90,7 +94,7 @@ def reap(known: dict[int, int]) -> list[int]:
     return killed
 
 
-def main(driver: int, marker: str | None = None) -> None:
+def main(driver: int, session_dir: str | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     me = os.getpid()
     spare = {me, driver}  # a clean shutdown: the driver is alive and waits for us
@@ -101,17 +105,19 @@ def main(driver: int, marker: str | None = None) -> None:
         if ready and not os.read(sys.stdin.fileno(), 4096):
             break  # EOF: the driver closed the pipe or died
     for _ in range(REAP_ROUNDS):
-        found = {**known, **(marked(marker) if marker else {})}
+        found = {**known, **(marked(session_dir) if session_dir else {})}
         killed = reap({p: s for p, s in found.items() if p not in spare})
         known = {}
         if not killed:
             break
         time.sleep(REAP_PAUSE_S)
+    if session_dir and Path(session_dir).name.startswith(SESSION_PREFIX):
+        shutil.rmtree(session_dir, ignore_errors=True)
 
 
-def start(driver: int | None = None, marker: str | None = None) -> subprocess.Popen:
+def start(driver: int | None = None, session_dir: str | None = None) -> subprocess.Popen:
     """Start the watchdog for this process; close its stdin (stop()) after Ray has shut down."""
-    args = [str(driver or os.getpid())] + (["--marker", marker] if marker else [])
+    args = [str(driver or os.getpid())] + (["--session-dir", session_dir] if session_dir else [])
     return subprocess.Popen([sys.executable, "-m", "snnsweep.sweep.reaper", *args],
                             stdin=subprocess.PIPE, start_new_session=True)
 
@@ -128,4 +134,4 @@ def stop(proc: subprocess.Popen) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]), sys.argv[3] if len(sys.argv) > 3 and sys.argv[2] == "--marker" else None)
+    main(int(sys.argv[1]), sys.argv[3] if len(sys.argv) > 3 and sys.argv[2] == "--session-dir" else None)
