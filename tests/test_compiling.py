@@ -31,8 +31,8 @@ def test_member_chunks_count_every_member_once(count, size, pad):
     weight_per_row = torch.zeros(count)
     for rows, weight in chunks:
         assert rows.shape == weight.shape
-        if pad and size:
-            assert rows.numel() == size  # one shape for every call: one compiled graph
+        if pad and size:  # one shape for every call while the population fills a chunk; else just the members
+            assert rows.numel() == (size if count >= size else count)
         assert rows.max() < count
         weight_per_row.index_add_(0, rows, weight)
     assert weight_per_row.tolist() == [1.0] * count

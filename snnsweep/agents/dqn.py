@@ -186,17 +186,19 @@ def adam(params, lr: float) -> torch.optim.Adam:
 def member_chunks(count: int, size: int, pad: bool) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Rows of the working set per update call: (row index [C], loss weight [C]) per chunk.
 
-    Chunks hold `size` members (size 0: all of them at once). With `pad` every chunk has exactly
-    `size` rows, so a compiled update sees one shape for the whole training: the last chunk is
-    filled with rows other chunks already cover (or, below `size` members, repeats), weighted 0 so
-    each member's loss counts once.
+    Chunks hold `size` members (size 0: all of them at once). With `pad`, while at least `size`
+    members train every chunk has exactly `size` rows, so a compiled update keeps one shape: the
+    last chunk is filled with rows other chunks already cover, weighted 0 so each member's loss
+    counts once. Below `size` members the one chunk is just the members (padding would compute
+    rows nobody needs): the compiled update then recompiles once with a symbolic member axis
+    (torch's automatic dynamic shapes) and every smaller population reuses that graph.
     """
     size = count if size <= 0 else size
     chunks = []
     for start in range(0, count, size):
         rows = torch.arange(start, min(start + size, count))
         weight = torch.ones(rows.numel())
-        if pad and rows.numel() < size:
+        if pad and rows.numel() < size <= count:
             fill = torch.arange(size - rows.numel()) % count
             rows, weight = torch.cat([rows, fill]), torch.cat([weight, torch.zeros(fill.numel())])
         chunks.append((rows, weight))
