@@ -46,7 +46,7 @@ def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
         cells = []
         for c in frame.columns:
             v = r[c]
-            cells.append("n/a" if v is None or (isinstance(v, float) and pd.isna(v)) else
+            cells.append("n/a" if v is None or (not isinstance(v, (list, dict)) and pd.isna(v)) else
                          (formats[c].format(v) if c in formats else str(v)))
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join([head, rule, *rows])
@@ -97,8 +97,45 @@ def emulator_block(trials: pd.DataFrame) -> str:
                          "energy / inference, nJ (est.)": "{:.2f}", "ANN MACs, nJ (est.)": "{:.2f}"})
 
 
+def _share(t1: pd.DataFrame, sim_time: int, encoding: str) -> float | None:
+    row = t1[(t1["T"] == sim_time) & (t1["encoding"] == encoding)]
+    return None if row.empty else float(row["ours %"].iloc[0])
+
+
+def _verdict(ok: bool | None) -> str:
+    return "not measured yet" if ok is None else ("yes" if ok else "no")
+
+
+def claims_block(trials: pd.DataFrame) -> str:
+    """The paper's Table 1 claims, each with what our finished trials say (or that they cannot say yet)."""
+    t1 = table1(trials) if not trials.empty else pd.DataFrame(columns=["T", "encoding", "ours %"])
+    rows = []
+    one = {int(t): _share(t1, int(t), "one-neuron") for t in t1.loc[t1["encoding"] == "one-neuron", "T"]}
+    ts = sorted(one)
+    rising = None if len(ts) < 2 else all(one[a] < one[b] for a, b in zip(ts, ts[1:]))
+    rows.append(("one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)",
+                 ", ".join(f"T = {t}: {one[t]:.2f}%" for t in ts) or "n/a", _verdict(rising)))
+    both = [t for t in ts if _share(t1, t, "two-neuron") is not None]
+    above = None if not both else all(_share(t1, t, "two-neuron") > one[t] for t in both)
+    rows.append(("two-neuron above one-neuron at every T",
+                 ", ".join(f"T = {t}: {_share(t1, t, 'two-neuron'):.2f}% vs {one[t]:.2f}%" for t in both) or "n/a",
+                 _verdict(above)))
+    for t, paper in ((3, 30.74), (5, 48.19)):
+        ours = _share(t1, t, "two-neuron")
+        rows.append((f"two-neuron {paper:.2f}% at T = {t}", "n/a" if ours is None else f"{ours:.2f}%",
+                     "not measured yet" if ours is None else f"within {abs(ours - paper):.1f} points"))
+    two5, one10 = _share(t1, 5, "two-neuron"), _share(t1, 10, "one-neuron")
+    rows.append(("two-neuron at T = 5 above one-neuron at T = 10",
+                 "n/a" if None in (two5, one10) else f"{two5:.2f}% vs {one10:.2f}%",
+                 _verdict(None if None in (two5, one10) else two5 > one10)))
+    for t in ts:
+        paper = paper_values.table1(t, "one-neuron")
+        rows.append((f"one-neuron {paper:.2f}% at T = {t}", f"{one[t]:.2f}%", f"within {abs(one[t] - paper):.1f} points"))
+    return _md(pd.DataFrame(rows, columns=["paper's claim", "ours", "agrees"]), {})
+
+
 BLOCKS: dict[str, Callable[[pd.DataFrame], str]] = {
-    "grid-progress": progress_block, "table1": table1_block, "emulator": emulator_block,
+    "grid-progress": progress_block, "table1": table1_block, "claims": claims_block, "emulator": emulator_block,
 }
 
 

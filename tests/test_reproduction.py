@@ -46,3 +46,19 @@ def test_fill_rewrites_only_the_generated_blocks():
     assert out == "intro\n<!-- generated: table1 -->\nNo exported CartPole results yet.\n<!-- end: table1 -->\noutro\n"
     with pytest.raises(ValueError, match="unknown generated block"):
         reproduction.fill("<!-- generated: nope -->\nx\n<!-- end: nope -->", pd.DataFrame())
+
+
+def test_claims_say_yes_no_or_not_measured_from_the_data():
+    rows = []
+    for t, one_solved, two_solved in ((3, 1, 3), (5, 2, 1)):  # of 4 trials each: two-neuron above at T = 3 only
+        rows += [_trial(t, "one-neuron", i < one_solved, 196.0 if i < one_solved else 50.0) for i in range(4)]
+        rows += [_trial(t, "two-neuron", i < two_solved, 196.0 if i < two_solved else 50.0) for i in range(4)]
+    trials = pd.DataFrame(rows)
+    trials["solved"] = trials["solved"].astype("boolean")
+    block = reproduction.claims_block(trials)
+    lines = {line.split(" | ")[0].lstrip("| "): line for line in block.splitlines()[2:]}
+    assert lines["one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)"].endswith(
+        "| T = 3: 25.00%, T = 5: 50.00% | yes |")
+    assert lines["two-neuron above one-neuron at every T"].endswith("| no |")
+    assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | within 44.3 points |")
+    assert lines["two-neuron at T = 5 above one-neuron at T = 10"].endswith("| n/a | not measured yet |")
