@@ -26,6 +26,9 @@ from snnsweep.results.export import load_export
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "REPRODUCTION.md"
 EXPORTS = ROOT / "docs" / "reproduction"
+# the standard deviation, in points, of the share of 121 independent grid points that cross 195 when
+# the true share is 50% (binomial; smaller away from 50%): a difference within two of these is noise
+SHARE_SD_POINTS = 100 * (0.25 / 121) ** 0.5
 GRID_PREFIX = "cartpole-grid-reproduce"  # both halves of the grid: -reproduce (T = 3, 5), -reproduce-long (T = 7, 10)
 
 
@@ -102,6 +105,13 @@ def _share(t1: pd.DataFrame, sim_time: int, encoding: str) -> float | None:
     return None if row.empty else float(row["ours %"].iloc[0])
 
 
+def _distance(ours: float, paper: float) -> str:
+    """How far our share is from the paper's, against the sampling noise of one seed per grid point:
+    a binomial share of n = 121 points has a standard deviation of about 4.5 points near 50%."""
+    d = ours - paper
+    return f"{'yes' if abs(d) <= 2 * SHARE_SD_POINTS else 'no'}: {d:+.1f} points"
+
+
 def _verdict(ok: bool | None) -> str:
     return "not measured yet" if ok is None else ("yes" if ok else "no")
 
@@ -123,14 +133,14 @@ def claims_block(trials: pd.DataFrame) -> str:
     for t, paper in ((3, 30.74), (5, 48.19)):
         ours = _share(t1, t, "two-neuron")
         rows.append((f"two-neuron {paper:.2f}% at T = {t}", "n/a" if ours is None else f"{ours:.2f}%",
-                     "not measured yet" if ours is None else f"within {abs(ours - paper):.1f} points"))
+                     "not measured yet" if ours is None else _distance(ours, paper)))
     two5, one10 = _share(t1, 5, "two-neuron"), _share(t1, 10, "one-neuron")
     rows.append(("two-neuron at T = 5 above one-neuron at T = 10",
                  "n/a" if None in (two5, one10) else f"{two5:.2f}% vs {one10:.2f}%",
                  _verdict(None if None in (two5, one10) else two5 > one10)))
     for t in ts:
         paper = paper_values.table1(t, "one-neuron")
-        rows.append((f"one-neuron {paper:.2f}% at T = {t}", f"{one[t]:.2f}%", f"within {abs(one[t] - paper):.1f} points"))
+        rows.append((f"one-neuron {paper:.2f}% at T = {t}", f"{one[t]:.2f}%", _distance(one[t], paper)))
     return _md(pd.DataFrame(rows, columns=["paper's claim", "ours", "agrees"]), {})
 
 

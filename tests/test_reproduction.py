@@ -60,5 +60,6 @@ def test_claims_say_yes_no_or_not_measured_from_the_data():
     assert lines["one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)"].endswith(
         "| T = 3: 25.00%, T = 5: 50.00% | yes |")
     assert lines["two-neuron above one-neuron at every T"].endswith("| no |")
-    assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | within 44.3 points |")
+    assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | no: +44.3 points |")
+    assert lines["one-neuron 20.22% at T = 5"].endswith("| 50.00% | no: +29.8 points |")
     assert lines["two-neuron at T = 5 above one-neuron at T = 10"].endswith("| n/a | not measured yet |")
