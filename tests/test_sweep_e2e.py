@@ -189,8 +189,11 @@ def _interrupt_then_resume(tmp_path: Path, sig: int, resume_executor: str) -> No
     spec = tmp_path / "resume-test.toml"
     spec.write_text(RESUME_SPEC)
     db = tmp_path / "r.db"
+    # the driver starts with SIGINT's default action: a background job (`pytest &`, a CI step) runs with
+    # SIGINT ignored, and a Python child inheriting that would ignore the test's Ctrl-C
     proc = subprocess.Popen(_cli(tmp_path, "grid", str(spec), "--workers", "2"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 150
         while _statuses(db).get("completed", 0) < 1:
