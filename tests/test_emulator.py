@@ -16,7 +16,7 @@ from snnsweep.agents.common import state_dict_bytes
 
 
 def test_worked_check_of_the_spec():
-    """LOIHI_FIXED_POINT.md "Worked check": S = 64, alpha = beta = 0.5, theta = 1."""
+    """The worked check of docs/EMULATOR.md: S = 64, alpha = beta = 0.5, theta = 1."""
     w = np.array([[0.5, -0.3], [1.2, 0.05]])  # [out, in], as written in the spec
     w_int, clipped = quantise_weights(w, 64.0, 254)
     assert w_int.tolist() == [[32, -20], [76, 4]] and clipped == 0

@@ -42,7 +42,7 @@ def cases() -> list[dict]:
     rng = np.random.default_rng(20261214)
     out: list[dict] = []
 
-    # The spec's worked check (LOIHI_FIXED_POINT.md): S = 64, alpha = beta = 0.5, theta = 1.
+    # The worked check of docs/EMULATOR.md: S = 64, alpha = beta = 0.5, theta = 1.
     out.append({
         "name": "worked_check",
         "steps": 5,

@@ -1,6 +1,6 @@
 """Float spiking network -> the integers a Loihi-style chip holds, and what that quantisation lost.
 
-Mapping (LOIHI_FIXED_POINT.md, "Mapping a trained float model"), per layer l with its own
+Mapping (docs/EMULATOR.md, "Conversion"), per layer l with its own
 power-of-two weight scale S_l (largest S with S * max|W_l| <= 254):
 
     w_int = 2 * round(W * S / 2), clipped to [-256, 254]   (8-bit mixed-sign mantissas are even)

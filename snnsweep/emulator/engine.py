@@ -1,6 +1,6 @@
 """Integer LIF and Dense arithmetic of a Loihi-style chip, batched over many inferences at once.
 
-This module owns the fixed-point arithmetic of `../shared/LOIHI_FIXED_POINT.md`, which is what
+This module owns the fixed-point arithmetic of docs/EMULATOR.md ("The arithmetic"), which is what
 Lava 0.10.0's bit-accurate models compute (`PyLifModelBitAcc`, `PyDenseModelBitAcc`, tag
 "fixed_pt"); tests/test_emulator_lava.py checks it against vectors recorded with Lava. Two
 generalisations of Lava's LIF: du, dv and vth are per-neuron vectors (randomised networks), and a
