@@ -10,8 +10,8 @@ wall time, env-steps, compile time, emulator scoring time and per-population tim
 The projection: every paper population is 121 members; its time is its compile time plus
 121 x (env-steps per member at 1,000 episodes) / (the population's measured env-steps/s), and the
 16 populations are scheduled longest first on the machine's cores, as the driver does. Env-steps
-per member at 1,000 episodes come from a finished full-size run when one is given (`--paper-steps`,
-a CSV with sim_time, encoding, env_steps per trial, e.g. docs/reproduction/cartpole-grid.csv), else
+per member at 1,000 episodes come from a finished full-size run when one is given (`--paper-steps`: an export such as
+docs/reproduction/cartpole-grid-reproduce.csv.gz, or a CSV with sim_time, encoding, env_steps), else
 from the default below; simulation times without data are interpolated linearly.
 
     .venv/bin/python benchmarks/bench_grid.py                       # plane 11 x 11, 30 episodes
@@ -111,7 +111,13 @@ def paper_steps(path: str | None) -> tuple[dict[tuple[int, str], float], str]:
     """Mean env-steps per member at 1,000 episodes per (T, encoding), and where the numbers come from."""
     if not path:
         return {(t, e): DEFAULT_PAPER_STEPS for t in TIMES for e in ENCODINGS}, f"default {DEFAULT_PAPER_STEPS:,}"
-    df = pd.read_csv(path)
+    if path.endswith(".csv.gz"):  # a `snnsweep export` of a finished full-size run
+        from snnsweep.results.export import load_export
+
+        df = load_export(path)
+        df = df[df["status"] == "completed"]
+    else:
+        df = pd.read_csv(path)
     df = df[df["env_steps"].notna()]
     means = df.groupby(["sim_time", "encoding"])["env_steps"].mean()
     out = {}
@@ -122,7 +128,7 @@ def paper_steps(path: str | None) -> tuple[dict[tuple[int, str], float], str]:
         ts = sorted(known)
         for t in TIMES:
             out[(t, e)] = float(np.interp(t, ts, [known[k] for k in ts]))
-    return out, f"{path} (measured at T = {sorted({int(t) for t, _ in means.index})}, others interpolated)"
+    return out, f"{path} (measured at T = {sorted({int(t) for t, _ in means.index})}, others interpolated, held flat past the measured range)"
 
 
 def longest_first(durations: list[float], workers: int) -> float:
