@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import json
 import os
 import random
@@ -293,7 +294,7 @@ def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tm
     import optuna
 
     from snnsweep.dashboards import render_sweep
-    from snnsweep.sweep import commands
+    from snnsweep.dashboards.text import show_results
 
     d = life["dir"]
     db = d / "r.db"
@@ -307,7 +308,7 @@ def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tm
         while proc.poll() is None:
             try:
                 run_query(str(db), "SELECT status, count(*) AS n FROM snn_trials GROUP BY status")
-                commands.show_results(LIFE, str(db), 3)
+                show_results(LIFE, str(db), 3, stream=io.StringIO())
                 render_sweep(str(db), LIFE, tmp_path / "dash")
                 rounds[0] += 1
                 time.sleep(0.5)  # leave the driver some CPU on a 2-core machine

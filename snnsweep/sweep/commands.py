@@ -186,30 +186,6 @@ def list_sweeps(db: str | None) -> int:
     return 0
 
 
-def show_results(sweep: str, db: str | None, top: int) -> int:
-    from snnsweep.results import best_configurations, crossing_counts, emulator_summary, load_trials, variant_summary
-    from snnsweep.sweep.optuna_commands import is_optuna_sweep, show_optuna_results
-
-    if is_optuna_sweep(sweep, db):  # the study's view: best trial, trials by value, linked trial ids
-        return show_optuna_results(sweep, db, top)
-    trials = load_trials(db, sweep)
-    counts = trials["status"].value_counts().to_dict()
-    out.print(f"sweep {sweep}: {len(trials)} trials, " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
-    best = best_configurations(trials, top)
-    if best.empty:
-        out.print("no completed trials yet")
-        return 0
-    print_frame(best, f"best configurations (top {top})")
-    if (trials["network"] == "snn").any() and trials["variant"].nunique() == 1:  # a membrane grid
-        print_frame(crossing_counts(trials), "reward threshold crossings per simulation time and encoding (Table 1)")
-    if trials["variant"].nunique() > 1:
-        print_frame(variant_summary(trials), "per variant (mean over seeds)")
-    emulated = emulator_summary(trials)
-    if not emulated.empty:
-        print_frame(emulated, "neuromorphic emulator: float vs emulated return, retention, energy per inference (estimates)")
-    return 0
-
-
 def query(sql: str, db: str | None, fmt: str, limit: int | None = None) -> int:
     """Print one read-only statement's result. CSV and JSON are written row by row as the database sends them
     (memory stays bounded however large the result); the table shows the first `limit` rows, then says how

@@ -151,32 +151,6 @@ def print_outcome(outcome: Any, spec: Any) -> None:
         out.print(table)
 
 
-def show_optuna_results(sweep: str, db: str | None, top: int) -> int:
-    """`snnsweep results <optuna sweep>`: the study's trials, best first, with our trial ids."""
-    from snnsweep.results import connect_readonly, resolve_url
-    from snnsweep.sweep.optuna_search import load_study, spec_of_sweep, summarize_study
-
-    engine = connect_readonly(db)
-    try:
-        spec = spec_of_sweep(engine, sweep)
-    finally:
-        engine.dispose()
-    url = resolve_url(db)
-    study = load_study(url, sweep)
-    outcome = summarize_study(study, spec, sweep, url, 0, None)
-    print_outcome(outcome, spec)
-    frame = study_frame(study, spec)
-    if frame:
-        table = Table(title=f"trials by {spec.objectives[0]} (top {top})", title_justify="left")
-        for col in frame[0]:
-            table.add_column(col, justify="left" if col in ("state", "encoding", "snn trial ids") else "right")
-        for row in frame[:top]:
-            table.add_row(*(_fmt(v) for v in row.values()))
-        out.print(table)
-    out.print(f"study: {sweep} in {url}  (optuna-dashboard {_hint([url])})")
-    return 0
-
-
 def study_frame(study: Any, spec: Any) -> list[dict[str, Any]]:
     """Finished trials as rows, best first (pruned trials by their last intermediate value)."""
     from optuna.trial import TrialState
