@@ -19,7 +19,6 @@ from typing import TYPE_CHECKING, Any, Callable
 if TYPE_CHECKING:
     import torch
 
-COMPILE_MODES = ("auto", True, False)
 CACHE_ENV = "TORCHINDUCTOR_CACHE_DIR"  # inductor's FX-graph and autograd caches live here
 CACHE_FOLDER = "compile-cache"
 
