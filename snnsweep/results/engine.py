@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import sqlite3
+import time
 from pathlib import Path
 from typing import Callable
 
@@ -123,10 +124,27 @@ def connect(db: str | None = None, create: bool = True) -> Engine:
         if sqlite and create:
             # WAL (readers never wait for the writer) is a property of the file: set it only after the
             # version check, so that a database from a newer snnsweep, or a reader, changes nothing
-            with engine.connect() as conn:
-                conn.exec_driver_sql("PRAGMA journal_mode = WAL")
+            _switch_to_wal(engine)
 
     return _checked(engine, url, check)
+
+
+def _switch_to_wal(engine: Engine) -> None:
+    """PRAGMA journal_mode = WAL, retried while another connection holds the file.
+
+    The switch needs the file to itself, and SQLite answers "database is locked" at once rather than
+    waiting out the busy timeout, so drivers opening a fresh database together retry it here.
+    """
+    deadline = time.monotonic() + BUSY_TIMEOUT_MS / 1000
+    while True:
+        try:
+            with engine.connect() as conn:
+                conn.exec_driver_sql("PRAGMA journal_mode = WAL")
+            return
+        except OperationalError as exc:
+            if "locked" not in str(exc.orig) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
 
 
 def connect_readonly(db: str | None = None) -> Engine:
@@ -170,8 +188,21 @@ def check_version(conn) -> None:  # noqa: ANN001
         )
 
 
+def lock_for_writing(conn) -> None:  # noqa: ANN001
+    """On SQLite, take the write lock at the transaction's start (BEGIN IMMEDIATE).
+
+    A deferred transaction that reads and then writes upgrades its lock; when another connection
+    writes at the same moment SQLite answers "database is locked" at once, without waiting out the
+    busy timeout (waiting could deadlock). Transactions that read before they write start with this.
+    """
+    if conn.dialect.name == "sqlite":
+        conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+
 def check_schema(engine: Engine, create: bool = True) -> None:
     with engine.begin() as conn:
+        if create:
+            lock_for_writing(conn)
         check_version(conn)
         if create:
             for table in SNN_TABLES:

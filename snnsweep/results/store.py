@@ -29,6 +29,7 @@ from snnsweep import __version__
 from snnsweep.errors import UserError, echo
 from snnsweep.files import write_atomic
 from snnsweep.results.schema import Artifact, EmulatorScore, Sweep, Trial, utcnow
+from snnsweep.results.engine import lock_for_writing
 
 STALE_HEARTBEAT_S = 120  # a driver on another host that has not written for this long is presumed dead
 FAULT_PAUSE_ENV = "SNNSWEEP_FAULT_PAUSE_IN_WRITE"
@@ -88,6 +89,7 @@ def _create_or_verify(
     spec_json: dict[str, Any], spec_hash: str, trials: Sequence[dict[str, Any]],
 ) -> int:
     with Session(engine) as s, s.begin():
+        lock_for_writing(s.connection())
         existing = s.scalars(select(Sweep).where(Sweep.name == name)).one_or_none()
         if existing is not None:
             if existing.spec_hash != spec_hash:
