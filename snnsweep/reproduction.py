@@ -14,12 +14,14 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import pandas as pd
 
-from snnsweep.dashboards import paper_values
+from snnsweep.dashboards import paper_values, stats
 from snnsweep.results import crossing_counts, emulator_summary
 from snnsweep.results.export import load_export
 
@@ -30,14 +32,34 @@ EXPORTS = ROOT / "docs" / "reproduction"
 # the true share is 50% (binomial; smaller away from 50%): a difference within two of these is noise
 SHARE_SD_POINTS = 100 * (0.25 / 121) ** 0.5
 GRID_PREFIX = "cartpole-grid-reproduce"  # both halves of the grid: -reproduce (T = 3, 5), -reproduce-long (T = 7, 10)
+TD3_PREFIX = "td3-pendulum-reproduce"  # the Pendulum comparison (Fig. 5, Tables 3 and 4)
+# the ANN "has plateaued" from the first evaluation after which its seed-mean never falls below
+# its final level (mean of the last three evaluations) by more than this share of its total gain
+PLATEAU_SHARE = 0.1
+
+
+@dataclass
+class Exports:
+    """The exported trials the document is computed from: the CartPole grid and the TD3 comparison."""
+
+    grid: pd.DataFrame
+    td3: pd.DataFrame
+
+
+def _load(prefix: str, folder: Path) -> pd.DataFrame:
+    files = sorted(folder.glob(f"{prefix}*.csv.gz"))
+    if not files:
+        return pd.DataFrame()
+    return pd.concat([load_export(f) for f in files], ignore_index=True)
 
 
 def load_grid(folder: Path = EXPORTS) -> pd.DataFrame:
     """Every trial of the exported CartPole reproduction sweeps, one frame."""
-    files = sorted(folder.glob(f"{GRID_PREFIX}*.csv.gz"))
-    if not files:
-        return pd.DataFrame()
-    return pd.concat([load_export(f) for f in files], ignore_index=True)
+    return _load(GRID_PREFIX, folder)
+
+
+def load_exports(folder: Path = EXPORTS) -> Exports:
+    return Exports(grid=_load(GRID_PREFIX, folder), td3=_load(TD3_PREFIX, folder))
 
 
 def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
@@ -144,35 +166,153 @@ def claims_block(trials: pd.DataFrame) -> str:
     return _md(pd.DataFrame(rows, columns=["paper's claim", "ours", "agrees"]), {})
 
 
-BLOCKS: dict[str, Callable[[pd.DataFrame], str]] = {
-    "grid-progress": progress_block, "table1": table1_block, "claims": claims_block, "emulator": emulator_block,
+NO_TD3 = "No exported TD3 results yet."
+
+
+def _mean_curve(rows: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The seed-mean evaluation curve of `rows` over the steps every seed evaluated at."""
+    curves = [stats.eval_curve(e) for e in rows["extra"]]
+    curves = [(np.asarray(x), np.asarray(y)) for x, y in curves if len(x)]
+    if not curves:
+        return np.array([]), np.array([])
+    n = min(len(x) for x, _ in curves)
+    return curves[0][0][:n], np.mean([y[:n] for _, y in curves], axis=0)
+
+
+def plateau_step(steps: np.ndarray, curve: np.ndarray) -> float | None:
+    """The first evaluation step from which the curve stays within PLATEAU_SHARE of its total gain below its
+    final level (mean of the last three evaluations); None for a curve too short to say."""
+    if len(curve) < 4:
+        return None
+    final = float(np.mean(curve[-3:]))
+    floor = final - PLATEAU_SHARE * abs(final - float(curve[0]))
+    above = curve >= floor
+    for k in range(len(curve)):
+        if above[k:].all():
+            return float(steps[k])
+    return None
+
+
+def td3_runs(td3: pd.DataFrame) -> pd.DataFrame:
+    """Per variant: seeds, steps, the 100-episode final evaluation over seeds, and where the curve plateaus."""
+    rows = []
+    for variant, g in td3.groupby("variant", sort=False):
+        done = g[g["status"] == "completed"]
+        steps, curve = _mean_curve(done)
+        rows.append({"variant": variant, "seeds": len(g), "completed": len(done),
+                     "steps per seed": done["budget"].max() if len(done) else None,
+                     "final evaluation (mean)": done["metric"].mean(), "(sd over seeds)": done["metric"].std(ddof=1),
+                     "best seed": done["metric"].max(), "worst seed": done["metric"].min(),
+                     "plateau from step": plateau_step(steps, curve)})
+    return pd.DataFrame(rows)
+
+
+def td3_runs_block(exports: Exports) -> str:
+    if exports.td3.empty:
+        return NO_TD3
+    return _md(td3_runs(exports.td3), {"seeds": "{:d}", "completed": "{:d}", "steps per seed": "{:,.0f}",
+                                       "final evaluation (mean)": "{:.1f}", "(sd over seeds)": "{:.1f}",
+                                       "best seed": "{:.1f}", "worst seed": "{:.1f}", "plateau from step": "{:,.0f}"})
+
+
+def _p(p: float) -> str:
+    return "n/a" if pd.isna(p) else (f"{p:.2g}" if p >= 1e-4 else "< 0.0001")
+
+
+def table3_block(exports: Exports) -> str:
+    """Table 3 two ways: the paper's test (training episodes paired) and the test over seeds (final evaluations)."""
+    if exports.td3.empty:
+        return NO_TD3
+    rows = []
+    for r in stats.paired_training_ttest(exports.td3):
+        paper = paper_values.table3_t(r.env_id)
+        rows.append((f"{r.env_id}: paper's test, training episode k of uniform vs k of random (seed means)",
+                     f"{r.n_pairs} episodes", "n/a" if r.reason else f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
+                     r.reason or f"t = {r.t:.2f}, p = {_p(r.p)}", "n/a",
+                     "n/a" if paper is None else f"t = {paper:.2f}, p < {paper_values.TABLE3_P_BELOW:g}"))
+    for r in stats.paired_seed_test(exports.td3):
+        rows.append((f"{r.env_id}: seeds paired, 100-episode final evaluation of uniform vs random",
+                     f"{r.n_pairs} seeds", f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
+                     f"t = {r.t:.2f}, p = {_p(r.p)}; Wilcoxon p = {_p(r.wilcoxon_p)}", f"{r.d_z:+.2f}", "not reported"))
+    return _md(pd.DataFrame(rows, columns=["test", "pairs", "mean return (uniform vs random)", "ours", "effect d_z",
+                                           "paper"]), {})
+
+
+def table4_block(exports: Exports) -> str:
+    if exports.td3.empty:
+        return NO_TD3
+    f = stats.firing_rate_table(exports.td3)
+    rows = []
+    for _, r in f.iterrows():
+        paper = paper_values.table4(r["env_id"]) or (None, None)
+        rows.append({"environment": r["env_id"], "variant": r["variant"], "seeds": int(r["n"]),
+                     "layer 1 ours %": 100 * r["l1_mean"], "layer 1 paper %": paper[0],
+                     "layer 2 ours %": 100 * r["l2_mean"], "layer 2 paper %": paper[1]})
+    return _md(pd.DataFrame(rows), {"seeds": "{:d}", "layer 1 ours %": "{:.2f}", "layer 1 paper %": "{:.2f}",
+                                    "layer 2 ours %": "{:.2f}", "layer 2 paper %": "{:.2f}"})
+
+
+def td3_emulator_block(exports: Exports) -> str:
+    """The emulator's score of every spiking actor, per variant."""
+    scored = exports.td3[exports.td3["emulator"].notna()] if not exports.td3.empty else pd.DataFrame()
+    if scored.empty:
+        return "No emulator scores in the TD3 exports yet."
+    rows = []
+    for variant, g in scored.groupby("variant", sort=False):
+        e = pd.DataFrame(list(g["emulator"]))
+        rows.append({"variant": variant, "models": len(g), "float return": e["float_return_mean"].mean(),
+                     "emulated return": e["emulated_return_mean"].mean(),
+                     "retention (mean)": g["emulator_retention"].mean(), "retention (min)": g["emulator_retention"].min(),
+                     "energy / inference, nJ (est.)": e["energy_total_nj"].mean(),
+                     "ANN MACs, nJ (est.)": e["energy_ann_nj"].mean()})
+    return _md(pd.DataFrame(rows), {"models": "{:d}", "float return": "{:.1f}", "emulated return": "{:.1f}",
+                                    "retention (mean)": "{:.3f}", "retention (min)": "{:.3f}",
+                                    "energy / inference, nJ (est.)": "{:.0f}", "ANN MACs, nJ (est.)": "{:.0f}"})
+
+
+def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
+    return lambda exports: block(exports.grid)
+
+
+BLOCKS: dict[str, Callable[[Exports], str]] = {
+    "grid-progress": _on_grid(progress_block), "table1": _on_grid(table1_block), "claims": _on_grid(claims_block),
+    "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
+    "table4": table4_block, "td3-emulator": td3_emulator_block,
 }
 
 
-def fill(document: str, trials: pd.DataFrame) -> str:
-    """The document with every generated block recomputed from `trials`."""
+def fill(document: str, exports: Exports) -> str:
+    """The document with every generated block recomputed from the exports."""
     def replace(match: re.Match[str]) -> str:
         name = match.group(1)
         if name not in BLOCKS:
             raise ValueError(f"unknown generated block {name!r}")
-        return f"<!-- generated: {name} -->\n{BLOCKS[name](trials)}\n<!-- end: {name} -->"
+        return f"<!-- generated: {name} -->\n{BLOCKS[name](exports)}\n<!-- end: {name} -->"
 
     return re.sub(r"<!-- generated: ([\w-]+) -->\n.*?<!-- end: \1 -->", replace, document, flags=re.S)
 
 
-def figures(trials: pd.DataFrame, folder: Path, browser: str | None = None) -> list[Path]:
-    """Fig. 3 (surfaces per T), Fig. 4 and Table 1 against the paper, as PNG files made by snnsweep's own figures."""
+def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[Path]:
+    """Fig. 3 (surfaces per T), Fig. 4, Table 1 against the paper and Fig. 5, as PNG files made by snnsweep's
+    own figures."""
     from snnsweep.dashboards.grid import mean_reward_vs_sim_time, reward_surfaces
     from snnsweep.dashboards.images import write_figure
     from snnsweep.dashboards.study import table1_vs_paper_figure
+    from snnsweep.dashboards.td3 import learning_curves, training_curves
 
     folder.mkdir(parents=True, exist_ok=True)
     made = []
-    wanted = {"fig4-mean-reward.png": mean_reward_vs_sim_time(trials),
-              "table1-vs-paper.png": table1_vs_paper_figure(trials)}
-    for t in sorted(trials["sim_time"].dropna().unique()):
-        wanted[f"fig3-surfaces-T{int(t)}.png"] = reward_surfaces(trials[trials["sim_time"] == t],
-                                                                 solved_level=paper_values.TABLE1_THRESHOLD)
+    wanted = {}
+    trials = exports.grid
+    if not trials.empty:
+        wanted = {"fig4-mean-reward.png": mean_reward_vs_sim_time(trials),
+                  "table1-vs-paper.png": table1_vs_paper_figure(trials)}
+        for t in sorted(trials["sim_time"].dropna().unique()):
+            wanted[f"fig3-surfaces-T{int(t)}.png"] = reward_surfaces(trials[trials["sim_time"] == t],
+                                                                     solved_level=paper_values.TABLE1_THRESHOLD)
+    for env in sorted(exports.td3["env_id"].dropna().unique()) if not exports.td3.empty else []:
+        wanted[f"fig5-{env}.png"] = learning_curves(exports.td3, env)
+        wanted[f"training-{env}.png"] = training_curves(exports.td3, env)
     for name, fig in wanted.items():
         if fig is not None:
             made.append(write_figure(fig, folder / name, browser=browser))
@@ -185,9 +325,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-figures", action="store_true", help="leave the PNG files alone")
     ap.add_argument("--browser", help="Chromium for the figures (default: chromium on PATH)")
     args = ap.parse_args(argv)
-    trials = load_grid()
+    exports = load_exports()
     document = DOC.read_text()
-    updated = fill(document, trials)
+    updated = fill(document, exports)
     if args.check:
         if updated != document:
             print(f"{DOC} differs from what the exports in {EXPORTS} give: run python -m snnsweep.reproduction",
@@ -195,8 +335,8 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         return 0
     DOC.write_text(updated)
-    if not args.no_figures and not trials.empty:
-        for path in figures(trials, EXPORTS / "figures", args.browser):
+    if not args.no_figures:
+        for path in figures(exports, EXPORTS / "figures", args.browser):
             print(f"wrote {path}")
     return 0
 

@@ -1,17 +1,21 @@
 """docs/REPRODUCTION.md's numbers are the exports' numbers: regenerating its tables changes nothing."""
 from __future__ import annotations
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from snnsweep import reproduction
-from snnsweep.dashboards import paper_values
+from snnsweep.dashboards import paper_values, stats
+
+
+NONE = reproduction.Exports(pd.DataFrame(), pd.DataFrame())
 
 
 def test_document_matches_the_exports():
     document = reproduction.DOC.read_text()
-    trials = reproduction.load_grid()
-    assert reproduction.fill(document, trials) == document, "run: python -m snnsweep.reproduction"
+    exports = reproduction.load_exports()
+    assert reproduction.fill(document, exports) == document, "run: python -m snnsweep.reproduction"
     for name in reproduction.BLOCKS:  # every generated table is in the document
         assert f"<!-- generated: {name} -->" in document
 
@@ -42,10 +46,10 @@ def test_table1_counts_the_plane_against_the_paper():
 
 def test_fill_rewrites_only_the_generated_blocks():
     doc = "intro\n<!-- generated: table1 -->\nstale\n<!-- end: table1 -->\noutro\n"
-    out = reproduction.fill(doc, pd.DataFrame())
+    out = reproduction.fill(doc, NONE)
     assert out == "intro\n<!-- generated: table1 -->\nNo exported CartPole results yet.\n<!-- end: table1 -->\noutro\n"
     with pytest.raises(ValueError, match="unknown generated block"):
-        reproduction.fill("<!-- generated: nope -->\nx\n<!-- end: nope -->", pd.DataFrame())
+        reproduction.fill("<!-- generated: nope -->\nx\n<!-- end: nope -->", NONE)
 
 
 def test_claims_say_yes_no_or_not_measured_from_the_data():
@@ -63,3 +67,55 @@ def test_claims_say_yes_no_or_not_measured_from_the_data():
     assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | no: +44.3 points |")
     assert lines["one-neuron 20.22% at T = 5"].endswith("| 50.00% | no: +29.8 points |")
     assert lines["two-neuron at T = 5 above one-neuron at T = 10"].endswith("| n/a | not measured yet |")
+
+
+def _td3(variant: str, seed: int, metric: float, curve: list[float], l1: float = 0.05, l2: float = 0.1) -> dict:
+    return {"env_id": "Pendulum-v1", "variant": variant, "network": "ann" if variant == "ann" else "snn",
+            "seed": seed, "status": "completed", "metric": metric, "budget": 1000 * len(curve),
+            "extra": {"eval_curve": [[1000 * (k + 1), v] for k, v in enumerate(curve)]},
+            "returns": [metric - 10.0 * k + (k % 2) * len(variant) for k in range(4)], "firing_rate_l1": l1, "firing_rate_l2": l2,
+            "trial_id": seed, "emulator": None, "emulator_retention": None}
+
+
+def test_plateau_is_where_the_mean_curve_stays_near_its_final_level():
+    steps = np.array([1, 2, 3, 4, 5, 6, 7], float)
+    # gain from -1300 to -150 (final: mean of the last three); the floor is 10% of 1150 below -150
+    curve = np.array([-1300, -900, -300, -200, -150, -140, -160], float)
+    assert reproduction.plateau_step(steps, curve) == 4.0  # -300 lies below the floor, -150 - 115 = -265
+    curve[2] = -250  # now within the band from step 3 on
+    assert reproduction.plateau_step(steps, curve) == 3.0
+    curve[5] = -400  # a late dip moves the plateau after it
+    assert reproduction.plateau_step(steps, curve) == 7.0
+    assert reproduction.plateau_step(steps[:3], curve[:3]) is None
+
+
+def test_seed_paired_test_pairs_final_evaluations_by_seed():
+    uniform = [-300.0, -250.0, -400.0, -200.0, -350.0]
+    random = [-200.0, -240.0, -300.0, -150.0, -330.0]
+    rows = [_td3("snn-uniform", k, v, [v]) for k, v in enumerate(uniform)]
+    rows += [_td3("snn-random", k, v, [v]) for k, v in enumerate(random)]
+    rows.append(_td3("snn-random", 9, 0.0, [0.0]))  # a seed without a partner is left out
+    (r,) = stats.paired_seed_test(pd.DataFrame(rows))
+    diff = np.subtract(uniform, random)
+    assert r.n_pairs == 5
+    assert r.mean_diff == pytest.approx(diff.mean())
+    assert r.d_z == pytest.approx(diff.mean() / diff.std(ddof=1))
+    assert r.t == pytest.approx(diff.mean() / (diff.std(ddof=1) / np.sqrt(5)))
+    assert r.wilcoxon_p == pytest.approx(0.0625)  # all five differences negative: the smallest exact p with 5 pairs
+
+
+def test_td3_blocks_come_from_the_trials():
+    rows = [_td3("ann", k, -150.0 - k, [-1200.0, -400.0, -160.0, -150.0, -150.0 - k]) for k in range(2)]
+    rows += [_td3("snn-uniform", k, -300.0 - 10 * k, [-1200.0, -800.0, -500.0, -300.0], l1=0.02, l2=0.2)
+             for k in range(2)]
+    rows += [_td3("snn-random", k, -250.0 - 20 * k, [-1200.0, -700.0, -400.0, -250.0]) for k in range(2)]
+    exports = reproduction.Exports(pd.DataFrame(), pd.DataFrame(rows))
+    runs = reproduction.td3_runs(exports.td3).set_index("variant")
+    assert runs.loc["ann", "final evaluation (mean)"] == pytest.approx(-150.5)
+    assert runs.loc["ann", "plateau from step"] == 3000.0
+    assert runs.loc["snn-uniform", "worst seed"] == -310.0
+    t4 = reproduction.table4_block(exports)
+    assert "| Pendulum-v1 | snn-uniform | 2 | 2.00 | 3.12 | 20.00 | 12.86 |" in t4
+    t3 = reproduction.table3_block(exports)
+    assert "2 seeds" in t3 and "-305.0 vs -260.0" in t3
+    assert reproduction.td3_runs_block(reproduction.Exports(pd.DataFrame(), pd.DataFrame())) == reproduction.NO_TD3

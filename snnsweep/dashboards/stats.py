@@ -217,6 +217,48 @@ def paired_training_ttest(trials: pd.DataFrame, a: str = "snn-uniform", b: str =
     return out
 
 
+@dataclass
+class SeedPairedTest:
+    """Variant a vs variant b on their final evaluations, paired by seed (the test a reviewer accepts:
+    one number per independent run, not hundreds of correlated episodes of the same runs)."""
+
+    env_id: str
+    a: str
+    b: str
+    n_pairs: int
+    mean_a: float
+    mean_b: float
+    mean_diff: float  # a - b, over the paired seeds
+    sd_diff: float
+    t: float  # paired t statistic, n_pairs - 1 degrees of freedom
+    p: float  # two-sided
+    d_z: float  # effect size: mean difference over the standard deviation of the differences
+    wilcoxon_p: float  # exact two-sided signed-rank p (with 5 pairs it cannot go below 0.0625)
+
+
+def paired_seed_test(trials: pd.DataFrame, a: str = "snn-uniform", b: str = "snn-random") -> list[SeedPairedTest]:
+    """Per environment: the final-evaluation `metric` of `a` and `b`, paired by seed (seeds both completed)."""
+    from scipy import stats as sps
+
+    out = []
+    done = trials[(trials["status"] == "completed") & trials["metric"].notna()]
+    for env_id, g in done[done["variant"].isin((a, b))].groupby("env_id", sort=True):
+        ma = g[g["variant"] == a].set_index("seed")["metric"]
+        mb = g[g["variant"] == b].set_index("seed")["metric"]
+        seeds = sorted(set(ma.index) & set(mb.index))
+        if len(seeds) < 2:
+            continue
+        xa, xb = ma.loc[seeds].to_numpy(float), mb.loc[seeds].to_numpy(float)
+        diff = xa - xb
+        sd = float(diff.std(ddof=1))
+        t = sps.ttest_rel(xa, xb)
+        w = sps.wilcoxon(xa, xb) if np.any(diff != 0) else None
+        out.append(SeedPairedTest(str(env_id), a, b, len(seeds), float(xa.mean()), float(xb.mean()), float(diff.mean()),
+                                  sd, float(t.statistic), float(t.pvalue), float(diff.mean() / sd) if sd > 0 else np.nan,
+                                  float(w.pvalue) if w is not None else 1.0))
+    return out
+
+
 def firing_rate_table(trials: pd.DataFrame) -> pd.DataFrame:
     """Table 4: mean firing rate per env, variant and hidden layer over completed spiking trials (fractions).
 
