@@ -90,6 +90,7 @@ class LoopbackProbe:
 
     def __init__(self) -> None:
         self.checked, self.bad, self.updates = 0, [], 0
+        self.worker_nice: dict[int, int] = {}  # Ray worker pid -> its niceness (Ray's own default is 15)
 
     def start(self, sweep, total, done, failed):
         pass
@@ -99,6 +100,12 @@ class LoopbackProbe:
         if running and self.checked < 3:
             pids = _children(os.getpid()) | {os.getpid()}
             self.bad += _non_loopback(pids)
+            for pid in pids:
+                try:
+                    if open(f"/proc/{pid}/cmdline", "rb").read().startswith(b"ray::"):
+                        self.worker_nice[pid] = os.getpriority(os.PRIO_PROCESS, pid)
+                except OSError:
+                    pass
             self.checked += 1
 
     def stop(self):
@@ -117,6 +124,8 @@ def test_smoke_grid_on_local_ray_then_inline_is_identical(tmp_path, ray_tmp):
     out = run_sweep(engine, spec, tmp_path / "storage", executor="ray", workers=2, reporter=probe)
     assert (out.sweep, out.total, out.completed, out.failed) == ("cartpole-grid-smoke", 4, 4, 0)
     assert probe.checked >= 1 and probe.bad == [], probe.bad
+    # the sweep's workers run at the driver's priority, not at Ray's default nice 15
+    assert probe.worker_nice and set(probe.worker_nice.values()) == {os.getpriority(os.PRIO_PROCESS, 0)}, probe.worker_nice
     df = load_trials(engine, "cartpole-grid-smoke")
     assert _rows(df) == SMOKE_ROWS and len(df) == 4
     episodes = spec.agent["episodes"]

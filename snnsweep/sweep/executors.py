@@ -93,6 +93,9 @@ class InlineExecutor:
         self.queue.clear()
 
 
+WORKER_NICENESS_ENV = "RAY_worker_niceness"  # read by the raylet when it starts a worker
+
+
 def _loopback_only() -> None:
     """Keep the embedded instance on 127.0.0.1: without this Ray swaps 127.0.0.1 for the interface address.
 
@@ -265,6 +268,9 @@ class RayExecutor:
             # every process Ray starts inherits this mark, so the watchdog finds even those that left the
             # driver's process tree (an agent whose raylet died before the watchdog's next look)
             os.environ[SESSION_ENV] = self.temp_dir
+            # Ray starts its workers at nice 15; on a machine doing anything else the sweep's own training
+            # then gets the least CPU of all. Our workers ARE the job: run them at the driver's priority.
+            os.environ.setdefault(WORKER_NICENESS_ENV, "0")
             self.watchdog = reaper.start(session_dir=self.temp_dir)  # Ray's processes die with the driver, even a SIGKILLed one
             try:
                 with _ctrl_c_deferred():
