@@ -16,3 +16,11 @@ def echo(value: Any, limit: int = ECHO_CHARS) -> str:
     if len(text) <= limit:
         return text
     return f"{text[:limit]}... ({len(text):,} characters)"
+
+
+def did_you_mean(word: str, options: Any) -> str:
+    """' (did you mean 'quick'?)' when one of `options` is close to `word`, else ''."""
+    import difflib
+
+    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""

@@ -32,7 +32,6 @@ from typing import Any
 from snnsweep.agents.compiling import is_mode as is_compile_mode
 from snnsweep import params
 from snnsweep.errors import UserError, echo
-from snnsweep.params import MIN_SIM_TIME  # noqa: F401  (sweep/optuna_spec.py imports it from here)
 
 SPEC_KINDS = ("grid", "td3")
 NETWORKS = ("snn", "ann")
@@ -199,17 +198,9 @@ def _axis(where: str, raw: Any, max_len: int) -> tuple[Any, ...]:
 
 
 def _check_axis_values(where: str, axis: str, values: tuple[Any, ...], variants: dict[str, Variant]) -> None:
-    from snnsweep.snn import ENCODINGS, TIMINGS  # light: no torch work at import beyond the module
-
     for v in values:
-        if axis in params.MEMBRANE:
-            params.check(where, v, params.MEMBRANE[axis])
-        elif axis == "encoding":
-            if v not in ENCODINGS:
-                raise UserError(f"{where}: unknown encoding {echo(v)}{_suggest(str(v), ENCODINGS)}; expected one of {', '.join(ENCODINGS)}")
-        elif axis == "timing":
-            if v not in TIMINGS:
-                raise UserError(f"{where}: unknown timing {echo(v)}{_suggest(str(v), TIMINGS)}; expected one of {', '.join(TIMINGS)}")
+        if axis in params.PARAMETERS:  # the parameter table: range or choices
+            params.PARAMETERS[axis].check(where, v)
         elif axis == "variant":
             if v not in variants:
                 raise UserError(f"{where}: unknown variant {echo(v)}{_suggest(str(v), variants)}; define it in [variants.{echo(v, 40)}]")
@@ -334,7 +325,7 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
             raise UserError(f"{vw}.network: {echo(network)} is not one of {', '.join(NETWORKS)}")
         sigma = vraw.get("sigma")
         if sigma is not None:
-            params.check(f"{vw}.sigma", sigma, params.MEMBRANE["sigma"])
+            params.PARAMETERS["sigma"].check(f"{vw}.sigma", sigma)
         variants[vname] = Variant(vname, network, sigma)
 
     grid_raw = _table(f"{where}: [grid]", doc.get("grid", {}))

@@ -38,8 +38,8 @@ from snnsweep.emulator.energy import ann_energy_pj, chip_energy_pj
 from snnsweep.emulator.engine import TIMINGS, ChipEngine
 from snnsweep.emulator.rollout import episodes_for, make_env, rollout
 from snnsweep.errors import UserError
+from snnsweep.params import ENCODINGS, PARAMETERS
 from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
-from snnsweep.snn.encoding import ENCODINGS
 from snnsweep.snn.network import READOUTS
 
 OBS_MAX_KEY = "obs_max"  # TD3 checkpoints carry the observation normaliser's max |obs| [1, obs_dim] here
@@ -81,8 +81,9 @@ class ScoreConfig:
             encoding=str(pick("encoding", "one-neuron")),
             sizes=tuple(int(s) for s in sizes) if sizes else None,
         )
+        problem = PARAMETERS["sim_time"].violation(cfg.sim_time)  # sim_time must be >= 2 (T steps give T-1 updates)
         checks = [
-            (cfg.sim_time >= 2, f"sim_time must be >= 2, got {cfg.sim_time}"),
+            (problem is None, problem),
             (cfg.timing in TIMINGS, f"timing must be one of {', '.join(TIMINGS)}, got {cfg.timing!r}"),
             (cfg.readout in READOUTS, f"readout must be one of {', '.join(READOUTS)}, got {cfg.readout!r}"),
             (cfg.encoding in ENCODINGS, f"encoding must be one of {', '.join(ENCODINGS)}, got {cfg.encoding!r}"),

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import torch
 
-ENCODINGS = ("one-neuron", "two-neuron")
+from snnsweep.params import ENCODINGS
 
 
 def encoded_size(obs_dim: int, encoding: str) -> int:

@@ -6,25 +6,24 @@ from typing import Sequence
 
 import torch
 
+from snnsweep.params import PARAMETERS
+
+MEMBRANE_FIELDS = ("alpha", "beta", "threshold", "sigma")  # each a row of snnsweep.params.PARAMETERS
+
 
 @dataclass(frozen=True)
 class Membrane:
     """One member's membrane parameters (means, when sigma > 0)."""
 
-    alpha: float  # synaptic current decay, in [0, 1]
-    beta: float  # membrane voltage decay, in [0, 1]
-    threshold: float  # firing threshold, >= 0
+    alpha: float  # synaptic current decay
+    beta: float  # membrane voltage decay
+    threshold: float  # firing threshold
     sigma: float = 0.0  # relative std of the per-neuron draw; the paper's randomised runs use 0.1
 
     def __post_init__(self) -> None:
-        for name in ("alpha", "beta"):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {value}")
-        if self.threshold < 0:
-            raise ValueError(f"threshold must be >= 0, got {self.threshold}")
-        if self.sigma < 0:
-            raise ValueError(f"sigma must be >= 0, got {self.sigma}")
+        """Each field against its range in snnsweep.params.PARAMETERS (ValueError: `beta must lie in [0, 1], got 1.2`)."""
+        for name in MEMBRANE_FIELDS:
+            PARAMETERS[name].require(getattr(self, name))
 
 
 def draw_layer(
@@ -32,15 +31,17 @@ def draw_layer(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """alpha, beta, theta of one hidden layer of one member, each [width].
 
-    Per neuron x ~ N(mu, (sigma mu)^2), drawn once and fixed; alpha, beta clipped to [0, 1],
-    theta to >= 0. With sigma = 0 every neuron gets the mean (no random numbers are consumed).
+    Per neuron x ~ N(mu, (sigma mu)^2), drawn once and fixed, and clipped to the parameter's range
+    (alpha, beta to [0, 1], theta to >= 0). With sigma = 0 every neuron gets the mean (no random
+    numbers are consumed).
     """
     values = []
-    for mu, upper in ((membrane.alpha, 1.0), (membrane.beta, 1.0), (membrane.threshold, None)):
+    for name in ("alpha", "beta", "threshold"):
+        mu, bound = getattr(membrane, name), PARAMETERS[name].bound
         v = torch.full((width,), float(mu))
         if membrane.sigma > 0:
             v = v + torch.randn(width, generator=generator) * (membrane.sigma * mu)
-        values.append(v.clamp(min=0.0, max=upper))
+        values.append(v.clamp(min=bound.low, max=bound.high))
     return values[0], values[1], values[2]
 
 

@@ -15,10 +15,10 @@ from typing import Sequence
 import torch
 from torch import nn
 
+from snnsweep.params import PARAMETERS, TIMINGS
 from snnsweep.snn.membrane import Membrane, stack_layers
 from snnsweep.snn.neurons import lif_update
 
-TIMINGS = ("reference", "chip")
 READOUTS = ("leaky", "integrate")  # leaky: member's alpha/beta (DQN); integrate: alpha 0, beta 1 (TD3)
 RECORDINGS = (None, "counts", "raster")
 
@@ -74,8 +74,7 @@ class SpikingNetwork(nn.Module):
         super().__init__()
         if len(sizes) < 3:
             raise ValueError("a spiking network needs at least one hidden layer")
-        if sim_time < 2:
-            raise ValueError(f"simulation time must be >= 2 (T steps give T-1 updates), got {sim_time}")
+        PARAMETERS["sim_time"].require(sim_time, "simulation time")
         if timing not in TIMINGS:
             raise ValueError(f"unknown timing {timing!r}; expected one of {', '.join(TIMINGS)}")
         if readout not in READOUTS:

@@ -134,9 +134,9 @@ def _param(where: str, name: str, raw: Any) -> Param:
         _check_keys(where, raw, RANGE_KEYS)
         if "low" not in raw or "high" not in raw:
             raise UserError(f"{where}: a range needs low and high")
-        if name in ("encoding", "timing"):
+        if params.PARAMETERS[name].choices:
             raise UserError(f"{where}: {name} takes a list of choices, not a range")
-        integer = name == "sim_time"
+        integer = params.PARAMETERS[name].type is int
         low, high = (_number(f"{where}.{k}", raw[k], integer=integer) for k in ("low", "high"))
         log = raw.get("log", False)
         if not isinstance(log, bool):
@@ -161,14 +161,7 @@ def _param(where: str, name: str, raw: Any) -> Param:
 
 
 def _check_value(where: str, name: str, v: Any) -> None:
-    from snnsweep.snn import ENCODINGS, TIMINGS
-
-    if name in params.MEMBRANE:
-        params.check(where, v, params.MEMBRANE[name])
-        return
-    options = {"encoding": ENCODINGS, "timing": TIMINGS}[name]
-    if v not in options:
-        raise UserError(f"{where}: unknown {name} {echo(v)}{_suggest(str(v), options)}; expected one of {', '.join(options)}")
+    params.PARAMETERS[name].check(where, v)  # the parameter table: range or choices
 
 
 def _setting(where: str, section: str, key: str, value: Any) -> int:
