@@ -32,67 +32,14 @@ from snnsweep.agents import compiling
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import METRIC_WINDOW, MemberResult, paper_metrics, state_dict_bytes
 from snnsweep.agents.replay import PopulationReplay
-from snnsweep.envs import CARTPOLE_SPECS, BatchedCartPole, make_cartpole
-from snnsweep.snn import ENCODINGS, TIMINGS, Membrane, SpikingNetwork, encode, encoded_size
+from snnsweep.agents.settings import MEMBER_CHUNK, NETWORKS, DQNSettings  # noqa: F401  (re-exported)
+from snnsweep.envs import BatchedCartPole, make_cartpole
+from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
 
-NETWORKS = ("snn", "ann")
-MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}  # keys: settings.MATMUL_DTYPE_NAMES
 EXPLORE_STREAM, REPLAY_STREAM = 1, 2  # sub-streams of a member's seed (its env uses the seed itself)
-# members per compiled update call: a chunk's LIF state stays near the 2 MB L2 (1.4-1.5x at T = 10
-# against the whole population in one call; docs/BENCHMARKS.md), and every call has the same shape,
-# so members leaving never recompile
-MEMBER_CHUNK = 16
 # "auto" compiles when members x episodes reaches this: the training then outlasts the 15-50 s compile
 AUTO_COMPILE_MEMBER_EPISODES = 2000
-
-
-@dataclass
-class DQNSettings:
-    """Everything shared by the members of one population; defaults are the paper's CartPole setup."""
-
-    env_id: str = "CartPole-v0"  # the paper's grid environment (200 steps, threshold 195)
-    episodes: int = 1000  # paper: every grid point trains for 1,000 episodes
-    network: str = "snn"  # "snn" (spiking Q-network) or "ann" (ReLU MLP baseline)
-    hidden: tuple[int, ...] = (64, 64)  # paper: layers [obs', 64, 64, 2]
-    sim_time: int = 3  # published notebook's simulation time (the grid varies it)
-    encoding: str = "one-neuron"  # current injection of the raw observation; "two-neuron" splits signs
-    timing: str = "reference"  # the published arithmetic; "chip" adds the per-layer synaptic delay
-    weight_scale: float = 1.0  # paper: W ~ N(0, (1/sqrt(fan_in))^2)
-    batch_size: int = 128  # paper
-    gamma: float = 0.999  # paper's discount factor
-    eps_start: float = 1.0  # paper
-    eps_end: float = 0.05  # paper
-    eps_decay: float = 0.999  # paper: multiplied in after every environment step
-    learn_every: int = 4  # paper: one update every 4 environment steps
-    target_every: int = 100  # paper: hard copy of the online network every 100 steps
-    lr: float = 1e-3  # paper: Adam, learning rate 1e-3
-    replay_size: int = 40_000  # paper: replay memory of 4 * 10^4 transitions
-    truncation_as_terminal: bool = False  # published code: True (no bootstrap through the time limit)
-    matmul_dtype: str = "float32"  # "bfloat16": bf16 matmuls, fp32 state and master weights
-    compile: bool | str = "auto"  # torch.compile the update: true, false, or "auto" (where training outlasts compiling)
-    member_chunk: int = MEMBER_CHUNK  # members per update call (0: the whole population at once)
-
-    def validate(self) -> None:
-        """Raise ValueError naming the first bad field."""
-        checks = [
-            (self.env_id in CARTPOLE_SPECS, f"env_id must be one of {', '.join(CARTPOLE_SPECS)}, got {self.env_id!r}"),
-            (self.episodes >= 1, f"episodes must be >= 1, got {self.episodes}"),
-            (self.network in NETWORKS, f"network must be one of {', '.join(NETWORKS)}, got {self.network!r}"),
-            (len(self.hidden) >= 1 and min(self.hidden) >= 1, f"hidden layers must be positive widths, got {self.hidden}"),
-            (self.sim_time >= 2, f"sim_time must be >= 2 (T steps give T-1 updates), got {self.sim_time}"),
-            (self.encoding in ENCODINGS, f"encoding must be one of {', '.join(ENCODINGS)}, got {self.encoding!r}"),
-            (self.timing in TIMINGS, f"timing must be one of {', '.join(TIMINGS)}, got {self.timing!r}"),
-            (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}"),
-            (0.0 <= self.gamma <= 1.0, f"gamma must lie in [0, 1], got {self.gamma}"),
-            (self.learn_every >= 1 and self.target_every >= 1, "learn_every and target_every must be >= 1"),
-            (self.replay_size > self.batch_size, "replay_size must exceed batch_size"),
-            (self.matmul_dtype in MATMUL_DTYPES, f"matmul_dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}"),
-            (compiling.is_mode(self.compile), f"compile must be true, false or \"auto\", got {self.compile!r}"),
-            (self.member_chunk >= 0, f"member_chunk must be >= 0, got {self.member_chunk}"),
-        ]
-        for ok, message in checks:
-            if not ok:
-                raise ValueError(message)
 
 
 @dataclass(frozen=True)

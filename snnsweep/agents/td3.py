@@ -31,12 +31,13 @@ from torch import nn
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import MemberResult, member_state, paper_metrics, state_dict_bytes
 from snnsweep.agents.replay import PopulationReplay, replay_bytes
+from snnsweep.agents.settings import TD3Settings  # noqa: F401  (re-exported)
 from snnsweep.envs.gym_population import GymPopulation, ObsNormaliser, resolve_env_id
 from snnsweep.errors import UserError
 from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
 
 VARIANTS = ("ann", "snn-uniform", "snn-random")
-MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}  # keys: settings.MATMUL_DTYPE_NAMES
 RANDOM_SIGMA = 0.1  # the paper's randomised membranes: sigma = 0.1 mu
 
 # The paper's Table 2: membrane parameters (alpha, beta, threshold) of the spiking actor per environment.
@@ -49,48 +50,6 @@ TABLE2_MEMBRANES = {
 
 # Independent random streams of one member, derived from its seed (never from its position).
 STREAM_ACTOR, STREAM_CRITIC_1, STREAM_CRITIC_2, STREAM_REPLAY, STREAM_EXPLORE, STREAM_SMOOTH = range(6)
-
-
-@dataclass
-class TD3Settings:
-    """TD3 hyperparameters; defaults are Fujimoto et al. (2018) and the paper's Section 4."""
-
-    env: str = "pendulum"  # short name or gymnasium id (see snnsweep.envs.gym_population.GYM_ENVS)
-    steps: int = 1_000_000  # budget in ENVIRONMENT steps per member (the paper's 1e6)
-    warmup_steps: int = 1_000  # uniform random actions before learning starts
-    batch_size: int = 100  # Fujimoto et al.
-    gamma: float = 0.99
-    tau: float = 0.005  # target networks: target <- tau * online + (1 - tau) * target
-    policy_delay: int = 2  # actor and target updates every 2 critic updates
-    policy_noise: float = 0.2  # target policy smoothing std (x max_action), per action dimension
-    noise_clip: float = 0.5  # smoothing noise clipped to +-0.5 (x max_action)
-    exploration_noise: float = 0.1  # Gaussian exploration std (x max_action), per action dimension
-    actor_lr: float = 1e-3  # Adam, both networks (Fujimoto et al.)
-    critic_lr: float = 1e-3
-    hidden: tuple[int, ...] = (400, 300)  # the paper's actor and critic hidden layers
-    replay_size: int = 1_000_000  # per member; capped at `steps` (a bigger buffer is never filled)
-    eval_every: int = 5_000  # env steps between deterministic evaluations (0: none)
-    eval_episodes: int = 10
-    final_eval_episodes: int = 100  # the paper's final evaluation
-    eval_seed: int = 10_000  # evaluation episode k resets with seed eval_seed + k (same for every member)
-    eval_parallel: int = 10  # evaluation episodes run side by side per member
-    sim_time: int = 5  # the paper's T for TD3
-    encoding: str = "two-neuron"  # the paper's TD3 actor input
-    timing: str = "reference"  # or "chip" (one-step synaptic delay per layer)
-    weight_scale: float = 1.0
-    matmul_dtype: str = "float32"  # or "bfloat16" (AMX matmuls; elementwise stays float32)
-    memory_fraction: float = 0.8  # refuse a replay that needs more than this share of MemAvailable
-    progress_every: int = 100  # env steps between progress callbacks
-
-    def __post_init__(self) -> None:
-        self.env = resolve_env_id(self.env)
-        if self.matmul_dtype not in MATMUL_DTYPES:
-            raise UserError(f"matmul dtype must be one of {', '.join(MATMUL_DTYPES)}, got {self.matmul_dtype!r}")
-        for name in ("steps", "batch_size", "policy_delay", "replay_size", "final_eval_episodes", "eval_parallel"):
-            if getattr(self, name) < 1:
-                raise UserError(f"{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
-        if self.sim_time < 2:
-            raise UserError(f"sim-time must be >= 2 (T steps give T-1 updates), got {self.sim_time}")
 
 
 @dataclass(frozen=True)

@@ -1,10 +1,19 @@
 """Environment factories: batched CartPole (cartpole.py); gymnasium/MuJoCo populations (gym_population.py)."""
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
-from snnsweep.envs.cartpole import CARTPOLE_SPECS, BatchedCartPole
-from snnsweep.envs.gym_population import GYM_ENVS, GymPopulation, make_gym_population
+from snnsweep.envs.cartpole import BatchedCartPole
+from snnsweep.envs.ids import CARTPOLE_SPECS, GYM_ENVS
+
+
+def __getattr__(name: str) -> Any:
+    """GymPopulation and make_gym_population load gymnasium and torch on first use, not on import."""
+    if name in ("GymPopulation", "make_gym_population"):
+        from snnsweep.envs import gym_population
+
+        return getattr(gym_population, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def make_cartpole(env_id: str, seeds: Sequence[int]) -> BatchedCartPole:

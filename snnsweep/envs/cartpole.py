@@ -15,8 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-# (max episode steps, reward threshold) of gymnasium's registrations
-CARTPOLE_SPECS: dict[str, tuple[int, float]] = {"CartPole-v0": (200, 195.0), "CartPole-v1": (500, 475.0)}
+from snnsweep.envs.ids import CARTPOLE_SPECS  # (max episode steps, reward threshold) per version
 
 GRAVITY = 9.8
 MASSCART = 1.0

@@ -23,24 +23,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from snnsweep.envs.ids import GYM_ENVS, resolve_env_id  # noqa: F401  (re-exported)
 from snnsweep.errors import UserError
-
-# command name -> gymnasium id (the paper's v3 ids cannot be installed with gymnasium 1.x + mujoco)
-GYM_ENVS = {
-    "pendulum": "Pendulum-v1",
-    "hopper": "Hopper-v5",
-    "halfcheetah": "HalfCheetah-v5",
-    "ant": "Ant-v5",
-}
-
-
-def resolve_env_id(name: str) -> str:
-    """Accept a short name (`hopper`) or a gymnasium id (`Hopper-v5`)."""
-    if name in GYM_ENVS:
-        return GYM_ENVS[name]
-    if name in GYM_ENVS.values():
-        return name
-    raise UserError(f"unknown environment {name!r}; expected one of {', '.join(GYM_ENVS)}")
 
 
 @dataclass

@@ -1,8 +1,9 @@
 """Which agent module trains which algorithm: settings class, member class, budget field.
 
 The sweep service knows the agents only through this table and the module contract
-(`Settings`, `Member`, `train_population`), imported lazily so that spec validation and the
-results database work without loading torch-heavy code until a sweep really trains.
+(`Settings`, `Member`, `train_population`), imported lazily so that the results database works
+without loading torch-heavy code until a sweep really trains. The settings classes live in a
+torch-free module (snnsweep.agents.settings), so spec validation never loads torch.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ class Algorithm:
     budget_unit: str
     env_field: str  # the settings field naming the environment
     readout: str  # how the spiking network's output is read (snnsweep.snn.READOUTS), for the emulator
+    settings_module: str = "snnsweep.agents.settings"  # where settings_class lives: torch-free, for spec validation
 
     def load(self) -> ModuleType:
         try:
@@ -35,7 +37,7 @@ class Algorithm:
             raise
 
     def settings_type(self) -> type:
-        return getattr(self.load(), self.settings_class)
+        return getattr(importlib.import_module(self.settings_module), self.settings_class)
 
     def settings_fields(self) -> dict[str, dataclasses.Field]:
         return {f.name: f for f in dataclasses.fields(self.settings_type())}
