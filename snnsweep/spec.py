@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import hashlib
 import json
 import math
@@ -31,7 +30,7 @@ from typing import Any
 
 from snnsweep.agents.compiling import is_mode as is_compile_mode
 from snnsweep import params
-from snnsweep.errors import UserError, echo
+from snnsweep.errors import UserError, did_you_mean, echo
 
 SPEC_KINDS = ("grid", "td3")
 NETWORKS = ("snn", "ann")
@@ -51,20 +50,21 @@ RANGE_KEYS = ("start", "stop", "step")
 HASH_FREE_EXECUTION = ("population_size", "max_trials", "compile")  # how it runs, not what it computes
 
 
-def _suggest(word: str, options: Any) -> str:
-    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+# The helpers below (check_keys, expect_table, finite_number, check_agent, apply_preset, read_toml) are
+# shared with the Optuna search specs (snnsweep.sweep.optuna_spec): one validation, one error style.
 
 
-def _check_keys(where: str, table: dict[str, Any], allowed: Any) -> None:
+def check_keys(where: str, table: dict[str, Any], allowed: Any) -> None:
+    """Every key of `table` is one of `allowed`; else one line with a "did you mean"."""
     for key in table:
         if key not in allowed:
             raise UserError(
-                f"{where}: unknown key {echo(key)}{_suggest(key, allowed)}; expected one of {', '.join(allowed)}"
+                f"{where}: unknown key {echo(key)}{did_you_mean(key, allowed)}; expected one of {', '.join(allowed)}"
             )
 
 
-def _table(where: str, value: Any) -> dict[str, Any]:
+def expect_table(where: str, value: Any) -> dict[str, Any]:
+    """`value` if it is a TOML table (a dict)."""
     if not isinstance(value, dict):
         raise UserError(f"{where}: expected a table, got {type(value).__name__}")
     return value
@@ -162,18 +162,18 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _number(where: str, value: Any, *, integer: bool = False) -> float | int:
+def finite_number(where: str, value: Any, *, integer: bool = False) -> float | int:
     """A finite number (an integer if asked) that the results database can store; its range is checked later."""
     return params.check(where, value, params.ANY_INTEGER if integer else params.FINITE)
 
 
 def _axis(where: str, raw: Any, max_len: int) -> tuple[Any, ...]:
     if isinstance(raw, dict):
-        _check_keys(where, raw, RANGE_KEYS)
+        check_keys(where, raw, RANGE_KEYS)
         missing = [k for k in RANGE_KEYS if k not in raw]
         if missing:
             raise UserError(f"{where}: a range needs start, stop and step (missing {', '.join(missing)})")
-        start, stop = (_number(f"{where}.{k}", raw[k]) for k in ("start", "stop"))
+        start, stop = (finite_number(f"{where}.{k}", raw[k]) for k in ("start", "stop"))
         step = params.check(f"{where}.step", raw["step"], params.POSITIVE)
         if stop < start:
             raise UserError(f"{where}: empty range (stop {stop} < start {start})")
@@ -203,10 +203,12 @@ def _check_axis_values(where: str, axis: str, values: tuple[Any, ...], variants:
             params.PARAMETERS[axis].check(where, v)
         elif axis == "variant":
             if v not in variants:
-                raise UserError(f"{where}: unknown variant {echo(v)}{_suggest(str(v), variants)}; define it in [variants.{echo(v, 40)}]")
+                raise UserError(f"{where}: unknown variant {echo(v)}{did_you_mean(str(v), variants)}; define it in [variants.{echo(v, 40)}]")
 
 
-def _check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
+def check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
+    """An [agent] section: known settings of `algorithm`, of the default's type, in params.AGENT's ranges,
+    then the settings dataclass's own checks (all without torch: snnsweep.agents.settings)."""
     from snnsweep.sweep.algorithms import get_algorithm
 
     fields = get_algorithm(algorithm).settings_fields()
@@ -217,7 +219,7 @@ def _check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
         if key == "compile":
             raise UserError(f"{where}: 'compile' is how a sweep runs, not what it trains; set it in [execution]")
         if key not in fields:
-            raise UserError(f"{where}: unknown setting {echo(key)}{_suggest(key, settable)} for {algorithm}")
+            raise UserError(f"{where}: unknown setting {echo(key)}{did_you_mean(key, settable)} for {algorithm}")
         f = fields[key]
         default = f.default if f.default is not dataclasses.MISSING else None
         if default is not None and not _same_type(default, value):
@@ -260,7 +262,7 @@ def _check_env(where: str, env_id: Any) -> None:
 
     if not isinstance(env_id, str) or env_id not in gymnasium.envs.registry:
         ids = [k for k in gymnasium.envs.registry if "/" not in k]
-        raise UserError(f"{where}: unknown environment {echo(env_id)}{_suggest(str(env_id), ids)}")
+        raise UserError(f"{where}: unknown environment {echo(env_id)}{did_you_mean(str(env_id), ids)}")
 
 
 def read_toml(where: str, text: str) -> dict[str, Any]:
@@ -274,19 +276,19 @@ def apply_preset(
     where: str, doc: dict[str, Any], preset: str | None, sections: tuple[str, ...] = SECTIONS
 ) -> tuple[dict[str, Any], str | None, str, tuple[str, ...]]:
     """(document with the preset merged in and [presets] removed, chosen preset, default preset, all presets)."""
-    _check_keys(where, doc, sections)
-    presets = _table(f"{where}: [presets]", doc.get("presets", {}))
-    head = _table(f"{where}: [sweep]", doc.get("sweep", {}))
+    check_keys(where, doc, sections)
+    presets = expect_table(f"{where}: [presets]", doc.get("presets", {}))
+    head = expect_table(f"{where}: [sweep]", doc.get("sweep", {}))
     default_preset = head.get("default_preset") or (next(iter(presets)) if presets else "")
     chosen = preset or default_preset or None
     body = {k: v for k, v in doc.items() if k != "presets"}
     if chosen is not None:
         if chosen not in presets:
             raise UserError(
-                f"{where}: unknown preset {echo(chosen)}{_suggest(chosen, presets)}; expected one of {', '.join(presets) or '(none)'}"
+                f"{where}: unknown preset {echo(chosen)}{did_you_mean(chosen, presets)}; expected one of {', '.join(presets) or '(none)'}"
             )
-        over = _table(f"{where}: [presets.{chosen}]", presets[chosen])
-        _check_keys(f"{where}: [presets.{chosen}]", over, [s for s in sections if s not in ("presets", "sweep")])
+        over = expect_table(f"{where}: [presets.{chosen}]", presets[chosen])
+        check_keys(f"{where}: [presets.{chosen}]", over, [s for s in sections if s not in ("presets", "sweep")])
         body = _merge(body, over)
     return body, chosen, default_preset, tuple(presets)
 
@@ -296,18 +298,18 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
     where = Path(path).name
     doc, chosen, default_preset, presets = apply_preset(where, read_toml(where, text), preset)
 
-    head = _table(f"{where}: [sweep]", doc.get("sweep", {}))
-    _check_keys(f"{where}: [sweep]", head, SWEEP_KEYS)
+    head = expect_table(f"{where}: [sweep]", doc.get("sweep", {}))
+    check_keys(f"{where}: [sweep]", head, SWEEP_KEYS)
     for key in ("name", "kind", "algorithm"):
         if key not in head:
             raise UserError(f"{where}: [sweep] needs {key!r}")
     name = check_sweep_name(head["name"])
     kind, algorithm = head["kind"], head["algorithm"]
     if kind not in SPEC_KINDS:
-        raise UserError(f"{where}: sweep.kind {echo(kind)}{_suggest(str(kind), SPEC_KINDS)} is not one of {', '.join(SPEC_KINDS)}")
+        raise UserError(f"{where}: sweep.kind {echo(kind)}{did_you_mean(str(kind), SPEC_KINDS)} is not one of {', '.join(SPEC_KINDS)}")
 
-    ex_raw = _table(f"{where}: [execution]", doc.get("execution", {}))
-    _check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
+    ex_raw = expect_table(f"{where}: [execution]", doc.get("execution", {}))
+    check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
     if "compile" in ex_raw and not is_compile_mode(ex_raw["compile"]):
         raise UserError(f"{where}: execution.compile = {echo(ex_raw['compile'])}: expected true, false or \"auto\"")
     for key, value in ex_raw.items():
@@ -315,11 +317,11 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
             params.check(f"{where}: execution.{key}", value, params.EXECUTION[key])
     execution = Execution(**ex_raw)
 
-    variants_raw = _table(f"{where}: [variants]", doc.get("variants", {"snn": {"network": "snn"}}))
+    variants_raw = expect_table(f"{where}: [variants]", doc.get("variants", {"snn": {"network": "snn"}}))
     variants: dict[str, Variant] = {}
     for vname, vraw in variants_raw.items():
         vw = f"{where}: variants.{vname}"
-        _check_keys(vw, _table(vw, vraw), VARIANT_KEYS)
+        check_keys(vw, expect_table(vw, vraw), VARIANT_KEYS)
         network = vraw.get("network")
         if network not in NETWORKS:
             raise UserError(f"{vw}.network: {echo(network)} is not one of {', '.join(NETWORKS)}")
@@ -328,8 +330,8 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
             params.PARAMETERS["sigma"].check(f"{vw}.sigma", sigma)
         variants[vname] = Variant(vname, network, sigma)
 
-    grid_raw = _table(f"{where}: [grid]", doc.get("grid", {}))
-    _check_keys(f"{where}: [grid]", grid_raw, AXES)
+    grid_raw = expect_table(f"{where}: [grid]", doc.get("grid", {}))
+    check_keys(f"{where}: [grid]", grid_raw, AXES)
     grid_raw = {"variant": list(variants)[:1], **grid_raw}
     beta_tied = grid_raw.get("beta") == "alpha"
     axes: dict[str, tuple[Any, ...]] = {}
@@ -352,8 +354,8 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
             if axis not in axes:
                 raise UserError(f"{where}: grid.{axis} is needed for spiking variants")
 
-    agent = _table(f"{where}: [agent]", doc.get("agent", {}))
-    _check_agent(f"{where}: agent", algorithm, agent)
+    agent = expect_table(f"{where}: [agent]", doc.get("agent", {}))
+    check_agent(f"{where}: agent", algorithm, agent)
     resolved = {**doc, "sweep": {k: v for k, v in head.items() if k not in ("description", "default_preset")}}
     return SweepSpec(
         name=name, kind=kind, algorithm=algorithm, description=head.get("description", ""),
@@ -383,7 +385,7 @@ def find_spec(study: str, kind: str) -> Path:
     if not candidate.is_file():
         known = [s for s in available_specs() if (s.endswith("-grid") if kind == "grid" else s.startswith("td3-"))]
         studies = [s.removesuffix("-grid") if kind == "grid" else s.removeprefix("td3-") for s in known]
-        raise UserError(f"unknown study {echo(study)}{_suggest(study, studies)}; available: {', '.join(studies)}")
+        raise UserError(f"unknown study {echo(study)}{did_you_mean(study, studies)}; available: {', '.join(studies)}")
     return candidate
 
 

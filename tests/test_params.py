@@ -107,3 +107,15 @@ def test_spec_validation_does_not_import_torch():
         path = sweeps_dir() / f"{stem}.toml"
         presets += len(read_toml(path.name, read_spec_file(path)).get("presets") or [None])
     assert int(proc.stdout) == presets >= len(available_specs()) == 9
+
+
+def test_the_optuna_spec_parser_uses_only_public_helpers_of_the_grid_spec_parser():
+    import ast
+    import inspect
+
+    from snnsweep.sweep import optuna_spec
+
+    tree = ast.parse(inspect.getsource(optuna_spec))
+    imported = [a.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module == "snnsweep.spec"
+                for a in node.names]
+    assert imported and not [n for n in imported if n.startswith("_")]

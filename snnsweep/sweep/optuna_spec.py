@@ -24,21 +24,20 @@ from pathlib import Path
 from typing import Any
 
 from snnsweep import params
-from snnsweep.errors import UserError, echo
+from snnsweep.errors import UserError, did_you_mean, echo
 from snnsweep.spec import (
-    apply_preset,
-    read_toml,
     DEFAULT_EMULATOR_EPISODES,
     Execution,
     SpecCommon,
-    _check_agent,
-    _check_keys,
-    _number,
-    _suggest,
-    _table,
+    apply_preset,
+    check_agent,
+    check_keys,
     check_sweep_name,
+    expect_table,
     find_spec,
+    finite_number,
     read_spec_file,
+    read_toml,
     sweeps_dir,
 )
 
@@ -131,13 +130,13 @@ def copy_without(doc: dict[str, Any], section: str, keys: tuple[str, ...]) -> di
 
 def _param(where: str, name: str, raw: Any) -> Param:
     if isinstance(raw, dict):
-        _check_keys(where, raw, RANGE_KEYS)
+        check_keys(where, raw, RANGE_KEYS)
         if "low" not in raw or "high" not in raw:
             raise UserError(f"{where}: a range needs low and high")
         if params.PARAMETERS[name].choices:
             raise UserError(f"{where}: {name} takes a list of choices, not a range")
         integer = params.PARAMETERS[name].type is int
-        low, high = (_number(f"{where}.{k}", raw[k], integer=integer) for k in ("low", "high"))
+        low, high = (finite_number(f"{where}.{k}", raw[k], integer=integer) for k in ("low", "high"))
         log = raw.get("log", False)
         if not isinstance(log, bool):
             raise UserError(f"{where}.log: expected true or false, got {echo(log)}")
@@ -176,8 +175,8 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
     doc, chosen, default_preset, presets = apply_preset(where, read_toml(where, text), preset, SECTIONS)
     chosen = chosen or ""
 
-    head = _table(f"{where}: [sweep]", doc.get("sweep", {}))
-    _check_keys(f"{where}: [sweep]", head, SWEEP_KEYS)
+    head = expect_table(f"{where}: [sweep]", doc.get("sweep", {}))
+    check_keys(f"{where}: [sweep]", head, SWEEP_KEYS)
     for key in ("name", "kind", "algorithm"):
         if key not in head:
             raise UserError(f"{where}: [sweep] needs {key!r}")
@@ -187,14 +186,14 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         raise UserError(f"{where}: sweep.algorithm {echo(head['algorithm'])}: Optuna searches train td3 (continuous control)")
     name = check_sweep_name(head["name"])
 
-    agent = _table(f"{where}: [agent]", doc.get("agent", {}))
+    agent = expect_table(f"{where}: [agent]", doc.get("agent", {}))
     for key in agent:
         if key in SEARCH_OWNED_SETTINGS:
             raise UserError(f"{where}: agent.{key} is decided per trial; set it in [search]")
-    _check_agent(f"{where}: agent", head["algorithm"], agent)
+    check_agent(f"{where}: agent", head["algorithm"], agent)
 
-    search = _table(f"{where}: [search]", doc.get("search", {}))
-    _check_keys(f"{where}: [search]", search, PARAMETERS)
+    search = expect_table(f"{where}: [search]", doc.get("search", {}))
+    check_keys(f"{where}: [search]", search, PARAMETERS)
     for required in ("alpha", "threshold"):
         if required not in search:
             raise UserError(f"{where}: [search] needs {required!r}")
@@ -204,8 +203,8 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         for p in PARAMETERS if p in search and not (p == "beta" and beta_tied)
     }
 
-    opt = _table(f"{where}: [optuna]", doc.get("optuna", {}))
-    _check_keys(f"{where}: [optuna]", opt, OPTUNA_KEYS)
+    opt = expect_table(f"{where}: [optuna]", doc.get("optuna", {}))
+    check_keys(f"{where}: [optuna]", opt, OPTUNA_KEYS)
     seeds = opt.get("seeds", [0])
     if not isinstance(seeds, list) or not seeds:
         raise UserError(f"{where}: optuna.seeds must be a non-empty list of seeds")
@@ -217,12 +216,12 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         raise UserError(f"{where}: optuna.objectives must be a list starting with \"return\", got {echo(objectives)}")
     for o in objectives:
         if o not in OBJECTIVES:
-            raise UserError(f"{where}: unknown objective {echo(o)}{_suggest(str(o), OBJECTIVES)}; expected one of {', '.join(OBJECTIVES)}")
+            raise UserError(f"{where}: unknown objective {echo(o)}{did_you_mean(str(o), OBJECTIVES)}; expected one of {', '.join(OBJECTIVES)}")
     if len(set(objectives)) != len(objectives):
         raise UserError(f"{where}: optuna.objectives repeats an objective: {objectives}")
 
-    prune_raw = _table(f"{where}: [pruning]", doc.get("pruning", {}))
-    _check_keys(f"{where}: [pruning]", prune_raw, PRUNING_KEYS)
+    prune_raw = expect_table(f"{where}: [pruning]", doc.get("pruning", {}))
+    check_keys(f"{where}: [pruning]", prune_raw, PRUNING_KEYS)
     enabled = prune_raw.get("enabled", True)
     if not isinstance(enabled, bool):
         raise UserError(f"{where}: pruning.enabled: expected true or false, got {echo(enabled)}")
@@ -239,8 +238,8 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         if not 0 < every < steps:
             raise UserError(f"{where}: pruning needs evaluations during training: agent.eval_every = {every} must lie "
                             f"between 1 and agent.steps - 1 = {steps - 1} (or set pruning.enabled = false)")
-    ex_raw = _table(f"{where}: [execution]", doc.get("execution", {}))
-    _check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
+    ex_raw = expect_table(f"{where}: [execution]", doc.get("execution", {}))
+    check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
     execution = Execution(emulator_episodes=_setting(where, "execution", "emulator_episodes",
                                                      ex_raw.get("emulator_episodes", DEFAULT_EMULATOR_EPISODES)))
     if "energy" in objectives and execution.emulator_episodes == 0:
@@ -265,5 +264,5 @@ def load_optuna_spec(study: str | Path, preset: str | None = None) -> OptunaSpec
     path = find_spec(study, "grid") if study.endswith(".toml") else sweeps_dir() / f"optuna-{study}.toml"
     if not path.is_file():
         known = sorted(p.stem.removeprefix("optuna-") for p in sweeps_dir().glob("optuna-*.toml"))
-        raise UserError(f"unknown study {echo(study)}{_suggest(study, known)}; available: {', '.join(known)}")
+        raise UserError(f"unknown study {echo(study)}{did_you_mean(study, known)}; available: {', '.join(known)}")
     return parse_optuna_spec(read_spec_file(path), str(path), preset)
