@@ -8,6 +8,7 @@ import sys
 import typer
 
 from snnsweep.errors import UserError
+from snnsweep.params import check_option, option_help  # light: the range table, no torch
 
 app = typer.Typer(
     name="snnsweep",
@@ -29,14 +30,14 @@ app.add_typer(train_app, name="train")  # one command per environment: cartpole 
 # --- train cartpole (DQN; snnsweep.agents.dqn, snnsweep.agents.run_folder) ---
 @train_app.command("cartpole")
 def train_cartpole(
-    alpha: float = typer.Option(0.5, help="Synaptic current decay (published notebook: 0.5)."),
-    beta: float = typer.Option(0.5, help="Membrane voltage decay (published notebook: 0.5)."),
-    threshold: float = typer.Option(0.2, help="Firing threshold (published notebook: 0.2)."),
-    sim_time: int = typer.Option(3, "--sim-time", help="Simulation steps per inference (T steps give T-1 updates)."),
-    encoding: str = typer.Option("one-neuron", help="one-neuron | two-neuron."),
-    sigma: float = typer.Option(0.0, help="Relative std of per-neuron membrane draws; 0 = uniform."),
+    alpha: float = typer.Option(0.5, help=option_help("alpha", "published notebook: 0.5")),
+    beta: float = typer.Option(0.5, help=option_help("beta", "published notebook: 0.5")),
+    threshold: float = typer.Option(0.2, help=option_help("threshold", "published notebook: 0.2")),
+    sim_time: int = typer.Option(3, "--sim-time", help=option_help("sim_time", "published notebook: 3")),
+    encoding: str = typer.Option("one-neuron", help=option_help("encoding")),
+    sigma: float = typer.Option(0.0, help=option_help("sigma")),
     randomised: bool = typer.Option(False, "--randomised", help="Shorthand for --sigma 0.1 (the paper's)."),
-    timing: str = typer.Option("reference", help="reference (published arithmetic) | chip (per-layer delay)."),
+    timing: str = typer.Option("reference", help=option_help("timing")),
     seeds: int = typer.Option(None, "--seeds", help="Train seeds 0..N-1 (default 5)."),
     seed_list: str = typer.Option(None, "--seed-list", help="Comma-separated seeds, e.g. 3,17,42."),
     episodes: int = typer.Option(1000, help="Episode budget per seed (paper: 1000)."),
@@ -88,11 +89,11 @@ def _train_td3_command(env: str):
         variants: str = typer.Option("ann,snn-uniform,snn-random", help="Comma-separated: ann, snn-uniform, snn-random."),
         seeds: int = typer.Option(5, help="Train seeds 0..N-1 of every variant (paper: 5)."),
         steps: int = typer.Option(1_000_000, help="Environment steps per member (paper: 1e6)."),
-        timing: str = typer.Option("reference", help="reference (published arithmetic) | chip (per-layer delay)."),
-        sim_time: int = typer.Option(5, "--sim-time", help="Simulation steps per inference (paper: 5)."),
-        alpha: float = typer.Option(None, help="Override Table 2's synaptic current decay."),
-        beta: float = typer.Option(None, help="Override Table 2's membrane voltage decay."),
-        threshold: float = typer.Option(None, help="Override Table 2's firing threshold."),
+        timing: str = typer.Option("reference", help=option_help("timing")),
+        sim_time: int = typer.Option(5, "--sim-time", help=option_help("sim_time", "paper: 5")),
+        alpha: float = typer.Option(None, help=option_help("alpha", "default: the paper's Table 2")),
+        beta: float = typer.Option(None, help=option_help("beta", "default: the paper's Table 2")),
+        threshold: float = typer.Option(None, help=option_help("threshold", "default: the paper's Table 2")),
         replay_size: int = typer.Option(1_000_000, "--replay-size", help="Replay capacity per member (paper: 1e6)."),
         eval_every: int = typer.Option(5000, "--eval-every", help="Env steps between deterministic evaluations (0: none)."),
         final_eval_episodes: int = typer.Option(100, "--final-eval-episodes", help="Final evaluation episodes (paper: 100)."),
@@ -209,7 +210,6 @@ def results_command(
 ) -> None:
     """Best configurations of a sweep and, for grids, the reward-threshold crossings per simulation time and encoding (the paper's Table 1)."""
     from snnsweep.dashboards.text import show_results
-    from snnsweep.params import check_option
 
     check_option("--top", top)  # --top 0 or -5 printed "no completed trials yet"
     _run_exit(show_results(sweep, db, top, fmt))
@@ -296,7 +296,6 @@ def emulate_command(
 ) -> None:
     """Score one stored spiking model on the fixed-point neuromorphic emulator (energy figures are estimates)."""
     from snnsweep.emulator.trials import score_trial
-    from snnsweep.params import check_option
 
     for option, value in (("trial id", trial_id), ("--episodes", episodes), ("--seed", seed)):
         check_option(option, value)
@@ -317,7 +316,6 @@ def emulate_checkpoint_command(
     """Score a checkpoint file on the emulator without a results database."""
     from snnsweep.emulator import load_checkpoint, score_checkpoint
     from snnsweep.emulator.score import parse_config
-    from snnsweep.params import check_option
 
     check_option("--episodes", episodes)
     check_option("--seed", seed)
@@ -353,7 +351,6 @@ def serve_command(
 ) -> None:
     """Serve the rendered dashboards over HTTP (default http://127.0.0.1:8000/) until Ctrl-C."""
     from snnsweep.dashboards import serve
-    from snnsweep.params import check_option
 
     check_option("--port", port)
     serve(out, host, port)

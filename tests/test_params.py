@@ -119,3 +119,17 @@ def test_the_optuna_spec_parser_uses_only_public_helpers_of_the_grid_spec_parser
     imported = [a.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module == "snnsweep.spec"
                 for a in node.names]
     assert imported and not [n for n in imported if n.startswith("_")]
+
+
+def test_the_command_line_describes_the_swept_parameters_from_the_table():
+    import inspect
+
+    from snnsweep import cli
+
+    commands = {"train cartpole": cli.train_cartpole, "train hopper": cli._train_td3_command("hopper")}
+    for command, function in commands.items():
+        options = inspect.signature(function).parameters
+        for name in set(options) & set(PARAMETERS):
+            text = options[name].default.help  # 'Firing threshold (...), >= 0 (published notebook: 0.2).'
+            assert text.startswith(params.option_help(name).rstrip(".")), (command, name, text)
+    assert params.option_help("sim_time", "paper: 5") == "Simulation steps per inference, >= 2; T steps give T-1 updates (paper: 5)."

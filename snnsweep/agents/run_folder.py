@@ -25,6 +25,7 @@ from rich.table import Table
 
 from snnsweep.agents.common import MemberResult
 from snnsweep.errors import UserError
+from snnsweep.params import PARAMETERS
 
 
 def default_run_dir(root: str | Path = "runs") -> Path:
@@ -129,7 +130,7 @@ def parse_seeds(count: int | None, seed_list: str | None) -> list[int]:
         if n < 1:
             raise UserError(f"--seeds must be >= 1, got {n}")
         seeds = list(range(n))
-    if not seeds or any(s < 0 for s in seeds):
+    if not seeds or any(PARAMETERS["seed"].violation(s) for s in seeds):
         raise UserError("seeds must be non-negative integers, at least one")
     if len(set(seeds)) != len(seeds):
         raise UserError(f"--seed-list repeats a seed: {seed_list}")
@@ -143,6 +144,5 @@ def resolve_sigma(sigma: float, randomised: bool) -> float:
     """--sigma S (0: uniform membranes) or --randomised (the paper's 0.1)."""
     if randomised and sigma not in (0.0, RANDOMISED_SIGMA):
         raise UserError(f"--randomised means --sigma {RANDOMISED_SIGMA}; got --sigma {sigma} as well")
-    if sigma < 0:
-        raise UserError(f"--sigma must be >= 0, got {sigma}")
+    PARAMETERS["sigma"].require(sigma, "--sigma", UserError)  # --sigma must be >= 0
     return RANDOMISED_SIGMA if randomised else sigma

@@ -18,6 +18,7 @@ from snnsweep.agents.td3 import (
     VARIANTS, TD3Member, TD3Settings, check_replay_memory, default_membrane, train_population,
 )
 from snnsweep.errors import UserError
+from snnsweep.params import AGENT, PARAMETERS, require
 from snnsweep.snn import Membrane
 
 
@@ -75,10 +76,8 @@ def run_training(
 ) -> Path:
     """Validate, train the population, print the summary table, write and return the run folder."""
     console = console or Console()
-    if timing not in ("reference", "chip"):
-        raise UserError(f"--timing must be reference or chip, got {timing!r}")
-    if eval_every < 0:
-        raise UserError(f"--eval-every must be >= 0, got {eval_every}")
+    PARAMETERS["timing"].require(timing, "--timing", UserError)
+    require("--eval-every", eval_every, AGENT["td3"]["eval_every"], error=UserError)  # >= 0 (0: none)
     settings = TD3Settings(env=env, steps=steps, timing=timing, sim_time=sim_time, replay_size=replay_size,
                            eval_every=eval_every, final_eval_episodes=final_eval_episodes,
                            matmul_dtype="bfloat16" if bf16 else "float32")
