@@ -18,9 +18,9 @@ from plotly.subplots import make_subplots
 
 from snnsweep.dashboards import stats, style
 from snnsweep.dashboards.page import Cell, Table
+from snnsweep.params import ENCODINGS  # in the table's order: the paper's one-neuron first
 from snnsweep.results.queries import best_configurations
 
-ENCODINGS = ("one-neuron", "two-neuron")
 ENCODING_TITLES = {"one-neuron": "(A) one-neuron encoding", "two-neuron": "(B) two-neuron encoding"}
 
 

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from snnsweep.params import TIMINGS  # the float model's modes: the engine runs both
+
 # Bit widths and alignments of the Loihi neuron core (Lava's AbstractPyLifModelFixed).
 UV_HALF = 2**23  # u and v are 24-bit: current wraps into (-2**23, 2**23], voltage saturates
 V_LIMIT = 2**23 - 1
@@ -32,7 +34,6 @@ BIAS_EXP_MAX = 7  # 3-bit unsigned bias exponent
 DU_RANGE = (-1, 4095)  # du + 1 (Loihi's 1-bit offset register) spans 0 .. 4096
 DV_RANGE = (0, 4096)
 INT32_SPAN = 2**32
-TIMINGS = ("chip", "reference")
 
 
 def lava_weights(weights: np.ndarray, num_weight_bits: int = 8) -> np.ndarray:
