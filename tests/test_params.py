@@ -133,3 +133,17 @@ def test_the_command_line_describes_the_swept_parameters_from_the_table():
             text = options[name].default.help  # 'Firing threshold (...), >= 0 (published notebook: 0.2).'
             assert text.startswith(params.option_help(name).rstrip(".")), (command, name, text)
     assert params.option_help("sim_time", "paper: 5") == "Simulation steps per inference, >= 2; T steps give T-1 updates (paper: 5)."
+
+
+def test_the_architecture_doc_shows_the_table_as_it_is():
+    from pathlib import Path
+
+    def cell(p):
+        allowed = p.bound.condition(stored=False) if p.bound is not None else " \\| ".join(p.choices)
+        return (f"| `{p.name}` | {p.type.__name__} | {allowed} | {p.unit or '-'} | "
+                f"{p.meaning}{f'; {p.why}' if p.why else ''} |")
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "ARCHITECTURE.md").read_text()
+    rows = "\n".join(["| name | type | range | unit | meaning |", "|---|---|---|---|---|",
+                      *(cell(p) for p in PARAMETERS.values())])
+    assert rows in doc
