@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from snnsweep.agents import raster
 from snnsweep.agents.common import load_state_dict_bytes, state_dict_bytes
 from snnsweep.agents.td3 import (
     TABLE2_MEMBRANES,
@@ -13,11 +14,9 @@ from snnsweep.agents.td3 import (
     TD3Settings,
     default_membrane,
     load_actor,
-    raster_npz,
     smoothed_target_actions,
     td3_targets,
     train_population,
-    unpack_raster,
 )
 from snnsweep.errors import UserError
 from snnsweep.snn import encode
@@ -197,11 +196,50 @@ def test_checkpoint_loads_into_a_single_network():
 
 
 def test_raster_roundtrip():
+    """The one encoder and decoder (agents/raster.py, which the trainer and the dashboards use):
+    exact values back, widths that are not a multiple of 8 (bit packing), every layer, and T."""
     rng = np.random.default_rng(0)
-    layers = [rng.random((13, 4, 37)) < 0.2, rng.random((13, 4, 5)) < 0.5]
-    back = unpack_raster(raster_npz(layers, 5))
-    for a, b in zip(layers, back):
+    layers = [rng.random((13, 4, 37)) < 0.2, rng.random((13, 4, 5)) < 0.5, np.zeros((13, 4, 8), bool)]
+    back, sim_time = raster.decode(raster.encode(layers, 5))
+    assert sim_time == 5 and len(back) == len(layers)
+    for a, b in zip(layers, back, strict=True):
+        assert b.dtype == bool and b.shape == a.shape
         np.testing.assert_array_equal(a, b)
+
+
+def test_raster_file_as_the_dashboards_draw_it(tmp_path):
+    """One env step, T = 3 (two updates), three neurons: known spikes come back, step 0 zero-filled."""
+    spikes = np.array([[[1, 0, 1], [0, 1, 1]]], bool)  # [env steps 1, updates 2, neurons 3]
+    path = tmp_path / "raster.npz"
+    path.write_bytes(raster.encode([spikes], 3))
+    layers, sim_time = raster.decode(path)
+    assert sim_time == 3
+    (steps,) = raster.per_simulation_step(layers, sim_time)
+    np.testing.assert_array_equal(steps, [[0, 0, 0], [1, 0, 1], [0, 1, 1]])
+    assert steps.mean() == 4 / 9  # spikes per neuron per simulation step, the trainer's firing rate
+    from snnsweep.dashboards.td3 import load_raster
+
+    drawn, t = load_raster(path)
+    assert t == 3 and len(drawn) == 1
+    np.testing.assert_array_equal(drawn[0], steps)
+    with pytest.raises(ValueError, match="expected"):
+        raster.encode([spikes[0]], 3)  # a 2-D layer has no env-step axis
+
+
+def test_raster_artifact_is_the_first_final_evaluation_episode():
+    """The stored raster is the final evaluation's episode 0, and with one episode its firing rate is
+    exactly the member's reported rate (same spikes; the raster holds T-1 updates, the rate divides by T)."""
+    s = small(steps=120, warmup_steps=100, final_eval_episodes=1, eval_parallel=1)
+    (snn,) = train_population(s, [TD3Member("snn-uniform", None, 0)])
+    layers, sim_time = raster.decode(snn.artifacts["raster.npz"])
+    assert sim_time == s.sim_time and [a.shape for a in layers] == [(200, 4, 32), (200, 4, 24)]
+    rates = [float(a.mean()) for a in raster.per_simulation_step(layers, sim_time)]
+    assert rates == pytest.approx(snn.firing_rates, rel=1e-9) and all(r > 0 for r in rates)
+    pop = TD3Population(s, [TD3Member("snn-uniform", None, 0)])
+    one, three = pop.evaluate(1, raster=True), pop.evaluate(3, raster=True)
+    for a, b in zip(one["rasters"][0], three["rasters"][0], strict=True):  # episode 0 also when evaluating more
+        np.testing.assert_array_equal(a, b)
+    pop.close()
 
 
 def test_train_population_results_and_firing_rates():
@@ -213,10 +251,13 @@ def test_train_population_results_and_firing_rates():
     assert len(snn.extra["final_eval_returns"]) == 3
     assert snn.metric == pytest.approx(np.mean(snn.extra["final_eval_returns"]))
     assert [step for step, _ in snn.extra["eval_curve"]] == [60]
-    layers = unpack_raster(snn.artifacts["raster.npz"])
-    assert [l.shape for l in layers] == [(200, 4, 32), (200, 4, 24)]
-    # the raster's episode is one of the evaluated ones: its rate is of the order of the average rate
-    assert layers[0].mean() * 4 / 5 == pytest.approx(snn.firing_rates[0], rel=1.0)
+    layers, sim_time = raster.decode(snn.artifacts["raster.npz"])
+    assert sim_time == 5 and [l.shape for l in layers] == [(200, 4, 32), (200, 4, 24)]
+    # the raster is episode 0 of the 3 (test_raster_artifact_is_the_first_final_evaluation_episode checks
+    # its rate exactly); Pendulum episodes all last 200 steps, so the reported rate is the mean of the 3
+    # episodes' rates: episode 0's rate is above 0 and at most 3 times it (measured: 1.4x and 1.7x)
+    for layer, rate in zip(raster.per_simulation_step(layers, sim_time), snn.firing_rates, strict=True):
+        assert 0 < layer.mean() <= 3 * rate
     assert "raster.npz" not in ann.artifacts and len(snn.episode_returns) == 0
 
 

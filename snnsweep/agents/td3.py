@@ -19,7 +19,6 @@ follow Fujimoto et al. wherever they differ.
 from __future__ import annotations
 
 import copy
-import io
 import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
@@ -30,6 +29,7 @@ from torch import nn
 
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import MemberResult, member_state, paper_metrics, state_dict_bytes
+from snnsweep.agents.raster import encode as raster_npz  # the raster.npz format lives in agents/raster.py
 from snnsweep.agents.replay import PopulationReplay, replay_bytes
 from snnsweep.envs.gym_population import GymPopulation, ObsNormaliser, resolve_env_id
 from snnsweep.errors import UserError
@@ -519,29 +519,6 @@ def load_actor(
                              weight_scale=settings.weight_scale, matmul_dtype=dtype)
     net.load_state_dict(state)
     return net, obs_max
-
-
-def raster_npz(layers: Sequence[np.ndarray], sim_time: int) -> bytes:
-    """Spike raster of one episode: per hidden layer bool [steps, T-1, N], bit-packed on N, compressed."""
-    buf = io.BytesIO()
-    arrays = {"sim_time": np.asarray(sim_time)}
-    for li, r in enumerate(layers):
-        arrays[f"layer{li}"] = np.packbits(r, axis=-1)
-        arrays[f"layer{li}_shape"] = np.asarray(r.shape)
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
-
-
-def unpack_raster(data: bytes) -> list[np.ndarray]:
-    """Inverse of raster_npz: per layer bool [steps, T-1, N]."""
-    z = np.load(io.BytesIO(data))
-    layers = []
-    li = 0
-    while f"layer{li}" in z:
-        shape = tuple(z[f"layer{li}_shape"])
-        layers.append(np.unpackbits(z[f"layer{li}"], axis=-1, count=shape[-1]).astype(bool).reshape(shape))
-        li += 1
-    return layers
 
 
 def train_population(

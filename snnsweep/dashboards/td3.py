@@ -18,6 +18,7 @@ import pandas as pd
 import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
+from snnsweep.agents import raster
 from snnsweep.dashboards import stats, style
 from snnsweep.dashboards.page import Cell, Table
 
@@ -246,28 +247,11 @@ def raster_figure(layers: Sequence[np.ndarray], title: str, steps_per_obs: int |
     return style.finish(fig, title, height=280 + 260 * len(layers))
 
 
-def unpack_raster(npz: dict[str, np.ndarray]) -> tuple[list[np.ndarray], int | None]:
-    """Read the arrays of a TD3 trial's raster.npz (written by snnsweep.agents.td3.raster_npz).
-
-    The file holds per hidden layer `layer{i}` (bool [env steps, T-1 updates, N] bit-packed on N)
-    and `layer{i}_shape`, plus `sim_time`. Returns per layer bool [env steps * T, N] with the
-    all-zero step 0 of every inference put back (the published code records it, and the
-    trainer's firing rates divide by T), so the raster's mean equals the reported firing rate
-    and the x axis counts T steps per observation like the paper's Fig. 6; and T.
-    """
-    sim_time = int(npz["sim_time"]) if "sim_time" in npz else None
-    layers = []
-    i = 0
-    while f"layer{i}" in npz:
-        steps, updates, width = (int(v) for v in npz[f"layer{i}_shape"])
-        r = np.unpackbits(npz[f"layer{i}"], axis=-1, count=width).astype(bool).reshape(steps, updates, width)
-        if sim_time is not None and updates == sim_time - 1:
-            r = np.concatenate([np.zeros((steps, 1, width), bool), r], axis=1)
-        layers.append(r.reshape(-1, width))
-        i += 1
-    return layers, sim_time
-
-
 def load_raster(path: Path) -> tuple[list[np.ndarray], int | None]:
-    with np.load(path) as f:
-        return unpack_raster({k: f[k] for k in f.files})
+    """A TD3 trial's raster.npz (snnsweep.agents.raster) as Fig. 6 draws it, and T.
+
+    Per hidden layer bool [env steps * T, N], the all-zero step 0 of every inference put back,
+    so the raster's mean equals the reported firing rate (`raster.per_simulation_step`).
+    """
+    layers, sim_time = raster.decode(path)
+    return raster.per_simulation_step(layers, sim_time), sim_time
