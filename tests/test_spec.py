@@ -78,11 +78,36 @@ def test_td3_specs_follow_table2(env, table2):
 
 
 def test_every_shipped_spec_and_preset_validates():
+    import itertools
+
     assert set(available_specs()) >= {"cartpole-grid", "td3-pendulum", "td3-hopper", "td3-halfcheetah", "td3-ant"}
     for stem in [s for s in available_specs() if s.endswith("-grid") or s.startswith("td3-")]:  # optuna-* have their own
         text = (sweeps_dir() / f"{stem}.toml").read_text()
         for preset in ("paper", "quick", "smoke"):
-            assert expand(parse_spec(text, stem, preset))
+            plans = expand(parse_spec(text, stem, preset))
+            assert [p.index for p in plans] == list(range(len(plans))) and len({p.key for p in plans}) == len(plans)
+            if stem == "cartpole-grid":  # every point of the preset's grid, once (alpha = beta; uniform, seed 0)
+                tenths = [round(0.1 * i, 1) for i in range(11)]
+                alpha, threshold, sim_time, timing = {
+                    "paper": (tenths, tenths, range(3, 11), ["reference"]),
+                    "quick": ([0.5, 1.0], [0.25, 0.75], [3, 5], ["reference", "chip"]),
+                    "smoke": ([0.5, 1.0], [0.5], [3], ["reference"]),
+                }[preset]
+                grid = itertools.product(alpha, threshold, sim_time, ["one-neuron", "two-neuron"], timing)
+                assert len(plans) == {"paper": 1936, "quick": 32, "smoke": 4}[preset]
+                assert {(p.alpha, p.threshold, p.sim_time, p.encoding, p.timing) for p in plans} == set(grid)
+                assert all((p.variant, p.beta, p.sigma, p.seed) == ("snn", p.alpha, 0.0, 0) for p in plans)
+            else:  # td3-<env>: 3 variants x the preset's seeds; the spiking ones at Table 2's membrane, T = 5
+                seeds = {"paper": [0, 1, 2, 3, 4], "quick": [0, 1], "smoke": [0]}[preset]
+                variants = ["ann", "snn-uniform", "snn-random"]
+                assert len(plans) == 3 * len(seeds)
+                assert sorted((p.variant, p.seed) for p in plans) == sorted(itertools.product(variants, seeds))
+                table2 = {"td3-pendulum": (0.5, 0.5, 1.0), "td3-hopper": (0.5, 0.5, 2.0),  # the paper's Table 2
+                          "td3-halfcheetah": (0.3, 0.3, 0.8), "td3-ant": (0.5, 0.5, 2.5)}[stem]
+                for p in plans:
+                    membrane = (p.alpha, p.beta, p.threshold, p.sim_time, p.encoding)
+                    assert membrane == ((None,) * 5 if p.variant == "ann" else (*table2, 5, "two-neuron"))
+                    assert p.sigma == {"ann": None, "snn-uniform": 0.0, "snn-random": 0.1}[p.variant]
 
 
 def test_one_copy_of_the_specs_inside_the_package():
