@@ -1,6 +1,4 @@
 """TD3: target arithmetic on constructed transitions, delayed updates, truncation, member independence, learning."""
-import copy
-
 import numpy as np
 import pytest
 import torch
@@ -252,7 +250,7 @@ def test_train_population_results_and_firing_rates():
     assert snn.metric == pytest.approx(np.mean(snn.extra["final_eval_returns"]))
     assert [step for step, _ in snn.extra["eval_curve"]] == [60]
     layers, sim_time = raster.decode(snn.artifacts["raster.npz"])
-    assert sim_time == 5 and [l.shape for l in layers] == [(200, 4, 32), (200, 4, 24)]
+    assert sim_time == 5 and [a.shape for a in layers] == [(200, 4, 32), (200, 4, 24)]
     # the raster is episode 0 of the 3 (test_raster_artifact_is_the_first_final_evaluation_episode checks
     # its rate exactly); Pendulum episodes all last 200 steps, so the reported rate is the mean of the 3
     # episodes' rates: episode 0's rate is above 0 and at most 3 times it (measured: 1.4x and 1.7x)

@@ -13,8 +13,8 @@ Numpy only: the dashboards import it without torch.
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 

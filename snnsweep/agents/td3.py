@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -304,7 +304,7 @@ class TD3Population:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Exploration actions [P, act_dim]: uniform during warm-up, then mu(s) + N(0, (0.1 max_action)^2) per dim."""
-        s, P, A, hi = self.settings, self.num_members, self.act_dim, self.max_action
+        s, A, hi = self.settings, self.act_dim, self.max_action
         if self.env_steps < s.warmup_steps:
             return np.stack([rng.uniform(-hi, hi, A) for rng in self.explore_rngs]).astype(np.float32)
         with torch.no_grad():
@@ -508,7 +508,7 @@ def load_actor(
     state = dict(state)
     obs_max = state.pop("obs_max")
     obs_dim = obs_max.shape[-1]
-    act_dim = state["weights.%d" % (len(settings.hidden))].shape[-1]
+    act_dim = state[f"weights.{len(settings.hidden)}"].shape[-1]
     dtype = MATMUL_DTYPES[settings.matmul_dtype]
     if variant == "ann":
         net: nn.Module = PopulationMLP([obs_dim, *settings.hidden, act_dim], [0], "tanh", dtype)
