@@ -19,10 +19,9 @@ follow Fujimoto et al. wherever they differ.
 from __future__ import annotations
 
 import copy
-import io
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -30,6 +29,7 @@ from torch import nn
 
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import MemberResult, member_state, paper_metrics, state_dict_bytes
+from snnsweep.agents.raster import encode as raster_npz  # the raster.npz format lives in agents/raster.py
 from snnsweep.agents.replay import PopulationReplay, replay_bytes
 from snnsweep.agents.settings import TD3Settings  # noqa: F401  (re-exported)
 from snnsweep.envs.gym_population import GymPopulation, ObsNormaliser, resolve_env_id
@@ -263,7 +263,7 @@ class TD3Population:
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Exploration actions [P, act_dim]: uniform during warm-up, then mu(s) + N(0, (0.1 max_action)^2) per dim."""
-        s, P, A, hi = self.settings, self.num_members, self.act_dim, self.max_action
+        s, A, hi = self.settings, self.act_dim, self.max_action
         if self.env_steps < s.warmup_steps:
             return np.stack([rng.uniform(-hi, hi, A) for rng in self.explore_rngs]).astype(np.float32)
         with torch.no_grad():
@@ -467,7 +467,7 @@ def load_actor(
     state = dict(state)
     obs_max = state.pop("obs_max")
     obs_dim = obs_max.shape[-1]
-    act_dim = state["weights.%d" % (len(settings.hidden))].shape[-1]
+    act_dim = state[f"weights.{len(settings.hidden)}"].shape[-1]
     dtype = MATMUL_DTYPES[settings.matmul_dtype]
     if variant == "ann":
         net: nn.Module = PopulationMLP([obs_dim, *settings.hidden, act_dim], [0], "tanh", dtype)
@@ -478,29 +478,6 @@ def load_actor(
                              weight_scale=settings.weight_scale, matmul_dtype=dtype)
     net.load_state_dict(state)
     return net, obs_max
-
-
-def raster_npz(layers: Sequence[np.ndarray], sim_time: int) -> bytes:
-    """Spike raster of one episode: per hidden layer bool [steps, T-1, N], bit-packed on N, compressed."""
-    buf = io.BytesIO()
-    arrays = {"sim_time": np.asarray(sim_time)}
-    for li, r in enumerate(layers):
-        arrays[f"layer{li}"] = np.packbits(r, axis=-1)
-        arrays[f"layer{li}_shape"] = np.asarray(r.shape)
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
-
-
-def unpack_raster(data: bytes) -> list[np.ndarray]:
-    """Inverse of raster_npz: per layer bool [steps, T-1, N]."""
-    z = np.load(io.BytesIO(data))
-    layers = []
-    li = 0
-    while f"layer{li}" in z:
-        shape = tuple(z[f"layer{li}_shape"])
-        layers.append(np.unpackbits(z[f"layer{li}"], axis=-1, count=shape[-1]).astype(bool).reshape(shape))
-        li += 1
-    return layers
 
 
 def train_population(
