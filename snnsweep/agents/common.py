@@ -18,7 +18,7 @@ class MemberResult:
     status: str  # "completed" | "failed"
     error: str | None = None
     episode_returns: list[float] = field(default_factory=list)
-    metric: float | None = None  # maximum of the 100-episode moving average, over full windows
+    metric: float | None = None  # DQN: best full-window 100-episode training average; TD3: final evaluation mean
     solved: bool = False  # metric >= the environment's reward threshold
     episodes_to_solve: int | None = None  # episodes until the first full window averaged >= threshold
     firing_rates: list[float] = field(default_factory=list)  # per hidden layer (spiking networks)

@@ -26,7 +26,7 @@ from snnsweep.errors import UserError
 from snnsweep.files import write_atomic
 
 SWEEP_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9._-]{0,63}$")  # the spec's rule: 1-64 chars, no leading . or -
-REFRESH_RUNNING_S = 120  # a running sweep's page reloads itself; the driver re-renders every few minutes
+REFRESH_RUNNING_S = 120  # a running sweep's page (made by `snnsweep report`) reloads itself
 SPLIT_CANDIDATES = ("env_id", "timing", "sigma", "algorithm", "network")
 TOP_N = 20
 

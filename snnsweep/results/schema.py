@@ -98,7 +98,7 @@ class Trial(Base):
     wall_time_s: Mapped[float | None] = mapped_column(Float)
     env_steps: Mapped[int | None] = mapped_column(Integer)
     returns: Mapped[list[float] | None] = mapped_column(JSON)  # the learning curve: return per episode
-    metric: Mapped[float | None] = mapped_column(Float)  # max 100-episode moving average
+    metric: Mapped[float | None] = mapped_column(Float)  # DQN: max 100-episode training average; TD3: final eval mean
     solved: Mapped[bool | None] = mapped_column(Boolean)
     episodes_to_solve: Mapped[int | None] = mapped_column(Integer)
     firing_rates: Mapped[list[float] | None] = mapped_column(JSON)  # per hidden layer
