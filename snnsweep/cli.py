@@ -186,7 +186,12 @@ def resume_command(
     from pathlib import Path
 
     from snnsweep.sweep import commands
+    from snnsweep.sweep.optuna_commands import is_optuna_sweep, resume_optuna
 
+    if is_optuna_sweep(sweep, db):  # an Optuna search continues its study (snnsweep.sweep.optuna_search)
+        _run_exit(resume_optuna(sweep, trials=None, db=db, storage=Path(storage), address=address, device=device,
+                                dashboards=Path(dashboards)))
+        return
     _run_exit(commands.resume(sweep, db=db, storage=Path(storage), address=address, executor=executor,
                               workers=workers, device=device, dashboards=Path(dashboards), retry_failed=retry_failed,
                               compile_mode=compile_mode))

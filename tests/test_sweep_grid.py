@@ -65,7 +65,7 @@ def test_td3_ann_collapses_and_members_carry_the_variant():
 
 def test_failures_become_failed_records_with_their_reason():
     from snnsweep.agents.common import MemberResult
-    from snnsweep.sweep.driver import _records
+    from snnsweep.sweep.core import trial_records as _records
     from snnsweep.sweep.worker import WorkerOutcome
 
     spec = parse_spec(SPEC, "g.toml")

@@ -12,8 +12,6 @@ import decimal
 import itertools
 import json
 import math
-import shlex
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -24,31 +22,12 @@ from rich.table import Table
 
 from snnsweep import params
 from snnsweep.errors import UserError, echo
+from snnsweep.sweep.core import default_sweep_name, preflight, report_interrupted, show_dashboards, sigterm_as_interrupt
 
-EXIT_INTERRUPTED = 130
 QUERY_FORMATS = ("table", "csv", "json")
 QUERY_TABLE_ROWS = 1000  # rows the table form of `query` shows (--limit); csv and json stream every row
 EXECUTORS = ("ray", "inline")
 out = Console(highlight=False)
-
-
-def _sigterm_as_interrupt() -> None:
-    """`kill` stops a sweep as cleanly as Ctrl-C does."""
-
-    def handler(signum: int, frame: Any) -> None:  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
-        signal.signal(signal.SIGTERM, handler)
-
-
-def _resume_hint(name: str, db: str | None, storage: Path) -> str:
-    parts = ["snnsweep", "resume", name]
-    if db:
-        parts += ["--db", db]
-    if str(storage) != "storage":
-        parts += ["--storage", str(storage)]
-    return " ".join(shlex.quote(p) for p in parts)
 
 
 def run_study(
@@ -70,13 +49,11 @@ def resume(
     sweep: str, *, db: str | None, storage: Path, address: str | None, executor: str, workers: int | None,
     device: str | None, dashboards: Path | None, retry_failed: bool, compile_mode: bool | None = None,
 ) -> int:
+    """`resume <grid or td3 sweep>` from its stored spec (the CLI sends an Optuna search to
+    snnsweep.optuna.commands.resume_optuna)."""
     from snnsweep.results import connect
     from snnsweep.sweep.driver import resume_spec
-    from snnsweep.sweep.optuna_commands import is_optuna_sweep, resume_optuna
 
-    if is_optuna_sweep(sweep, db):  # an Optuna search continues its study (snnsweep.sweep.optuna_search)
-        return resume_optuna(sweep, trials=None, db=db, storage=storage, address=address, device=device,
-                             dashboards=dashboards)
     engine = connect(db, create=False)
     try:
         spec = resume_spec(engine, sweep)
@@ -91,7 +68,7 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
          compile_mode: bool | None = None) -> int:
     from snnsweep.agents.compiling import use_cache_under
     from snnsweep.results import connect, resolve_url
-    from snnsweep.sweep.driver import SweepInterrupted, default_sweep_name, run_sweep
+    from snnsweep.sweep.driver import SweepInterrupted, run_sweep
     from snnsweep.sweep.progress import RichReporter
 
     params.check_option("--workers", workers)
@@ -100,7 +77,7 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     label, address = preflight(name, default_sweep_name(spec), address if executor == "ray" else None, device)
     if compile_mode is not None:  # --compile / --no-compile: how it runs, so the sweep's identity is unchanged
         spec = dataclasses.replace(spec, execution=dataclasses.replace(spec.execution, compile=compile_mode))
-    _sigterm_as_interrupt()
+    sigterm_as_interrupt()
     engine = connect(db)
     err = Console(stderr=True, highlight=False)
 
@@ -112,9 +89,8 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
         outcome = run_sweep(engine, spec, storage, name=label, executor=executor, address=address, workers=workers,
                             reporter=RichReporter(err), retry_failed=retry_failed, device=device, on_claimed=on_claimed)
     except SweepInterrupted as exc:
-        err.print(f"interrupted: {exc.done}/{exc.total} trials have results; nothing was lost.")
-        err.print(f"resume with: {_resume_hint(label, db, storage)}")
-        return EXIT_INTERRUPTED
+        return report_interrupted(err, f"interrupted: {exc.done}/{exc.total} trials have results; nothing was lost.",
+                                  label, db, storage)
     finally:
         engine.dispose()
     url = resolve_url(db)
@@ -124,37 +100,8 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
         out.print(f"  failed {line}")
     out.print(f"results:     {url}  (snnsweep results {outcome.sweep}; snnsweep query \"SELECT ...\")")
     out.print(f"checkpoints: {outcome.checkpoint_dir}")
-    page = _render_dashboards(url, outcome.sweep, dashboards)
-    if page is not None:
-        out.print(f"dashboards:  {page}")
+    show_dashboards(out, url, outcome.sweep, dashboards)
     return 0
-
-
-def preflight(name: str | None, default_name: str, address: str | None, device: str | None) -> tuple[str, str | None]:
-    """What a sweep or search command checks before it opens the database (nothing is written if one fails):
-    the sweep name (`--name ""` is refused, not the default), the torch device, and the cluster address
-    (--address or $RAY_ADDRESS; bounded by CONNECT_TIMEOUT_S). Returns (sweep name, cluster address or None)."""
-    from snnsweep.spec import check_sweep_name
-    from snnsweep.sweep.executors import check_address, check_device
-
-    label = check_sweep_name(name if name is not None else default_name)
-    check_device(device, local=not address)
-    return label, check_address(address) if address else None
-
-
-def _render_dashboards(url: str, sweep: str, out_dir: Path | None) -> Path | None:
-    """Render the sweep's dashboards when the dashboards package offers render_sweep; never fail the sweep."""
-    try:
-        from snnsweep.dashboards import render_sweep
-    except ImportError:
-        return None
-    try:
-        return Path(render_sweep(url, sweep, out_dir or Path("dashboards")))
-    except KeyboardInterrupt:
-        print("dashboards: rendering interrupted (run `snnsweep report` to render them)", file=sys.stderr)
-    except Exception as exc:  # the results are safe in the database; say what went wrong
-        print(f"warning: dashboards not rendered: {type(exc).__name__}: {exc}", file=sys.stderr)
-    return None
 
 
 def _cell(v: Any) -> str:

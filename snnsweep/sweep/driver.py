@@ -10,7 +10,6 @@ trains only the trials without a result.
 from __future__ import annotations
 
 import time
-import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Protocol
@@ -20,13 +19,11 @@ from sqlalchemy.exc import OperationalError
 
 from snnsweep.errors import UserError
 from snnsweep.results import store
-from snnsweep.results.store import TrialRecord
 from snnsweep.spec import SweepSpec, check_sweep_name
-from snnsweep.sweep.algorithms import get_algorithm
+from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.executors import Executor, InlineExecutor, make_executor
 from snnsweep.sweep.grid import TrialPlan, expand
-from snnsweep.sweep.populations import Population, budget_of, settings_for, settings_json, split_populations
-from snnsweep.sweep.worker import WorkerOutcome
+from snnsweep.sweep.populations import Population, settings_for, split_populations
 
 WAIT_S = 1.0
 HEARTBEAT_S = 30.0  # the sweep's heartbeat: another host presumes a silent driver dead after 120 s
@@ -53,12 +50,10 @@ def _storage_error(name: str, engine: Engine, exc: BaseException) -> StorageErro
     )
 
 
-class SweepInterrupted(Exception):
+class SweepInterrupted(Interrupted):
     """Ctrl-C: the database is consistent, the sweep can be resumed."""
 
-    def __init__(self, sweep: str, done: int, total: int) -> None:
-        super().__init__(f"sweep {sweep!r} interrupted after {done}/{total} trials")
-        self.sweep, self.done, self.total = sweep, done, total
+    what = "sweep"
 
 
 @dataclass
@@ -73,52 +68,9 @@ class SweepOutcome:
     failures: list[str] = field(default_factory=list)
 
 
-def default_sweep_name(spec: SweepSpec) -> str:
-    """The spec's name for its default preset, `<name>-<preset>` for the others."""
-    return spec.name if spec.preset in ("", spec.default_preset) else f"{spec.name}-{spec.preset}"
-
-
 def trial_rows(spec: SweepSpec, plans: list[TrialPlan]) -> list[dict[str, Any]]:
-    algo = get_algorithm(spec.algorithm)
-    rows = []
-    for p in plans:
-        settings = settings_for(spec, p)
-        rows.append(dict(
-            index=p.index, key=p.key, population=p.shape_label, algorithm=spec.algorithm,
-            env_id=str(getattr(settings, algo.env_field)), variant=p.variant, network=p.network,
-            alpha=p.alpha, beta=p.beta, threshold=p.threshold, sigma=p.sigma, sim_time=p.sim_time,
-            encoding=p.encoding, timing=p.timing, seed=p.seed, budget=budget_of(algo, settings),
-            budget_unit=algo.budget_unit, settings=settings_json(settings),
-        ))
-    return rows
-
-
-def _records(pop: Population, out: list[WorkerOutcome] | BaseException) -> list[TrialRecord]:
-    if isinstance(out, BaseException):
-        reason = _failure_reason(out)
-        return [
-            TrialRecord(tid, "failed", reason, None, 0.0, 0, [], None, False, None, [], {})
-            for tid in pop.trial_ids
-        ]
-    if len(out) != len(pop.trial_ids):
-        raise RuntimeError(f"population {pop.label}: {len(out)} results for {len(pop.trial_ids)} members")
-    records = []
-    for tid, o in zip(pop.trial_ids, out, strict=True):
-        r = o.result
-        records.append(TrialRecord(
-            trial_id=tid, status=r.status, error=r.error, host=o.host, wall_time_s=float(r.wall_time_s),
-            env_steps=int(r.env_steps), returns=list(r.episode_returns), metric=r.metric, solved=bool(r.solved),
-            episodes_to_solve=r.episodes_to_solve, firing_rates=list(r.firing_rates), extra=dict(r.extra),
-            checkpoint=r.checkpoint, artifacts=dict(r.artifacts), emulator=o.emulator,
-            emulator_episodes=pop.emulator_episodes if o.emulator is not None else None,
-        ))
-    return records
-
-
-def _failure_reason(exc: BaseException) -> str:
-    cause = getattr(exc, "cause", None) or exc  # RayTaskError carries the worker's exception
-    text = "".join(traceback.format_exception_only(type(cause), cause)).strip().splitlines()
-    return f"population failed: {text[-1] if text else type(cause).__name__}"
+    return [trial_row(spec.algorithm, settings_for(spec, p), p, index=p.index, key=p.key, population=p.shape_label)
+            for p in plans]
 
 
 def _interrupt_like(exc: BaseException) -> bool:
@@ -146,36 +98,17 @@ def run_sweep(
 ) -> SweepOutcome:
     """Record (or verify) the sweep, claim it, then train what has no result; `on_claimed` runs once the claim is ours."""
     sweep_id, name, plans = prepare(engine, spec, name)
-    store.claim_sweep(engine, sweep_id)
-    if on_claimed is not None:
-        on_claimed()
-    status = "interrupted"
-    try:
-        outcome = _drive(engine, spec, storage, sweep_id, name, plans, executor, address, workers, reporter,
-                         retry_failed, device)
-        status = "completed"
-        return outcome
-    except SweepInterrupted:
-        status = "interrupted"
-        raise
-    except KeyboardInterrupt:  # before any work was in flight (e.g. while Ray was starting)
-        status = "interrupted"
-        total, completed, failed = _counts(engine, sweep_id)
-        raise SweepInterrupted(name, completed + failed, total) from None
-    except UserError:  # a full disk (StorageError), a cluster that cannot be joined, ...
-        status = "interrupted"  # nothing is wrong with the sweep itself: resume it once the cause is fixed
-        raise
-    except BaseException:
-        status = "failed"
-        raise
-    finally:
+    # released as interrupted after Ctrl-C, and after a UserError (a full disk (StorageError), a cluster that
+    # cannot be joined, ...): nothing is wrong with the sweep itself, resume it once the cause is fixed; a
+    # database that cannot be written keeps the claim, and the error that brought us there speaks
+    with claimed(engine, sweep_id, resumable=(SweepInterrupted, UserError), release_errors=(OperationalError, OSError),
+                 on_claimed=on_claimed):
         try:
-            store.release_sweep(engine, sweep_id, status)
-        except (OperationalError, OSError):
-            # the database cannot be written: leave the claim (a dead driver's claim is taken over by the
-            # next one) and let the error that brought us here speak
-            if status == "completed":
-                raise
+            return _drive(engine, spec, storage, sweep_id, name, plans, executor, address, workers, reporter,
+                          retry_failed, device)
+        except KeyboardInterrupt:  # before any work was in flight (e.g. while Ray was starting)
+            total, completed, failed = _counts(engine, sweep_id)
+            raise SweepInterrupted(name, completed + failed, total) from None
 
 
 def _counts(engine: Engine, sweep_id: int) -> tuple[int, int, int]:
@@ -234,7 +167,7 @@ def _drive(
                 in_flight.pop(pop.label, None)
                 if isinstance(out, BaseException) and _interrupt_like(out):
                     raise KeyboardInterrupt
-                records = _records(pop, out)
+                records = trial_records(pop, out)
                 _write(name, engine, store.record_results, engine, sweep_id, records, checkpoint_dir)
                 done_now += len(records)
                 for rec in records:

@@ -16,6 +16,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from snnsweep.errors import UserError
+from snnsweep.sweep.core import preflight, report_interrupted, show_dashboards, sigterm_as_interrupt
 
 out = Console(highlight=False)
 
@@ -54,10 +55,6 @@ class SearchProgress:
             self.progress = None
 
 
-def _hint(args: list[str]) -> str:
-    return " ".join(shlex.quote(a) for a in args)
-
-
 def run_optuna(
     study: str, *, trials: int | None, preset: str | None, name: str | None, db: str | None, storage: Path,
     address: str | None, concurrency: int | None, device: str | None, dashboards: Path | None,
@@ -86,11 +83,10 @@ def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Pa
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, device: str | None,
          dashboards: Path | None) -> int:
     from snnsweep.results import connect, resolve_url
-    from snnsweep.sweep.commands import EXIT_INTERRUPTED, _render_dashboards, _sigterm_as_interrupt, preflight
     from snnsweep.sweep.optuna_search import SearchInterrupted, default_sweep_name, run_search
 
     label, address = preflight(name, default_sweep_name(spec), address, device)  # before the database is opened
-    _sigterm_as_interrupt()
+    sigterm_as_interrupt()
     url = resolve_url(db)
     engine = connect(db)
     err = Console(stderr=True, highlight=False)
@@ -101,22 +97,16 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
         outcome = run_search(engine, spec, storage, url, name=label, address=address,
                              reporter=SearchProgress(err, header), device=device)
     except SearchInterrupted as exc:
-        err.print(f"interrupted: {exc.done}/{exc.total} trials finished and are in the study; unfinished ones were "
-                  "failed as interrupted and will be replaced.")
-        args = ["snnsweep", "resume", label] + (["--db", db] if db else []) + (
-            ["--storage", str(storage)] if str(storage) != "storage" else [])
-        err.print(f"resume with: {_hint(args)}")
-        return EXIT_INTERRUPTED
+        return report_interrupted(err, f"interrupted: {exc.done}/{exc.total} trials finished and are in the study; "
+                                  "unfinished ones were failed as interrupted and will be replaced.", label, db, storage)
     finally:
         engine.dispose()
     print_outcome(outcome, spec)
     out.print(f"results:     {url}  (snnsweep results {outcome.sweep})")
-    out.print(f"study:       {outcome.study_name}  (optuna-dashboard {_hint([url])})")
+    out.print(f"study:       {outcome.study_name}  (optuna-dashboard {shlex.quote(url)})")
     if outcome.checkpoint_dir is not None:
         out.print(f"checkpoints: {outcome.checkpoint_dir}")
-    page = _render_dashboards(url, outcome.sweep, dashboards)
-    if page is not None:
-        out.print(f"dashboards:  {page}")
+    show_dashboards(out, url, outcome.sweep, dashboards)
     return 0
 
 

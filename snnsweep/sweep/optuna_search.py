@@ -44,9 +44,10 @@ from snnsweep.errors import UserError
 from snnsweep.results import store
 from snnsweep.results.schema import Sweep, Trial, utcnow
 from snnsweep.sweep.algorithms import get_algorithm
+from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.grid import TrialPlan
 from snnsweep.sweep.optuna_spec import OptunaSpec, Param
-from snnsweep.sweep.populations import Population, budget_of, settings_for, settings_json
+from snnsweep.sweep.populations import Population, settings_for
 
 KIND = "optuna"
 PAYLOAD = "_outcomes"  # key of the final report that carries the members' results (popped by the driver)
@@ -62,12 +63,10 @@ class SearchReporter(Protocol):
     def stop(self) -> None: ...
 
 
-class SearchInterrupted(Exception):
+class SearchInterrupted(Interrupted):
     """Ctrl-C: finished trials are in the study, unfinished ones were failed; the search can be resumed."""
 
-    def __init__(self, sweep: str, done: int, total: int) -> None:
-        super().__init__(f"search {sweep!r} interrupted after {done}/{total} trials")
-        self.sweep, self.done, self.total = sweep, done, total
+    what = "search"
 
 
 @dataclass
@@ -414,14 +413,9 @@ class Recorder:
     def started(self, trial_id: str, config: dict[str, Any], tune_trial: Any = None) -> None:
         number = int(config["optuna_trial"])
         pop = population_for(self.spec, config, number, [])
-        algo = get_algorithm(pop.algorithm)
         rows = [dict(
-            index=number, key=row_key(number, p), population=pop.label, algorithm=self.spec.algorithm,
-            env_id=str(getattr(pop.settings, algo.env_field)), variant=p.variant, network=p.network, alpha=p.alpha,
-            beta=p.beta, threshold=p.threshold, sigma=p.sigma, sim_time=p.sim_time, encoding=p.encoding,
-            timing=p.timing, seed=p.seed, budget=budget_of(algo, pop.settings), budget_unit=algo.budget_unit,
-            settings=settings_json(pop.settings), status="running", attempts=1, started_at=utcnow(),
-            extra={"optuna_trial": number, "study": self.study.study_name},
+            **trial_row(self.spec.algorithm, pop.settings, p, index=number, key=row_key(number, p), population=pop.label),
+            status="running", attempts=1, started_at=utcnow(), extra={"optuna_trial": number, "study": self.study.study_name},
         ) for p in pop.plans]
         with Session(self.engine) as s, s.begin():
             objs = [Trial(sweep_id=self.sweep_id, **r) for r in rows]
@@ -445,10 +439,8 @@ class Recorder:
                 self._record_final(trial_id, live, result, payload)
 
     def _record_final(self, trial_id: str, live: _Live, result: dict[str, Any], payload: bytes | None) -> None:
-        from snnsweep.sweep.driver import _records
-
         outcomes = pickle.loads(payload) if payload is not None else RuntimeError("the final report had no results")
-        records = _records(live.pop, outcomes)
+        records = trial_records(live.pop, outcomes)
         for rec in records:
             rec.extra = {**rec.extra, "optuna_trial": live.number, "study": self.study.study_name,
                          "mean_eval_curve": live.curve}
@@ -553,12 +545,6 @@ def reconcile_rows(engine: Engine, sweep_id: int, study: Any, interrupted: list[
 # ---------------------------------------------------------------------------------------------
 
 
-def default_sweep_name(spec: OptunaSpec) -> str:
-    from snnsweep.sweep.driver import default_sweep_name as grid_name
-
-    return grid_name(spec)
-
-
 def prepare(engine: Engine, spec: OptunaSpec, name: str | None = None) -> tuple[int, str]:
     from snnsweep.spec import check_sweep_name
 
@@ -578,19 +564,9 @@ def run_search(
 ) -> SearchOutcome:
     """Run (or continue) the search until `spec.trials` trials have finished; one writer: this process."""
     sweep_id, name = prepare(engine, spec, name)
-    store.claim_sweep(engine, sweep_id)
-    status = "interrupted"
-    try:
-        outcome = _search(engine, spec, storage_dir, url, sweep_id, name, address, reporter, device)
-        status = "completed"
-        return outcome
-    except SearchInterrupted:
-        raise
-    except BaseException:
-        status = "failed"
-        raise
-    finally:
-        store.release_sweep(engine, sweep_id, status)
+    # a Ctrl-C before Tune runs, or a refused study, releases it as failed; a failed release raises (as before)
+    with claimed(engine, sweep_id, resumable=(SearchInterrupted,)):
+        return _search(engine, spec, storage_dir, url, sweep_id, name, address, reporter, device)
 
 
 def _search(engine: Engine, spec: OptunaSpec, storage_dir: Path, url: str, sweep_id: int, name: str,

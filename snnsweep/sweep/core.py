@@ -1,0 +1,189 @@
+"""What a grid sweep (snnsweep.sweep.driver) and an Optuna search (snnsweep.optuna) share.
+
+- the claim: `claimed()` makes this process the sweep's one driver and hands the sweep back with
+  the status its run ended with (store.claim_sweep / store.release_sweep);
+- the names and the record: `default_sweep_name()`, `trial_row()` (a trial's row before it trains), `trial_records()` (a population's
+  worker outcomes, or the exception it died of, as store.TrialRecord);
+- interrupts: `Interrupted` (the base of SweepInterrupted and SearchInterrupted), EXIT_INTERRUPTED,
+  `sigterm_as_interrupt()`, `report_interrupted()` (what was kept, and the resume command);
+- the commands' plumbing: `preflight()` (checks before the database is opened), `resume_hint()`,
+  `show_dashboards()`.
+
+The grid driver's heartbeat and its StorageError stay in snnsweep.sweep.driver: the search writes
+its trial ends as they come and has no loop of its own to beat from.
+"""
+from __future__ import annotations
+
+import contextlib
+import shlex
+import signal
+import sys
+import traceback
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Callable, Iterator
+
+if TYPE_CHECKING:
+    from rich.console import Console
+    from sqlalchemy import Engine
+
+    from snnsweep.results.store import TrialRecord
+    from snnsweep.sweep.grid import TrialPlan
+    from snnsweep.sweep.populations import Population
+    from snnsweep.sweep.worker import WorkerOutcome
+
+EXIT_INTERRUPTED = 130
+
+
+class Interrupted(Exception):
+    """Ctrl-C (or SIGTERM) stopped a run; the database is consistent and the run can be resumed."""
+
+    what = "run"
+
+    def __init__(self, sweep: str, done: int, total: int) -> None:
+        super().__init__(f"{self.what} {sweep!r} interrupted after {done}/{total} trials")
+        self.sweep, self.done, self.total = sweep, done, total
+
+
+@contextlib.contextmanager
+def claimed(
+    engine: Engine, sweep_id: int, *, resumable: tuple[type[BaseException], ...],
+    release_errors: tuple[type[BaseException], ...] = (), on_claimed: Callable[[], None] | None = None,
+) -> Iterator[None]:
+    """Claim the sweep (refused while another live driver holds it), run `on_claimed`, then the body; release
+    the sweep as completed, as interrupted (the body raised one of `resumable`) or as failed (anything else).
+    A `release_errors` exception from the release itself is dropped unless the body completed: the claim is
+    left (a dead driver's claim is taken over by the next one) and the error that ended the body speaks."""
+    from snnsweep.results import store
+
+    store.claim_sweep(engine, sweep_id)
+    if on_claimed is not None:
+        on_claimed()
+    status = "interrupted"
+    try:
+        yield
+        status = "completed"
+    except resumable:
+        status = "interrupted"
+        raise
+    except BaseException:
+        status = "failed"
+        raise
+    finally:
+        try:
+            store.release_sweep(engine, sweep_id, status)
+        except release_errors:
+            if status == "completed":
+                raise
+
+
+def default_sweep_name(spec: Any) -> str:
+    """A grid or search spec's name for its default preset, `<name>-<preset>` for the others."""
+    return spec.name if spec.preset in ("", spec.default_preset) else f"{spec.name}-{spec.preset}"
+
+
+def trial_row(algorithm: str, settings: Any, plan: TrialPlan, *, index: int, key: str, population: str) -> dict[str, Any]:
+    """The columns of a trial's row that say what it trains: its parameters, settings and budget."""
+    from snnsweep.sweep.algorithms import get_algorithm
+    from snnsweep.sweep.populations import budget_of, settings_json
+
+    algo = get_algorithm(algorithm)
+    p = plan
+    return dict(
+        index=index, key=key, population=population, algorithm=algorithm,
+        env_id=str(getattr(settings, algo.env_field)), variant=p.variant, network=p.network,
+        alpha=p.alpha, beta=p.beta, threshold=p.threshold, sigma=p.sigma, sim_time=p.sim_time,
+        encoding=p.encoding, timing=p.timing, seed=p.seed, budget=budget_of(algo, settings),
+        budget_unit=algo.budget_unit, settings=settings_json(settings),
+    )
+
+
+def trial_records(pop: Population, out: list[WorkerOutcome] | BaseException) -> list[TrialRecord]:
+    """What to record for a finished population: one record per member, or all failed with the exception's reason."""
+    from snnsweep.results.store import TrialRecord
+
+    if isinstance(out, BaseException):
+        reason = _failure_reason(out)
+        return [
+            TrialRecord(tid, "failed", reason, None, 0.0, 0, [], None, False, None, [], {})
+            for tid in pop.trial_ids
+        ]
+    if len(out) != len(pop.trial_ids):
+        raise RuntimeError(f"population {pop.label}: {len(out)} results for {len(pop.trial_ids)} members")
+    records = []
+    for tid, o in zip(pop.trial_ids, out, strict=True):
+        r = o.result
+        records.append(TrialRecord(
+            trial_id=tid, status=r.status, error=r.error, host=o.host, wall_time_s=float(r.wall_time_s),
+            env_steps=int(r.env_steps), returns=list(r.episode_returns), metric=r.metric, solved=bool(r.solved),
+            episodes_to_solve=r.episodes_to_solve, firing_rates=list(r.firing_rates), extra=dict(r.extra),
+            checkpoint=r.checkpoint, artifacts=dict(r.artifacts), emulator=o.emulator,
+            emulator_episodes=pop.emulator_episodes if o.emulator is not None else None,
+        ))
+    return records
+
+
+def _failure_reason(exc: BaseException) -> str:
+    cause = getattr(exc, "cause", None) or exc  # RayTaskError carries the worker's exception
+    text = "".join(traceback.format_exception_only(type(cause), cause)).strip().splitlines()
+    return f"population failed: {text[-1] if text else type(cause).__name__}"
+
+
+def sigterm_as_interrupt() -> None:
+    """`kill` stops a sweep as cleanly as Ctrl-C does."""
+
+    def handler(signum: int, frame: Any) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+        signal.signal(signal.SIGTERM, handler)
+
+
+def resume_hint(name: str, db: str | None, storage: Path) -> str:
+    """The command that continues the sweep, with the options it was run with."""
+    parts = ["snnsweep", "resume", name]
+    if db:
+        parts += ["--db", db]
+    if str(storage) != "storage":
+        parts += ["--storage", str(storage)]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def report_interrupted(err: Console, kept: str, name: str, db: str | None, storage: Path) -> int:
+    """After Ctrl-C: say what was kept and how to resume; the exit code."""
+    err.print(kept)
+    err.print(f"resume with: {resume_hint(name, db, storage)}")
+    return EXIT_INTERRUPTED
+
+
+def preflight(name: str | None, default_name: str, address: str | None, device: str | None) -> tuple[str, str | None]:
+    """What a sweep or search command checks before it opens the database (nothing is written if one fails):
+    the sweep name (`--name ""` is refused, not the default), the torch device, and the cluster address
+    (--address or $RAY_ADDRESS; bounded by CONNECT_TIMEOUT_S). Returns (sweep name, cluster address or None)."""
+    from snnsweep.spec import check_sweep_name
+    from snnsweep.sweep.executors import check_address, check_device
+
+    label = check_sweep_name(name if name is not None else default_name)
+    check_device(device, local=not address)
+    return label, check_address(address) if address else None
+
+
+def show_dashboards(out: Console, url: str, sweep: str, out_dir: Path | None) -> None:
+    """Render the sweep's dashboards and say where they are; never fail the sweep."""
+    page = _render_dashboards(url, sweep, out_dir)
+    if page is not None:
+        out.print(f"dashboards:  {page}")
+
+
+def _render_dashboards(url: str, sweep: str, out_dir: Path | None) -> Path | None:
+    """Render the sweep's dashboards when the dashboards package offers render_sweep."""
+    try:
+        from snnsweep.dashboards import render_sweep
+    except ImportError:
+        return None
+    try:
+        return Path(render_sweep(url, sweep, out_dir or Path("dashboards")))
+    except KeyboardInterrupt:
+        print("dashboards: rendering interrupted (run `snnsweep report` to render them)", file=sys.stderr)
+    except Exception as exc:  # the results are safe in the database; say what went wrong
+        print(f"warning: dashboards not rendered: {type(exc).__name__}: {exc}", file=sys.stderr)
+    return None
