@@ -1,4 +1,6 @@
-"""Driver-side writes: create a sweep with all its trials, claim it, record results, release it.
+"""Driver-side writes: create a sweep with all its trials, claim it, record results, release it; for an
+Optuna search also its trial budget, the rows of a trial as it starts, and the end of one that leaves
+no result (pruned, failed by the search).
 
 Only the driver writes. Each function is one transaction, so a driver killed at any point leaves
 the database consistent: a trial is either pending/running (trained again on resume) or has its
@@ -11,6 +13,7 @@ middle of a write, or read the database while the write lock is held.
 """
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import json
 import math
@@ -19,7 +22,7 @@ import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 from sqlalchemy import Engine, func, select, update
 from sqlalchemy.exc import IntegrityError
@@ -260,6 +263,62 @@ def _fault_pause(s: Session) -> None:
         with open(marker, "a") as f:
             f.write(f"{os.getpid()}\n")
         time.sleep(float(os.environ.get("SNNSWEEP_FAULT_PAUSE_S", "5")))
+
+
+def set_trial_budget(engine: Engine, sweep_id: int, n_trials: int) -> None:
+    """n_trials of an Optuna search: its trial budget, as last asked for (its rows are added as trials start)."""
+    with Session(engine) as s, s.begin():
+        s.execute(update(Sweep).where(Sweep.id == sweep_id).values(n_trials=n_trials))
+
+
+def start_trials(engine: Engine, sweep_id: int, rows: Sequence[dict[str, Any]]) -> list[int]:
+    """Add the rows of trials that start training now (an Optuna trial's seeds: running, first attempt); their ids."""
+    with Session(engine) as s, s.begin():
+        objs = [Trial(sweep_id=sweep_id, **r, status="running", attempts=1, started_at=utcnow()) for r in rows]
+        s.add_all(objs)
+        s.flush()
+        return [o.id for o in objs]
+
+
+@dataclass
+class TrialEnd:
+    """How the rows of a trial end without a result of their own: pruned, or failed by the search."""
+
+    status: str  # pruned | failed
+    error: str | None
+    env_steps: int
+    extra: dict[str, Any]
+    finished_at: dt.datetime | None = None  # None: now
+
+
+def _end_values(end: TrialEnd) -> dict[str, Any]:
+    return dict(status=end.status, error=end.error, finished_at=end.finished_at or utcnow(), env_steps=end.env_steps,
+                extra=end.extra)
+
+
+def end_trials(engine: Engine, trial_ids: Sequence[int], end: TrialEnd) -> None:
+    with Session(engine) as s, s.begin():
+        s.execute(update(Trial).where(Trial.id.in_(list(trial_ids))).values(**_end_values(end)))
+
+
+OPEN_STATUSES = ("pending", "running")
+
+
+def settle_open_trials(engine: Engine, sweep_id: int, *, failed: Sequence[int], error: str,
+                       ends: Mapping[int, TrialEnd]) -> None:
+    """In one transaction, the rows still pending or running of a search's trials (by `index`, the trial's
+    number): those of `failed` fail with `error`, those of a trial in `ends` take that end."""
+    with Session(engine) as s, s.begin():
+        if failed:
+            s.execute(update(Trial).where(
+                Trial.sweep_id == sweep_id, Trial.index.in_(list(failed)), Trial.status.in_(OPEN_STATUSES)
+            ).values(status="failed", error=error, finished_at=utcnow()))
+        stale = set(s.scalars(select(Trial.index).where(
+            Trial.sweep_id == sweep_id, Trial.index.in_(list(ends)), Trial.status.in_(OPEN_STATUSES))).all())
+        for number in sorted(stale):
+            s.execute(update(Trial).where(
+                Trial.sweep_id == sweep_id, Trial.index == number, Trial.status.in_(OPEN_STATUSES)
+            ).values(**_end_values(ends[number])))
 
 
 def sweep_by_name(engine: Engine, name: str) -> Sweep:

@@ -37,12 +37,11 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
-from sqlalchemy import Engine, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import Engine
 
 from snnsweep.errors import UserError
 from snnsweep.results import store
-from snnsweep.results.schema import Sweep, Trial, utcnow
+from snnsweep.results.store import TrialEnd
 from snnsweep.sweep.algorithms import get_algorithm
 from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.grid import TrialPlan
@@ -415,13 +414,9 @@ class Recorder:
         pop = population_for(self.spec, config, number, [])
         rows = [dict(
             **trial_row(self.spec.algorithm, pop.settings, p, index=number, key=row_key(number, p), population=pop.label),
-            status="running", attempts=1, started_at=utcnow(), extra={"optuna_trial": number, "study": self.study.study_name},
+            extra={"optuna_trial": number, "study": self.study.study_name},
         ) for p in pop.plans]
-        with Session(self.engine) as s, s.begin():
-            objs = [Trial(sweep_id=self.sweep_id, **r) for r in rows]
-            s.add_all(objs)
-            s.flush()
-            pop.trial_ids = [o.id for o in objs]
+        pop.trial_ids = store.start_trials(self.engine, self.sweep_id, rows)
         self.study._storage.set_trial_user_attr(_trial_id_of(self.study, number), "snn_trial_ids", pop.trial_ids)
         self.live[trial_id] = _Live(number, pop, tune_trial)
         self._progress()
@@ -470,11 +465,9 @@ class Recorder:
         error = _error_text(live.tune_trial) if failed else None
         status = "failed" if error else "pruned"
         steps = live.curve[-1][0] if live.curve else 0
-        with Session(self.engine) as s, s.begin():
-            s.execute(update(Trial).where(Trial.id.in_(live.pop.trial_ids)).values(
-                status=status, error=error, finished_at=utcnow(), env_steps=steps,
-                extra={"optuna_trial": live.number, "study": self.study.study_name, "mean_eval_curve": live.curve},
-            ))
+        store.end_trials(self.engine, live.pop.trial_ids, TrialEnd(
+            status, error, steps, {"optuna_trial": live.number, "study": self.study.study_name, "mean_eval_curve": live.curve},
+        ))
         self.trained_now += 1
         if error:
             self.failed += 1
@@ -515,29 +508,26 @@ def reconcile_rows(engine: Engine, sweep_id: int, study: Any, interrupted: list[
     has as pruned or failed (a driver killed between the two writes) take that end."""
     from optuna.trial import TrialState
 
-    ends = {t.number: t for t in study.get_trials(deepcopy=False, states=(TrialState.PRUNED, TrialState.FAIL))
+    ends = {t.number: _end_of(t, study.study_name)
+            for t in study.get_trials(deepcopy=False, states=(TrialState.PRUNED, TrialState.FAIL))
             if not t.user_attrs.get(INTERRUPTED)}
-    open_status = ("pending", "running")
-    with Session(engine) as s, s.begin():
-        if interrupted:
-            s.execute(update(Trial).where(
-                Trial.sweep_id == sweep_id, Trial.index.in_(interrupted), Trial.status.in_(open_status)
-            ).values(status="failed", error="interrupted: the driver stopped before the trial finished (not counted; "
-                                            "a new trial takes its place)", finished_at=utcnow()))
-        stale = set(s.scalars(select(Trial.index).where(
-            Trial.sweep_id == sweep_id, Trial.index.in_(list(ends)), Trial.status.in_(open_status))).all())
-        for number in sorted(stale):
-            t = ends[number]
-            curve = [[int(k), float(v)] for k, v in sorted(t.intermediate_values.items())]
-            pruned = t.state == TrialState.PRUNED
-            s.execute(update(Trial).where(
-                Trial.sweep_id == sweep_id, Trial.index == number, Trial.status.in_(open_status)
-            ).values(
-                status="pruned" if pruned else "failed", finished_at=t.datetime_complete or utcnow(),
-                error=None if pruned else str(t.user_attrs.get("error") or "trial failed (its error was not recorded)"),
-                env_steps=curve[-1][0] if curve else 0,
-                extra={"optuna_trial": number, "study": study.study_name, "mean_eval_curve": curve},
-            ))
+    store.settle_open_trials(engine, sweep_id, failed=interrupted, ends=ends, error=(
+        "interrupted: the driver stopped before the trial finished (not counted; a new trial takes its place)"))
+
+
+def _end_of(t: Any, study_name: str) -> TrialEnd:
+    """What our rows of a pruned or failed Optuna trial say: its end, its curve of mean evaluation returns."""
+    from optuna.trial import TrialState
+
+    curve = [[int(k), float(v)] for k, v in sorted(t.intermediate_values.items())]
+    pruned = t.state == TrialState.PRUNED
+    return TrialEnd(
+        status="pruned" if pruned else "failed",
+        error=None if pruned else str(t.user_attrs.get("error") or "trial failed (its error was not recorded)"),
+        env_steps=curve[-1][0] if curve else 0,
+        extra={"optuna_trial": t.number, "study": study_name, "mean_eval_curve": curve},
+        finished_at=t.datetime_complete,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -553,8 +543,7 @@ def prepare(engine: Engine, spec: OptunaSpec, name: str | None = None) -> tuple[
         engine, name=name, kind=KIND, algorithm=spec.algorithm, preset=spec.preset, spec_path=spec.path,
         spec_toml=spec.source, spec_json=spec.resolved, spec_hash=spec.spec_hash, trials=[],
     )
-    with Session(engine) as s, s.begin():  # n_trials of an optuna sweep: its trial budget, as last asked for
-        s.execute(update(Sweep).where(Sweep.id == sweep_id).values(n_trials=spec.trials))
+    store.set_trial_budget(engine, sweep_id, spec.trials)
     return sweep_id, name
 
 
@@ -768,11 +757,3 @@ def spec_of_sweep(engine: Engine, name: str) -> OptunaSpec:
         raise UserError(f"sweep {name!r}: its stored spec no longer validates to the same hash; "
                         "start it again under a new --name")
     return spec.with_overrides(trials=sweep.n_trials) if sweep.n_trials else spec
-
-
-def sweep_kind(engine: Engine, name: str) -> str:
-    with Session(engine) as s:
-        kind = s.scalars(select(Sweep.kind).where(Sweep.name == name)).one_or_none()
-    if kind is None:
-        store.sweep_by_name(engine, name)  # raises the standard "no sweep named" error
-    return str(kind)
