@@ -186,9 +186,9 @@ def resume_command(
     from pathlib import Path
 
     from snnsweep.sweep import commands
-    from snnsweep.sweep.optuna_commands import is_optuna_sweep, resume_optuna
+    from snnsweep.optuna.commands import is_optuna_sweep, resume_optuna
 
-    if is_optuna_sweep(sweep, db):  # an Optuna search continues its study (snnsweep.sweep.optuna_search)
+    if is_optuna_sweep(sweep, db):  # an Optuna search continues its study (snnsweep.optuna.search)
         _run_exit(resume_optuna(sweep, trials=None, db=db, storage=Path(storage), address=address, device=device,
                                 dashboards=Path(dashboards)))
         return
@@ -246,7 +246,7 @@ def query_command(
     _run_exit(commands.query(sql, db, fmt, limit))
 
 
-# --- optuna (snnsweep.sweep.optuna_commands, snnsweep.sweep.optuna_search) ---
+# --- optuna (snnsweep.optuna.commands, snnsweep.optuna.search) ---
 @app.command("optuna")
 def optuna_command(
     env: str = typer.Argument(..., help="pendulum | hopper | halfcheetah | ant (sweeps/optuna-<env>.toml) or a .toml path."),
@@ -260,7 +260,7 @@ def optuna_command(
     """Optuna search (TPE, ASHA pruning; Ray Tune) of membrane parameters for a spiking TD3 actor; the study lives in the results database (optuna-dashboard <db url>); re-running resumes it, Ctrl-C stops cleanly (exit 130)."""
     from pathlib import Path
 
-    from snnsweep.sweep.optuna_commands import run_optuna
+    from snnsweep.optuna.commands import run_optuna
 
     _run_exit(run_optuna(env, trials=trials, preset=preset, name=name, db=db, storage=Path(storage), address=address,
                          concurrency=concurrency, device=device, dashboards=Path(dashboards)))

@@ -164,8 +164,8 @@ def test_worker_scores_a_population_in_one_batch_and_records_its_wall_time():
 
 
 def test_every_preset_of_every_study_scores_on_the_emulator():
+    from snnsweep.optuna.spec import load_optuna_spec
     from snnsweep.spec import load_spec, sweeps_dir
-    from snnsweep.sweep.optuna_spec import load_optuna_spec
 
     specs = sorted(sweeps_dir().glob("*.toml"))
     assert {p.stem.split("-")[0] for p in specs} >= {"cartpole", "td3", "optuna"}

@@ -20,8 +20,8 @@ from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 from netutil import free_port
 
+from snnsweep.optuna.search import INTERRUPTED
 from snnsweep.results.schema import Trial
-from snnsweep.sweep.optuna_search import INTERRUPTED
 
 STUDY = "optuna-pendulum-smoke"
 

@@ -8,13 +8,13 @@ from optuna.trial import TrialState, create_trial
 from sqlalchemy import inspect, select, text
 from sqlalchemy.orm import Session
 
-from snnsweep.results import connect
-from snnsweep.results.schema import SNN_TABLES, Sweep, Trial
-from snnsweep.sweep.optuna_search import (
+from snnsweep.optuna.search import (
     INTERRUPTED, InterruptGuard, fail_unfinished, finished_count, open_study, prepare, storage_for,
     reconcile_rows, summarize_study, trial_plans,
 )
-from snnsweep.sweep.optuna_spec import load_optuna_spec
+from snnsweep.optuna.spec import load_optuna_spec
+from snnsweep.results import connect
+from snnsweep.results.schema import SNN_TABLES, Sweep, Trial
 
 
 def _schema(engine) -> dict[str, str]:  # noqa: ANN001
@@ -120,7 +120,7 @@ def test_resume_seeds_asha_rungs_from_the_studys_finished_trials() -> None:
     from ray.tune.schedulers import ASHAScheduler
     from ray.tune.schedulers.trial_scheduler import TrialScheduler
 
-    from snnsweep.sweep.optuna_search import seed_asha_rungs
+    from snnsweep.optuna.search import seed_asha_rungs
 
     study = optuna.create_study(direction="maximize")
     dist = {"alpha": FloatDistribution(0.0, 1.0)}

@@ -45,7 +45,7 @@ from snnsweep.results.store import TrialEnd
 from snnsweep.sweep.algorithms import get_algorithm
 from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.grid import TrialPlan
-from snnsweep.sweep.optuna_spec import OptunaSpec, Param
+from snnsweep.optuna.spec import OptunaSpec, Param
 from snnsweep.sweep.populations import Population, settings_for
 
 KIND = "optuna"
@@ -747,7 +747,7 @@ def load_study(url: str, name: str) -> Any:
 
 def spec_of_sweep(engine: Engine, name: str) -> OptunaSpec:
     """The spec an optuna sweep was created from (stored TOML and preset), hash-checked."""
-    from snnsweep.sweep.optuna_spec import parse_optuna_spec
+    from snnsweep.optuna.spec import parse_optuna_spec
 
     sweep = store.sweep_by_name(engine, name)
     if sweep.kind != KIND:

@@ -22,7 +22,7 @@ out = Console(highlight=False)
 
 
 class SearchProgress:
-    """Implements optuna_search.SearchReporter on the terminal (rich); `header` is printed when the search starts
+    """Implements snnsweep.optuna.search.SearchReporter on the terminal (rich); `header` is printed when the search starts
     (after the sweep is claimed and Ray is up, so that a refusal before it is one line on its own)."""
 
     def __init__(self, console: Console | None = None, header: str | None = None) -> None:
@@ -60,7 +60,7 @@ def run_optuna(
     address: str | None, concurrency: int | None, device: str | None, dashboards: Path | None,
 ) -> int:
     """`snnsweep optuna <env>`: validate the spec (nothing written if bad), then run or continue the search."""
-    from snnsweep.sweep.optuna_spec import load_optuna_spec
+    from snnsweep.optuna.spec import load_optuna_spec
 
     spec = load_optuna_spec(study, preset).with_overrides(trials=trials, concurrency=concurrency)
     return _run(spec, name=name, db=db, storage=storage, address=address, device=device, dashboards=dashboards)
@@ -70,7 +70,7 @@ def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Pa
                   device: str | None, dashboards: Path | None) -> int:
     """`snnsweep resume <optuna sweep>`: continue the study from its stored spec and trial budget."""
     from snnsweep.results import connect
-    from snnsweep.sweep.optuna_search import spec_of_sweep
+    from snnsweep.optuna.search import spec_of_sweep
 
     engine = connect(db, create=False)
     try:
@@ -83,7 +83,7 @@ def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Pa
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, device: str | None,
          dashboards: Path | None) -> int:
     from snnsweep.results import connect, resolve_url
-    from snnsweep.sweep.optuna_search import SearchInterrupted, default_sweep_name, run_search
+    from snnsweep.optuna.search import SearchInterrupted, default_sweep_name, run_search
 
     label, address = preflight(name, default_sweep_name(spec), address, device)  # before the database is opened
     sigterm_as_interrupt()
