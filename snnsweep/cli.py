@@ -185,8 +185,8 @@ def resume_command(
     """Finish an interrupted sweep from its stored spec: trains only the trials without a result."""
     from pathlib import Path
 
-    from snnsweep.sweep import commands
     from snnsweep.optuna.commands import is_optuna_sweep, resume_optuna
+    from snnsweep.sweep import commands
 
     if is_optuna_sweep(sweep, db):  # an Optuna search continues its study (snnsweep.optuna.search)
         _run_exit(resume_optuna(sweep, trials=None, db=db, storage=Path(storage), address=address, device=device,

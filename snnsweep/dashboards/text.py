@@ -51,9 +51,9 @@ def sweep_tables(trials: pd.DataFrame, top: int) -> list[ResultTable]:
 
 def optuna_tables(sweep: str, db: str | None, top: int) -> tuple[str, list[ResultTable]]:
     """An Optuna search: its summary, its trials best first (Optuna's number and our row ids), its Pareto front."""
-    from snnsweep.results import connect_readonly, resolve_url
     from snnsweep.optuna.commands import study_frame
     from snnsweep.optuna.search import load_study, spec_of_sweep, summarize_study
+    from snnsweep.results import connect_readonly, resolve_url
 
     engine = connect_readonly(db)
     try:
@@ -78,8 +78,8 @@ def optuna_tables(sweep: str, db: str | None, top: int) -> tuple[str, list[Resul
 
 
 def collect(sweep: str, db: str | None, top: int) -> tuple[str, list[ResultTable]]:
-    from snnsweep.results import load_trials
     from snnsweep.optuna.commands import is_optuna_sweep
+    from snnsweep.results import load_trials
 
     if is_optuna_sweep(sweep, db):
         return optuna_tables(sweep, db, top)

@@ -69,8 +69,8 @@ def run_optuna(
 def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Path, address: str | None,
                   device: str | None, dashboards: Path | None) -> int:
     """`snnsweep resume <optuna sweep>`: continue the study from its stored spec and trial budget."""
-    from snnsweep.results import connect
     from snnsweep.optuna.search import spec_of_sweep
+    from snnsweep.results import connect
 
     engine = connect(db, create=False)
     try:
@@ -82,8 +82,8 @@ def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Pa
 
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, device: str | None,
          dashboards: Path | None) -> int:
-    from snnsweep.results import connect, resolve_url
     from snnsweep.optuna.search import SearchInterrupted, default_sweep_name, run_search
+    from snnsweep.results import connect, resolve_url
 
     label, address = preflight(name, default_sweep_name(spec), address, device)  # before the database is opened
     sigterm_as_interrupt()

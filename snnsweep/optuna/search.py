@@ -11,7 +11,8 @@ Storage: the study lives in the results database itself (Optuna's RDB storage on
 study name = sweep name), so `optuna-dashboard <db url>` shows it. Our `snn_trials` rows (one per
 seed) carry the Optuna trial number in `index` and `extra["optuna_trial"]`; the Optuna trial
 carries our row ids in its user attribute `snn_trial_ids`. Everything is written by the driver
-process: the searcher (Optuna's tables) and a Tune callback (ours); workers never open the database.
+process: the searcher (Optuna's tables) and a Tune callback (ours, through snnsweep.results.store);
+workers never open the database.
 
 Resume never trusts Tune's own restore (Ray issue 30861: a restored Tune run can silently lose the
 searcher's state). Each run instead reopens the study from the database, fails trials a dead or
@@ -40,12 +41,12 @@ import numpy as np
 from sqlalchemy import Engine
 
 from snnsweep.errors import UserError
+from snnsweep.optuna.spec import OptunaSpec, Param
 from snnsweep.results import store
 from snnsweep.results.store import TrialEnd
 from snnsweep.sweep.algorithms import get_algorithm
 from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.grid import TrialPlan
-from snnsweep.optuna.spec import OptunaSpec, Param
 from snnsweep.sweep.populations import Population, settings_for
 
 KIND = "optuna"
