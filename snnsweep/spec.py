@@ -51,7 +51,7 @@ HASH_FREE_EXECUTION = ("population_size", "max_trials", "compile")  # how it run
 
 
 # The helpers below (check_keys, expect_table, finite_number, check_agent, apply_preset, read_toml) are
-# shared with the Optuna search specs (snnsweep.sweep.optuna_spec): one validation, one error style.
+# shared with the Optuna search specs (snnsweep.optuna.spec): one validation, one error style.
 
 
 def check_keys(where: str, table: dict[str, Any], allowed: Any) -> None:
@@ -115,7 +115,7 @@ class Execution:
 @dataclass(frozen=True)
 class SpecCommon:
     """What every validated spec carries (grids and TD3 comparisons here, Optuna searches in
-    sweep/optuna_spec.py), with one preset applied; the sweep service's shared helpers need only this."""
+    optuna/spec.py), with one preset applied; the sweep service's shared helpers need only this."""
 
     name: str
     algorithm: str

@@ -11,7 +11,8 @@ Storage: the study lives in the results database itself (Optuna's RDB storage on
 study name = sweep name), so `optuna-dashboard <db url>` shows it. Our `snn_trials` rows (one per
 seed) carry the Optuna trial number in `index` and `extra["optuna_trial"]`; the Optuna trial
 carries our row ids in its user attribute `snn_trial_ids`. Everything is written by the driver
-process: the searcher (Optuna's tables) and a Tune callback (ours); workers never open the database.
+process: the searcher (Optuna's tables) and a Tune callback (ours, through snnsweep.results.store);
+workers never open the database.
 
 Resume never trusts Tune's own restore (Ray issue 30861: a restored Tune run can silently lose the
 searcher's state). Each run instead reopens the study from the database, fails trials a dead or
@@ -37,16 +38,16 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
-from sqlalchemy import Engine, select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import Engine
 
 from snnsweep.errors import UserError
+from snnsweep.optuna.spec import OptunaSpec, Param
 from snnsweep.results import store
-from snnsweep.results.schema import Sweep, Trial, utcnow
+from snnsweep.results.store import TrialEnd
 from snnsweep.sweep.algorithms import get_algorithm
+from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.grid import TrialPlan
-from snnsweep.sweep.optuna_spec import OptunaSpec, Param
-from snnsweep.sweep.populations import Population, budget_of, settings_for, settings_json
+from snnsweep.sweep.populations import Population, settings_for
 
 KIND = "optuna"
 PAYLOAD = "_outcomes"  # key of the final report that carries the members' results (popped by the driver)
@@ -62,12 +63,10 @@ class SearchReporter(Protocol):
     def stop(self) -> None: ...
 
 
-class SearchInterrupted(Exception):
+class SearchInterrupted(Interrupted):
     """Ctrl-C: finished trials are in the study, unfinished ones were failed; the search can be resumed."""
 
-    def __init__(self, sweep: str, done: int, total: int) -> None:
-        super().__init__(f"search {sweep!r} interrupted after {done}/{total} trials")
-        self.sweep, self.done, self.total = sweep, done, total
+    what = "search"
 
 
 @dataclass
@@ -414,20 +413,11 @@ class Recorder:
     def started(self, trial_id: str, config: dict[str, Any], tune_trial: Any = None) -> None:
         number = int(config["optuna_trial"])
         pop = population_for(self.spec, config, number, [])
-        algo = get_algorithm(pop.algorithm)
         rows = [dict(
-            index=number, key=row_key(number, p), population=pop.label, algorithm=self.spec.algorithm,
-            env_id=str(getattr(pop.settings, algo.env_field)), variant=p.variant, network=p.network, alpha=p.alpha,
-            beta=p.beta, threshold=p.threshold, sigma=p.sigma, sim_time=p.sim_time, encoding=p.encoding,
-            timing=p.timing, seed=p.seed, budget=budget_of(algo, pop.settings), budget_unit=algo.budget_unit,
-            settings=settings_json(pop.settings), status="running", attempts=1, started_at=utcnow(),
+            **trial_row(self.spec.algorithm, pop.settings, p, index=number, key=row_key(number, p), population=pop.label),
             extra={"optuna_trial": number, "study": self.study.study_name},
         ) for p in pop.plans]
-        with Session(self.engine) as s, s.begin():
-            objs = [Trial(sweep_id=self.sweep_id, **r) for r in rows]
-            s.add_all(objs)
-            s.flush()
-            pop.trial_ids = [o.id for o in objs]
+        pop.trial_ids = store.start_trials(self.engine, self.sweep_id, rows)
         self.study._storage.set_trial_user_attr(_trial_id_of(self.study, number), "snn_trial_ids", pop.trial_ids)
         self.live[trial_id] = _Live(number, pop, tune_trial)
         self._progress()
@@ -445,10 +435,8 @@ class Recorder:
                 self._record_final(trial_id, live, result, payload)
 
     def _record_final(self, trial_id: str, live: _Live, result: dict[str, Any], payload: bytes | None) -> None:
-        from snnsweep.sweep.driver import _records
-
         outcomes = pickle.loads(payload) if payload is not None else RuntimeError("the final report had no results")
-        records = _records(live.pop, outcomes)
+        records = trial_records(live.pop, outcomes)
         for rec in records:
             rec.extra = {**rec.extra, "optuna_trial": live.number, "study": self.study.study_name,
                          "mean_eval_curve": live.curve}
@@ -478,11 +466,9 @@ class Recorder:
         error = _error_text(live.tune_trial) if failed else None
         status = "failed" if error else "pruned"
         steps = live.curve[-1][0] if live.curve else 0
-        with Session(self.engine) as s, s.begin():
-            s.execute(update(Trial).where(Trial.id.in_(live.pop.trial_ids)).values(
-                status=status, error=error, finished_at=utcnow(), env_steps=steps,
-                extra={"optuna_trial": live.number, "study": self.study.study_name, "mean_eval_curve": live.curve},
-            ))
+        store.end_trials(self.engine, live.pop.trial_ids, TrialEnd(
+            status, error, steps, {"optuna_trial": live.number, "study": self.study.study_name, "mean_eval_curve": live.curve},
+        ))
         self.trained_now += 1
         if error:
             self.failed += 1
@@ -523,40 +509,31 @@ def reconcile_rows(engine: Engine, sweep_id: int, study: Any, interrupted: list[
     has as pruned or failed (a driver killed between the two writes) take that end."""
     from optuna.trial import TrialState
 
-    ends = {t.number: t for t in study.get_trials(deepcopy=False, states=(TrialState.PRUNED, TrialState.FAIL))
+    ends = {t.number: _end_of(t, study.study_name)
+            for t in study.get_trials(deepcopy=False, states=(TrialState.PRUNED, TrialState.FAIL))
             if not t.user_attrs.get(INTERRUPTED)}
-    open_status = ("pending", "running")
-    with Session(engine) as s, s.begin():
-        if interrupted:
-            s.execute(update(Trial).where(
-                Trial.sweep_id == sweep_id, Trial.index.in_(interrupted), Trial.status.in_(open_status)
-            ).values(status="failed", error="interrupted: the driver stopped before the trial finished (not counted; "
-                                            "a new trial takes its place)", finished_at=utcnow()))
-        stale = set(s.scalars(select(Trial.index).where(
-            Trial.sweep_id == sweep_id, Trial.index.in_(list(ends)), Trial.status.in_(open_status))).all())
-        for number in sorted(stale):
-            t = ends[number]
-            curve = [[int(k), float(v)] for k, v in sorted(t.intermediate_values.items())]
-            pruned = t.state == TrialState.PRUNED
-            s.execute(update(Trial).where(
-                Trial.sweep_id == sweep_id, Trial.index == number, Trial.status.in_(open_status)
-            ).values(
-                status="pruned" if pruned else "failed", finished_at=t.datetime_complete or utcnow(),
-                error=None if pruned else str(t.user_attrs.get("error") or "trial failed (its error was not recorded)"),
-                env_steps=curve[-1][0] if curve else 0,
-                extra={"optuna_trial": number, "study": study.study_name, "mean_eval_curve": curve},
-            ))
+    store.settle_open_trials(engine, sweep_id, failed=interrupted, ends=ends, error=(
+        "interrupted: the driver stopped before the trial finished (not counted; a new trial takes its place)"))
+
+
+def _end_of(t: Any, study_name: str) -> TrialEnd:
+    """What our rows of a pruned or failed Optuna trial say: its end, its curve of mean evaluation returns."""
+    from optuna.trial import TrialState
+
+    curve = [[int(k), float(v)] for k, v in sorted(t.intermediate_values.items())]
+    pruned = t.state == TrialState.PRUNED
+    return TrialEnd(
+        status="pruned" if pruned else "failed",
+        error=None if pruned else str(t.user_attrs.get("error") or "trial failed (its error was not recorded)"),
+        env_steps=curve[-1][0] if curve else 0,
+        extra={"optuna_trial": t.number, "study": study_name, "mean_eval_curve": curve},
+        finished_at=t.datetime_complete,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
 # Running a search
 # ---------------------------------------------------------------------------------------------
-
-
-def default_sweep_name(spec: OptunaSpec) -> str:
-    from snnsweep.sweep.driver import default_sweep_name as grid_name
-
-    return grid_name(spec)
 
 
 def prepare(engine: Engine, spec: OptunaSpec, name: str | None = None) -> tuple[int, str]:
@@ -567,8 +544,7 @@ def prepare(engine: Engine, spec: OptunaSpec, name: str | None = None) -> tuple[
         engine, name=name, kind=KIND, algorithm=spec.algorithm, preset=spec.preset, spec_path=spec.path,
         spec_toml=spec.source, spec_json=spec.resolved, spec_hash=spec.spec_hash, trials=[],
     )
-    with Session(engine) as s, s.begin():  # n_trials of an optuna sweep: its trial budget, as last asked for
-        s.execute(update(Sweep).where(Sweep.id == sweep_id).values(n_trials=spec.trials))
+    store.set_trial_budget(engine, sweep_id, spec.trials)
     return sweep_id, name
 
 
@@ -578,19 +554,9 @@ def run_search(
 ) -> SearchOutcome:
     """Run (or continue) the search until `spec.trials` trials have finished; one writer: this process."""
     sweep_id, name = prepare(engine, spec, name)
-    store.claim_sweep(engine, sweep_id)
-    status = "interrupted"
-    try:
-        outcome = _search(engine, spec, storage_dir, url, sweep_id, name, address, reporter, device)
-        status = "completed"
-        return outcome
-    except SearchInterrupted:
-        raise
-    except BaseException:
-        status = "failed"
-        raise
-    finally:
-        store.release_sweep(engine, sweep_id, status)
+    # a Ctrl-C before Tune runs, or a refused study, releases it as failed; a failed release raises (as before)
+    with claimed(engine, sweep_id, resumable=(SearchInterrupted,)):
+        return _search(engine, spec, storage_dir, url, sweep_id, name, address, reporter, device)
 
 
 def _search(engine: Engine, spec: OptunaSpec, storage_dir: Path, url: str, sweep_id: int, name: str,
@@ -782,7 +748,7 @@ def load_study(url: str, name: str) -> Any:
 
 def spec_of_sweep(engine: Engine, name: str) -> OptunaSpec:
     """The spec an optuna sweep was created from (stored TOML and preset), hash-checked."""
-    from snnsweep.sweep.optuna_spec import parse_optuna_spec
+    from snnsweep.optuna.spec import parse_optuna_spec
 
     sweep = store.sweep_by_name(engine, name)
     if sweep.kind != KIND:
@@ -792,11 +758,3 @@ def spec_of_sweep(engine: Engine, name: str) -> OptunaSpec:
         raise UserError(f"sweep {name!r}: its stored spec no longer validates to the same hash; "
                         "start it again under a new --name")
     return spec.with_overrides(trials=sweep.n_trials) if sweep.n_trials else spec
-
-
-def sweep_kind(engine: Engine, name: str) -> str:
-    with Session(engine) as s:
-        kind = s.scalars(select(Sweep.kind).where(Sweep.name == name)).one_or_none()
-    if kind is None:
-        store.sweep_by_name(engine, name)  # raises the standard "no sweep named" error
-    return str(kind)
