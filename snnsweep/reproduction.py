@@ -113,11 +113,24 @@ def emulator_block(trials: pd.DataFrame) -> str:
     summary = emulator_summary(trials) if not trials.empty else pd.DataFrame()
     if summary.empty:
         return "No emulator scores in the exports yet."
-    summary = summary.rename(columns={"sim_time": "T", "scored": "models", "float_return": "float return",
+    # the float model run in the chip's timing too: what the timing alone costs, apart from the integers
+    scored = trials[trials["emulator"].notna()]
+    same = pd.DataFrame([{k: (e or {}).get(k) for k in ("float_same_timing_return_mean", "retention_same_timing")}
+                         for e in scored["emulator"]], index=scored.index)
+    same = pd.concat([scored[["timing", "sim_time", "encoding"]], same], axis=1).groupby(
+        ["timing", "sim_time", "encoding"], dropna=False).mean().reset_index()
+    summary = summary.merge(same, on=["timing", "sim_time", "encoding"], how="left")
+    summary = summary[["timing", "sim_time", "encoding", "scored", "float_return", "float_same_timing_return_mean",
+                       "emulated_return", "retention_mean", "retention_min", "retention_same_timing",
+                       "energy_nj_est", "ann_energy_nj_est"]]
+    summary = summary.rename(columns={"timing": "trained in", "sim_time": "T", "scored": "models", "float_return": "float return",
+                                      "float_same_timing_return_mean": "float return, chip timing",
+                                      "retention_same_timing": "retention vs float in chip timing",
                                       "emulated_return": "emulated return", "retention_mean": "retention (mean)",
                                       "retention_min": "retention (min)", "energy_nj_est": "energy / inference, nJ (est.)",
                                       "ann_energy_nj_est": "ANN MACs, nJ (est.)"})
     return _md(summary, {"models": "{:d}", "float return": "{:.1f}", "emulated return": "{:.1f}",
+                         "float return, chip timing": "{:.1f}", "retention vs float in chip timing": "{:.3f}",
                          "retention (mean)": "{:.3f}", "retention (min)": "{:.3f}",
                          "energy / inference, nJ (est.)": "{:.2f}", "ANN MACs, nJ (est.)": "{:.2f}"})
 
