@@ -1,4 +1,5 @@
 """Writing files so that nothing is ever half-written: checkpoints, artifacts, dashboard pages."""
+
 from __future__ import annotations
 
 import os

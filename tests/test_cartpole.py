@@ -1,4 +1,5 @@
 """Batched CartPole against gymnasium's CartPoleEnv, stepped side by side with the same actions."""
+
 from __future__ import annotations
 
 import warnings

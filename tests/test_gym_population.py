@@ -1,4 +1,5 @@
 """GymPopulation (P real gymnasium/MuJoCo environments stepped together) and the observation normaliser."""
+
 import numpy as np
 import pytest
 import torch

@@ -1,9 +1,11 @@
 """What every agent shares: the per-member result record and the paper's metrics."""
+
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch

@@ -1,4 +1,5 @@
 """Input encodings: how an observation becomes the first layer's injected current."""
+
 from __future__ import annotations
 
 import torch

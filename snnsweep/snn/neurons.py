@@ -3,6 +3,7 @@
 Everything that simulates a LIF layer (both timing modes, training, recording) calls
 `lif_update`, so the arithmetic lives in exactly one place.
 """
+
 from __future__ import annotations
 
 import torch
