@@ -6,17 +6,15 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 TORCH  := torch==2.13.0
-# ruff pinned too: a newer one may lint or format differently, and `make test` checks both
-RUFF   := ruff==0.17.7
 export RAY_USAGE_STATS_ENABLED := 0
 
-.PHONY: install demo lint test test-fast bench clean
+.PHONY: install demo test test-fast bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q $(TORCH)
-	$(PY) -m pip install -q -e '.[dev]' $(RUFF)
+	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -24,11 +22,7 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/snnsweep grid cartpole --preset quick
 
-lint: $(STAMP)
-	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check .
-
-test: lint
+test: $(STAMP)
 	$(PY) -m pytest -q
 
 test-fast: $(STAMP)

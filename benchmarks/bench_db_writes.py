@@ -11,7 +11,6 @@ fresh database. What it measures is the driver's bookkeeping only: no training, 
     .venv/bin/python benchmarks/bench_db_writes.py --db postgresql+psycopg://u:p@host/db
     .venv/bin/python benchmarks/bench_db_writes.py --json out.json
 """
-
 from __future__ import annotations
 
 import argparse
@@ -76,10 +75,10 @@ def checkpoint_bytes(kind: str) -> bytes | None:
     g = torch.Generator().manual_seed(0)
     if kind == "dqn":  # two-neuron CartPole input (8), hidden 64, 64, two actions, plus membrane buffers
         shapes = {"w0": (8, 64), "w1": (64, 64), "w2": (64, 2)}
-        shapes |= {f"{p}_{layer}": (1, 64) for p in ("alpha", "beta", "theta") for layer in (1, 2)}
+        shapes |= {f"{p}_{l}": (1, 64) for p in ("alpha", "beta", "theta") for l in (1, 2)}
     elif kind == "td3":  # Hopper actor: 11 observations, hidden 400, 300, three actions
         shapes = {"w0": (11, 400), "w1": (400, 300), "w2": (300, 3), "obs_max": (1, 11)}
-        shapes |= {f"{p}_{layer}": (1, n) for p in ("alpha", "beta", "theta") for layer, n in ((1, 400), (2, 300))}
+        shapes |= {f"{p}_{l}": (1, n) for p in ("alpha", "beta", "theta") for l, n in ((1, 400), (2, 300))}
     else:
         return None
     return state_dict_bytes({k: torch.randn(*s, generator=g) for k, s in shapes.items()})
@@ -89,23 +88,12 @@ def make_records(trial_ids: list[int], ckpt: bytes | None, rng: np.random.Genera
     out = []
     for tid in trial_ids:
         returns = rng.integers(8, 201, EPISODES).astype(float).tolist()
-        out.append(
-            TrialRecord(
-                trial_id=tid,
-                status="completed",
-                error=None,
-                host="bench/127.0.0.1",
-                wall_time_s=123.4,
-                env_steps=int(sum(returns)),
-                returns=returns,
-                metric=float(np.mean(returns[-100:])),
-                solved=False,
-                episodes_to_solve=None,
-                firing_rates=[float(rng.random()), float(rng.random())],
-                extra={"best_checkpoint_episode": 900},
-                checkpoint=ckpt,
-            )
-        )
+        out.append(TrialRecord(
+            trial_id=tid, status="completed", error=None, host="bench/127.0.0.1", wall_time_s=123.4,
+            env_steps=int(sum(returns)), returns=returns, metric=float(np.mean(returns[-100:])), solved=False,
+            episodes_to_solve=None, firing_rates=[float(rng.random()), float(rng.random())],
+            extra={"best_checkpoint_episode": 900}, checkpoint=ckpt,
+        ))
     return out
 
 
@@ -141,16 +129,10 @@ def run_scenario(sc: Scenario, db_url: str, storage: Path, seed: int = 0) -> Res
     engine.dispose()
     q = statistics.quantiles(tx_ms, n=20) if len(tx_ms) >= 2 else tx_ms * 19
     return Result(
-        name=sc.name,
-        batch=sc.batch,
-        checkpoint_kb=round(len(ckpt or b"") / 1024, 1),
-        rows=n,
-        seconds=round(total, 3),
-        rows_per_s=round(n / total, 1),
-        rows_per_cpu_s=round(n / cpu, 1),
-        tx_ms_median=round(statistics.median(tx_ms), 2),
-        tx_ms_p95=round(q[18], 2),
-        create_rows_per_s=round(created / create_s, 1),
+        name=sc.name, batch=sc.batch, checkpoint_kb=round(len(ckpt or b"") / 1024, 1), rows=n,
+        seconds=round(total, 3), rows_per_s=round(n / total, 1),
+        rows_per_cpu_s=round(n / cpu, 1), tx_ms_median=round(statistics.median(tx_ms), 2),
+        tx_ms_p95=round(q[18], 2), create_rows_per_s=round(created / create_s, 1),
     )
 
 
@@ -169,21 +151,13 @@ def main(argv: list[str] | None = None) -> int:
             url = args.db or f"sqlite:///{Path(tmp) / f'bench{i}.db'}"
             results.append(run_scenario(sc, url, Path(tmp) / f"ckpt{i}"))
             r = results[-1]
-            print(
-                f"{r.name:44s} batch {r.batch:4d}  ckpt {r.checkpoint_kb:6.1f} KB  {r.rows:5d} rows  "
-                f"{r.rows_per_s:8.1f} rows/s ({r.rows_per_cpu_s:.0f} per CPU s)  tx median {r.tx_ms_median:8.2f} ms  p95 {r.tx_ms_p95:8.2f} ms  "
-                f"(create {r.create_rows_per_s:.0f} rows/s)",
-                flush=True,
-            )
+            print(f"{r.name:44s} batch {r.batch:4d}  ckpt {r.checkpoint_kb:6.1f} KB  {r.rows:5d} rows  "
+                  f"{r.rows_per_s:8.1f} rows/s ({r.rows_per_cpu_s:.0f} per CPU s)  tx median {r.tx_ms_median:8.2f} ms  p95 {r.tx_ms_p95:8.2f} ms  "
+                  f"(create {r.create_rows_per_s:.0f} rows/s)", flush=True)
     if args.json:
-        meta = {
-            "python": platform.python_version(),
-            "machine": platform.machine(),
-            "cpus": os.cpu_count(),
-            "db": args.db or "sqlite (temp file)",
-            "argv": sys.argv[1:],
-            "loadavg_1m": os.getloadavg()[0],
-        }
+        meta = {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
+                "db": args.db or "sqlite (temp file)", "argv": sys.argv[1:],
+                "loadavg_1m": os.getloadavg()[0]}
         Path(args.json).write_text(json.dumps({"meta": meta, "results": [asdict(r) for r in results]}, indent=2))
     return 0
 

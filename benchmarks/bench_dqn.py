@@ -21,7 +21,6 @@ Variants: fp32 / bf16 matmuls, eager / torch.compile (compile time reported sepa
     .venv/bin/python benchmarks/bench_dqn.py --sizes 1,121 --times 3 --variants fp32-eager,fp32-compile
     .venv/bin/python benchmarks/bench_dqn.py --json out.json
 """
-
 from __future__ import annotations
 
 import argparse
@@ -39,12 +38,8 @@ from snnsweep.agents.dqn import DQNMember, DQNPopulation, DQNSettings
 from snnsweep.snn import Membrane
 
 BATCH, HIDDEN, OBS, ACTIONS = 128, (64, 64), 4, 2  # the paper's CartPole DQN shapes
-VARIANTS = {
-    "fp32-eager": ("float32", False),
-    "fp32-compile": ("float32", True),
-    "bf16-eager": ("bfloat16", False),
-    "bf16-compile": ("bfloat16", True),
-}
+VARIANTS = {"fp32-eager": ("float32", False), "fp32-compile": ("float32", True),
+            "bf16-eager": ("bfloat16", False), "bf16-compile": ("bfloat16", True)}
 
 
 def update_flops(sim_time: int) -> int:
@@ -64,7 +59,7 @@ def cpu_time() -> float:
 def bmm_peak(members: int, dtype: torch.dtype, reps: int) -> float:
     """Best GFLOP/s (per CPU second) of torch.bmm at the update's dominant shapes."""
     best = 0.0
-    for m, k, n in ((BATCH, HIDDEN[0], HIDDEN[1]), (HIDDEN[0], BATCH, HIDDEN[1])):
+    for (m, k, n) in ((BATCH, HIDDEN[0], HIDDEN[1]), (HIDDEN[0], BATCH, HIDDEN[1])):
         a = torch.randn(members, m, k).to(dtype)
         b = torch.randn(members, k, n).to(dtype)
         for _ in range(3):
@@ -99,9 +94,8 @@ class Row:
     speedup_vs_one_by_one: float | None = None
 
 
-def measure(
-    variant: str, members: list[DQNMember], sim_time: int, steps: int, update_reps: int, peak: float, chunk: int
-) -> Row:
+def measure(variant: str, members: list[DQNMember], sim_time: int, steps: int, update_reps: int,
+            peak: float, chunk: int) -> Row:
     dtype, compiled = VARIANTS[variant]
     settings = DQNSettings(episodes=10**9, sim_time=sim_time, matmul_dtype=dtype, compile=compiled, member_chunk=chunk)
     pop = DQNPopulation(settings, members)
@@ -123,17 +117,9 @@ def measure(
     update_s = (cpu_time() - c) / update_reps
     P = len(members)
     return Row(
-        variant=variant,
-        members=P,
-        sim_time=sim_time,
-        steps=steps,
-        loop_s=loop,
-        loop_cpu_s=loop_cpu,
-        env_steps_per_s=P * steps / loop_cpu,
-        member_updates_per_s=P * n_updates / loop_cpu,
-        update_ms=update_s * 1e3,
-        update_gflops=P * update_flops(sim_time) / update_s / 1e9,
-        peak_gflops=peak,
+        variant=variant, members=P, sim_time=sim_time, steps=steps, loop_s=loop, loop_cpu_s=loop_cpu,
+        env_steps_per_s=P * steps / loop_cpu, member_updates_per_s=P * n_updates / loop_cpu,
+        update_ms=update_s * 1e3, update_gflops=P * update_flops(sim_time) / update_s / 1e9, peak_gflops=peak,
         compile_s=max(0.0, warm - loop / steps * warm_steps) if compiled else 0.0,
     )
 
@@ -146,12 +132,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200, help="timed environment steps per measurement")
     ap.add_argument("--update-reps", type=int, default=10, help="timed updates per measurement")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1: as the published code runs)")
-    ap.add_argument(
-        "--chunk",
-        type=int,
-        default=DQNSettings.member_chunk,
-        help="members per update call (DQNSettings.member_chunk; 0: the whole population at once)",
-    )
+    ap.add_argument("--chunk", type=int, default=DQNSettings.member_chunk,
+                    help="members per update call (DQNSettings.member_chunk; 0: the whole population at once)")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -168,57 +150,27 @@ def main() -> None:
         dtype = torch.bfloat16 if VARIANTS[variant][0] == "bfloat16" else torch.float32
         for T in times:
             # the one-by-one baseline: P = 1 populations, two different members, same run
-            solo = [
-                measure(
-                    variant,
-                    population_members(1, offset=k),
-                    T,
-                    args.steps,
-                    args.update_reps,
-                    peaks[(1, dtype)],
-                    args.chunk,
-                )
-                for k in (0, 13)
-            ]
+            solo = [measure(variant, population_members(1, offset=k), T, args.steps, args.update_reps,
+                            peaks[(1, dtype)], args.chunk) for k in (0, 13)]
             solo_rate = float(np.mean([r.env_steps_per_s for r in solo]))
             for P in sizes:
-                row = (
-                    solo[0]
-                    if P == 1
-                    else measure(
-                        variant, population_members(P), T, args.steps, args.update_reps, peaks[(P, dtype)], args.chunk
-                    )
-                )
+                row = solo[0] if P == 1 else measure(variant, population_members(P), T, args.steps,
+                                                     args.update_reps, peaks[(P, dtype)], args.chunk)
                 row.speedup_vs_one_by_one = row.env_steps_per_s / solo_rate
                 rows.append(row)
-                print(
-                    f"{variant:13s} P={P:4d} T={T:2d}  {row.env_steps_per_s:9.0f} env-steps/s "
-                    f"{row.member_updates_per_s:8.0f} member-updates/s  x{row.speedup_vs_one_by_one:5.1f} "
-                    f"vs one-by-one  update {row.update_ms:7.2f} ms = {row.update_gflops:6.1f} GFLOP/s "
-                    f"({100 * row.update_gflops / row.peak_gflops:4.1f}% of bmm peak {row.peak_gflops:.0f})"
-                    + (f"  compile {row.compile_s:.0f} s" if row.compile_s else ""),
-                    flush=True,
-                )
-    machine = {
-        "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(),
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-        "argv": sys.argv[1:],
-        "loadavg_end": os.getloadavg(),
-    }
+                print(f"{variant:13s} P={P:4d} T={T:2d}  {row.env_steps_per_s:9.0f} env-steps/s "
+                      f"{row.member_updates_per_s:8.0f} member-updates/s  x{row.speedup_vs_one_by_one:5.1f} "
+                      f"vs one-by-one  update {row.update_ms:7.2f} ms = {row.update_gflops:6.1f} GFLOP/s "
+                      f"({100 * row.update_gflops / row.peak_gflops:4.1f}% of bmm peak {row.peak_gflops:.0f})"
+                      + (f"  compile {row.compile_s:.0f} s" if row.compile_s else ""), flush=True)
+    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+               "torch": torch.__version__, "threads": torch.get_num_threads(), "argv": sys.argv[1:],
+               "loadavg_end": os.getloadavg()}
     print(json.dumps(machine))
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(
-                {
-                    "machine": machine,
-                    "peaks": {f"{P}-{dt}": v for (P, dt), v in peaks.items()},
-                    "rows": [asdict(r) for r in rows],
-                },
-                fh,
-                indent=2,
-            )
+            json.dump({"machine": machine, "peaks": {f"{P}-{dt}": v for (P, dt), v in peaks.items()},
+                       "rows": [asdict(r) for r in rows]}, fh, indent=2)
 
 
 if __name__ == "__main__":

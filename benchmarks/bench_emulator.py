@@ -21,7 +21,6 @@ machine the CPU seconds are what an idle core would take), with the load average
 
     .venv/bin/python benchmarks/bench_emulator.py --population [--sim-time 10] [--sample 12]
 """
-
 from __future__ import annotations
 
 import argparse
@@ -67,11 +66,8 @@ def balancing_member(alpha: float, theta: float, sim_time: int, seed: int) -> di
     net = SpikingNetwork([4, 64, 64, 2], [Membrane(alpha, alpha, theta)], [seed], sim_time, "reference", "leaky")
     gain = torch.tensor([0.1, 0.5, 10.0, 2.0])
     sign = torch.cat([torch.ones(32), -torch.ones(32)])
-    layers = [
-        20 * gain[:, None] * sign,
-        torch.block_diag(*[torch.full((32, 32), 1 / 8)] * 2),
-        0.1 * torch.stack([sign < 0, sign > 0], dim=1).float(),
-    ]
+    layers = [20 * gain[:, None] * sign, torch.block_diag(*[torch.full((32, 32), 1 / 8)] * 2),
+              0.1 * torch.stack([sign < 0, sign > 0], dim=1).float()]
     noise = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for w, base in zip(net.weights, layers):
@@ -94,19 +90,14 @@ def time_population(label: str, states: list, config: dict, sample: int) -> None
     w2, c2 = clock()
     inferences = sum(s["inferences"] for s in together)
     scale = inferences / sum(s["inferences"] for s in alone)
-    print(
-        f"| {label} | {len(states)} | {inferences:,} | {w1 - w0:.1f} / {c1 - c0:.1f} | "
-        f"{(w2 - w1) * scale:.0f} / {(c2 - c1) * scale:.0f} | {(c2 - c1) * scale / (c1 - c0):.1f} | {load:.1f} |",
-        flush=True,
-    )
+    print(f"| {label} | {len(states)} | {inferences:,} | {w1 - w0:.1f} / {c1 - c0:.1f} | "
+          f"{(w2 - w1) * scale:.0f} / {(c2 - c1) * scale:.0f} | {(c2 - c1) * scale / (c1 - c0):.1f} | {load:.1f} |", flush=True)
 
 
 def population_costs(sim_time: int, sample: int) -> None:
     print(f"torch {torch.__version__}, 1 torch thread; one population, 10 episodes per member")
-    print(
-        "| population | members | emulated inferences | batched: wall / CPU s | one at a time (scaled): wall / CPU s "
-        "| CPU ratio | load |"
-    )
+    print("| population | members | emulated inferences | batched: wall / CPU s | one at a time (scaled): wall / CPU s "
+          "| CPU ratio | load |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     plane = [(round(0.1 * i, 1), round(0.1 * j, 1)) for i in range(11) for j in range(11)]
     cartpole = [balancing_member(a, th, sim_time, n) for n, (a, th) in enumerate(plane)]
@@ -114,17 +105,9 @@ def population_costs(sim_time: int, sample: int) -> None:
     time_population(f"DQN CartPole-v0 4-64-64-2, T = {sim_time}", cartpole, config, sample)
     pendulum = []
     for k in range(10):
-        net = SpikingNetwork(
-            [6, 400, 300, 1], [Membrane(0.5, 0.5, 1.0, sigma=0.1 * (k % 2))], [k], 5, "reference", "integrate"
-        )
+        net = SpikingNetwork([6, 400, 300, 1], [Membrane(0.5, 0.5, 1.0, sigma=0.1 * (k % 2))], [k], 5, "reference", "integrate")
         pendulum.append({**net.state_dict(), "obs_max": torch.tensor([[1.0, 1.0, 8.0]])})
-    config = {
-        "env_id": "Pendulum-v1",
-        "sim_time": 5,
-        "timing": "reference",
-        "readout": "integrate",
-        "encoding": "two-neuron",
-    }
+    config = {"env_id": "Pendulum-v1", "sim_time": 5, "timing": "reference", "readout": "integrate", "encoding": "two-neuron"}
     time_population("TD3 Pendulum-v1 6-400-300-1, T = 5", pendulum, config, max(1, sample // 4))
 
 
@@ -145,10 +128,8 @@ def main() -> None:
     default_threads = torch.get_num_threads()
     print(f"device {dev}, torch {torch.__version__}, default threads {default_threads}")
     print("inferences per second, wall clock / per CPU-second of the process (1 torch thread unless noted)")
-    print(
-        "| network | batch | emulated | emulated, compiled | float | float, "
-        f"{default_threads} threads (wall) | emulated / float (CPU) |"
-    )
+    print("| network | batch | emulated | emulated, compiled | float | float, "
+          f"{default_threads} threads (wall) | emulated / float (CPU) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
     for name, (sizes, readout) in NETWORKS.items():
         net = SpikingNetwork(sizes, [Membrane(0.5, 0.5, 1.0)], [0], SIM_TIME, "chip", readout).to(dev).eval()
@@ -178,11 +159,8 @@ def main() -> None:
             def pair(r):
                 return f"{r[0]:,.0f} / {r[1]:,.0f}"
 
-            print(
-                f"| {name} | {batch} | {pair(emu)} | {pair(emu_c)} | {pair(flt1)} | {fltn[0]:,.0f} | "
-                f"{emu[1] / flt1[1]:.2f} |",
-                flush=True,
-            )
+            print(f"| {name} | {batch} | {pair(emu)} | {pair(emu_c)} | {pair(flt1)} | {fltn[0]:,.0f} | "
+                  f"{emu[1] / flt1[1]:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

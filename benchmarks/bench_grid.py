@@ -17,7 +17,6 @@ from the default below; simulation times without data are interpolated linearly.
     .venv/bin/python benchmarks/bench_grid.py                       # plane 11 x 11, 30 episodes
     .venv/bin/python benchmarks/bench_grid.py --plane 4 --episodes 20 --json out.json
 """
-
 from __future__ import annotations
 
 import argparse
@@ -99,7 +98,7 @@ class CpuSampler:
                 self.samples.append(1.0 - (i2 - idle) / (t2 - total))
             total, idle = t2, i2
 
-    def __enter__(self) -> CpuSampler:
+    def __enter__(self) -> "CpuSampler":
         self._thread.start()
         return self
 
@@ -129,10 +128,7 @@ def paper_steps(path: str | None) -> tuple[dict[tuple[int, str], float], str]:
         ts = sorted(known)
         for t in TIMES:
             out[(t, e)] = float(np.interp(t, ts, [known[k] for k in ts]))
-    return (
-        out,
-        f"{path} (measured at T = {sorted({int(t) for t, _ in means.index})}, others interpolated, held flat past the measured range)",
-    )
+    return out, f"{path} (measured at T = {sorted({int(t) for t, _ in means.index})}, others interpolated, held flat past the measured range)"
 
 
 def longest_first(durations: list[float], workers: int) -> float:
@@ -163,19 +159,8 @@ def main() -> None:
         text = text.replace("compile =", f"emulator_episodes = {args.emulator_episodes}\ncompile =", 1)
     spec.write_text(text)
     db = folder / "bench.db"
-    cmd = [
-        str(Path(sys.executable).parent / "snnsweep"),
-        "grid",
-        str(spec),
-        "--db",
-        str(db),
-        "--storage",
-        str(folder / "storage"),
-        "--dashboards",
-        str(folder / "dashboards"),
-        "--workers",
-        str(args.workers),
-    ]
+    cmd = [str(Path(sys.executable).parent / "snnsweep"), "grid", str(spec), "--db", str(db), "--storage",
+           str(folder / "storage"), "--dashboards", str(folder / "dashboards"), "--workers", str(args.workers)]
     load_start = os.getloadavg()
     start = time.perf_counter()
     with CpuSampler() as cpu:
@@ -189,91 +174,55 @@ def main() -> None:
     trials = load_trials(f"sqlite:///{db}", "bench-grid")
     done = trials[trials["status"] == "completed"]
     extra = pd.DataFrame(list(done["extra"]), index=done.index)
-    done = done.assign(
-        compile_s=extra.get("compile_s"),
-        compiled=extra.get("compiled"),
-        emulator_s=[
-            (e or {}).get("scoring_time_s", np.nan) if isinstance(e, dict) else np.nan for e in done["emulator"]
-        ],
-    )
+    done = done.assign(compile_s=extra.get("compile_s"), compiled=extra.get("compiled"),
+                       emulator_s=[(e or {}).get("scoring_time_s", np.nan) if isinstance(e, dict) else np.nan
+                                   for e in done["emulator"]])
     pops = []
     for (t, e), g in done.groupby(["sim_time", "encoding"]):
         pop_wall = float(g["wall_time_s"].max())  # members report their time at their own end
-        pops.append(
-            {
-                "sim_time": int(t),
-                "encoding": e,
-                "members": len(g),
-                "wall_s": pop_wall,
-                "env_steps": int(g["env_steps"].sum()),
-                "env_steps_per_s": float(g["env_steps"].sum()) / pop_wall,
-                "compile_s": float(g["compile_s"].max()) if g["compile_s"].notna().any() else 0.0,
-                "emulator_s": float(g["emulator_s"].sum()) if g["emulator_s"].notna().any() else 0.0,
-                "compiled": bool(g["compiled"].all()) if g["compiled"].notna().all() else None,
-            }
-        )
+        pops.append({
+            "sim_time": int(t), "encoding": e, "members": len(g), "wall_s": pop_wall,
+            "env_steps": int(g["env_steps"].sum()), "env_steps_per_s": float(g["env_steps"].sum()) / pop_wall,
+            "compile_s": float(g["compile_s"].max()) if g["compile_s"].notna().any() else 0.0,
+            "emulator_s": float(g["emulator_s"].sum()) if g["emulator_s"].notna().any() else 0.0,
+            "compiled": bool(g["compiled"].all()) if g["compiled"].notna().all() else None,
+        })
     pops_df = pd.DataFrame(pops).sort_values(["sim_time", "encoding"])
     steps, steps_source = paper_steps(args.paper_steps)
     # env-steps/s while training, without the compile time spent inside the population's wall time
-    train_rate = {
-        (r.sim_time, r.encoding): r.env_steps / max(1e-9, r.wall_s - r.compile_s) for r in pops_df.itertuples()
-    }
+    train_rate = {(r.sim_time, r.encoding): r.env_steps / max(1e-9, r.wall_s - r.compile_s) for r in pops_df.itertuples()}
     # a population's env-steps/s at 121 members is what --plane 11 measures; smaller planes understate it
-    paper_pop_s = [
-        r.compile_s + PAPER_MEMBERS * steps[(r.sim_time, r.encoding)] / train_rate[(r.sim_time, r.encoding)]
-        for r in pops_df.itertuples()
-    ]
+    paper_pop_s = [r.compile_s + PAPER_MEMBERS * steps[(r.sim_time, r.encoding)] / train_rate[(r.sim_time, r.encoding)]
+                   for r in pops_df.itertuples()]
     projected = longest_first(paper_pop_s, args.workers)
     emulator_total = float(pops_df["emulator_s"].sum())
     result = {
-        "machine": {
-            "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(),
-            "python": platform.python_version(),
-            "loadavg_start": load_start,
-            "loadavg_end": os.getloadavg(),
-        },
+        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                    "python": platform.python_version(), "loadavg_start": load_start, "loadavg_end": os.getloadavg()},
         "command": " ".join(["benchmarks/bench_grid.py", *sys.argv[1:]]),
-        "plane": args.plane,
-        "episodes": args.episodes,
-        "workers": args.workers,
-        "compile": args.compile_mode,
-        "wall_s": wall,
-        "trials": len(trials),
-        "completed": len(done),
-        "env_steps": int(done["env_steps"].sum()),
+        "plane": args.plane, "episodes": args.episodes, "workers": args.workers, "compile": args.compile_mode,
+        "wall_s": wall, "trials": len(trials), "completed": len(done), "env_steps": int(done["env_steps"].sum()),
         "env_steps_per_s": float(done["env_steps"].sum()) / wall,
         "cpu_utilisation_mean": float(np.mean(cpu.samples)) if cpu.samples else None,
         "cpu_utilisation_p10": float(np.percentile(cpu.samples, 10)) if cpu.samples else None,
-        "compile_s_total": float(pops_df["compile_s"].sum()),
-        "emulator_s_total": emulator_total,
-        "env_steps_per_trial": {
-            "min": int(done["env_steps"].min()),
-            "median": float(done["env_steps"].median()),
-            "max": int(done["env_steps"].max()),
-        },
-        "paper_steps_source": steps_source,
-        "projected_paper_grid_s": projected,
+        "compile_s_total": float(pops_df["compile_s"].sum()), "emulator_s_total": emulator_total,
+        "env_steps_per_trial": {"min": int(done["env_steps"].min()), "median": float(done["env_steps"].median()),
+                                "max": int(done["env_steps"].max())},
+        "paper_steps_source": steps_source, "projected_paper_grid_s": projected,
         "populations": pops_df.to_dict(orient="records"),
     }
     print(pops_df.to_string(index=False, float_format=lambda v: f"{v:,.1f}"))
-    print(
-        f"\nslice: {len(done)}/{len(trials)} trials, {result['env_steps']:,} env-steps in {wall:,.0f} s wall "
-        f"({result['env_steps_per_s']:,.0f} env-steps/s), compile {result['compile_s_total']:,.0f} s and emulator "
-        f"{emulator_total:,.0f} s summed over populations; CPU utilisation mean "
-        f"{100 * (result['cpu_utilisation_mean'] or 0):.0f}% (10th percentile {100 * (result['cpu_utilisation_p10'] or 0):.0f}%) "
-        f"of {os.cpu_count()} cores; load average {load_start[0]:.2f} at start"
-    )
-    print(
-        f"projected paper grid (1,936 trials, 16 populations of {PAPER_MEMBERS}, env-steps per member: {steps_source}, "
-        f"longest first on {args.workers} workers, each population at its measured env-steps/s): "
-        f"{projected / 3600:.2f} h"
-    )
+    print(f"\nslice: {len(done)}/{len(trials)} trials, {result['env_steps']:,} env-steps in {wall:,.0f} s wall "
+          f"({result['env_steps_per_s']:,.0f} env-steps/s), compile {result['compile_s_total']:,.0f} s and emulator "
+          f"{emulator_total:,.0f} s summed over populations; CPU utilisation mean "
+          f"{100 * (result['cpu_utilisation_mean'] or 0):.0f}% (10th percentile {100 * (result['cpu_utilisation_p10'] or 0):.0f}%) "
+          f"of {os.cpu_count()} cores; load average {load_start[0]:.2f} at start")
+    print(f"projected paper grid (1,936 trials, 16 populations of {PAPER_MEMBERS}, env-steps per member: {steps_source}, "
+          f"longest first on {args.workers} workers, each population at its measured env-steps/s): "
+          f"{projected / 3600:.2f} h")
     if args.plane < 11:
-        print(
-            f"(a {args.plane * args.plane}-member population is slower per member than the paper's 121: "
-            "only --plane 11 measures the rate the projection needs)"
-        )
+        print(f"(a {args.plane * args.plane}-member population is slower per member than the paper's 121: "
+              "only --plane 11 measures the rate the projection needs)")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2, default=float))
 

@@ -14,7 +14,6 @@ learning steps (env step + actor inference + one critic update, actor/targets ev
 
 Prints a JSON summary (also written to --json if given). Results: docs/BENCHMARKS.md, TD3 section.
 """
-
 from __future__ import annotations
 
 import argparse
@@ -31,14 +30,8 @@ PUBLISHED_SNN_STEPS_PER_S = 77.0  # the published code, spiking actor, Hopper-v5
 
 
 def steps_per_second(members, steps: int, warmup: int, dtype: str, device: str) -> float:
-    s = TD3Settings(
-        env="hopper",
-        steps=warmup + steps + 1,
-        warmup_steps=warmup,
-        eval_every=0,
-        replay_size=warmup + steps + 1,
-        matmul_dtype=dtype,
-    )
+    s = TD3Settings(env="hopper", steps=warmup + steps + 1, warmup_steps=warmup, eval_every=0,
+                    replay_size=warmup + steps + 1, matmul_dtype=dtype)
     pop = TD3Population(s, members, device=device)
     for _ in range(warmup + 2):  # random actions, then two updates (allocations) before the clock starts
         pop.step()
@@ -69,14 +62,8 @@ def main(argv=None) -> dict:
     p.add_argument("--quick", action="store_true", help="smoke run: 20 timed steps")
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     p.add_argument("--device", default="cpu")
-    p.add_argument(
-        "--pendulum-learning",
-        type=int,
-        nargs="?",
-        const=6000,
-        default=0,
-        help="also compare fp32/bf16 learning on Pendulum for N env steps (default 6000)",
-    )
+    p.add_argument("--pendulum-learning", type=int, nargs="?", const=6000, default=0,
+                   help="also compare fp32/bf16 learning on Pendulum for N env steps (default 6000)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.quick:
@@ -85,12 +72,10 @@ def main(argv=None) -> dict:
         torch.set_num_threads(a.threads)
     seeds = range(5)
     population = [TD3Member(v, None, s) for v in ("snn-uniform", "snn-random") for s in seeds]
-    r = {
-        "machine": f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads",
-        "command": "python benchmarks/bench_td3.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        "steps_timed": a.steps,
-    }
+    r = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+                    f"{torch.get_num_threads()} threads",
+         "command": "python benchmarks/bench_td3.py " + " ".join(sys.argv[1:] if argv is None else argv),
+         "steps_timed": a.steps}
     one = steps_per_second([population[0]], a.steps, a.warmup, "float32", a.device)
     r["one_member_fp32"] = one
     one_by_one_times = [1.0 / steps_per_second([m], a.steps, a.warmup, "float32", a.device) for m in population]
@@ -99,9 +84,7 @@ def main(argv=None) -> dict:
         pop = steps_per_second(population, a.steps, a.warmup, dtype, a.device)
         r[f"population10_per_member_{dtype}"] = pop
         r[f"population10_aggregate_{dtype}"] = pop * len(population)
-    r["speedup_population_vs_one_by_one_fp32"] = (
-        r["population10_aggregate_float32"] / r["ten_one_by_one_aggregate_fp32"]
-    )
+    r["speedup_population_vs_one_by_one_fp32"] = r["population10_aggregate_float32"] / r["ten_one_by_one_aggregate_fp32"]
     r["speedup_bf16_vs_fp32_population"] = r["population10_aggregate_bfloat16"] / r["population10_aggregate_float32"]
     r["aggregate_vs_published_77"] = r["population10_aggregate_float32"] / PUBLISHED_SNN_STEPS_PER_S
     if a.pendulum_learning:

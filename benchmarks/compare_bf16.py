@@ -11,7 +11,6 @@ solved / not solved.
     .venv/bin/python benchmarks/compare_bf16.py                      # 20 seeds x 2 configurations x 300 episodes
     .venv/bin/python benchmarks/compare_bf16.py --seeds 6 --episodes 200 --configs published
 """
-
 from __future__ import annotations
 
 import argparse
@@ -41,16 +40,10 @@ def paired(a: np.ndarray, b: np.ndarray) -> dict[str, float | int]:
         return {"pairs": n}
     sd = float(np.std(d, ddof=1))
     half = float(stats.t.ppf(0.975, n - 1) * sd / np.sqrt(n))
-    out = {
-        "pairs": n,
-        "mean_a": float(a[ok].mean()),
-        "mean_b": float(b[ok].mean()),
-        "mean_difference": float(d.mean()),
-        "ci95": [float(d.mean() - half), float(d.mean() + half)],
-        "sd_difference": sd,
-        "cohens_d": float(d.mean() / sd) if sd > 0 else 0.0,
-        "paired_t_p": float(stats.ttest_rel(b[ok], a[ok]).pvalue) if sd > 0 else 1.0,
-    }
+    out = {"pairs": n, "mean_a": float(a[ok].mean()), "mean_b": float(b[ok].mean()), "mean_difference": float(d.mean()),
+           "ci95": [float(d.mean() - half), float(d.mean() + half)], "sd_difference": sd,
+           "cohens_d": float(d.mean() / sd) if sd > 0 else 0.0,
+           "paired_t_p": float(stats.ttest_rel(b[ok], a[ok]).pvalue) if sd > 0 else 1.0}
     out["wilcoxon_p"] = float(stats.wilcoxon(d).pvalue) if np.any(d != 0) else 1.0
     return out
 
@@ -84,31 +77,20 @@ def main() -> None:
             runs[dtype] = {
                 "metric": np.array([np.nan if r.metric is None else r.metric for r in results]),
                 "solved": np.array([bool(r.solved) for r in results]),
-                "to_solve": np.array(
-                    [np.nan if r.episodes_to_solve is None else r.episodes_to_solve for r in results], dtype=float
-                ),
-                "wall_s": time.perf_counter() - t,
-                "compiled": all(r.extra["compiled"] for r in results),
+                "to_solve": np.array([np.nan if r.episodes_to_solve is None else r.episodes_to_solve for r in results],
+                                     dtype=float),
+                "wall_s": time.perf_counter() - t, "compiled": all(r.extra["compiled"] for r in results),
             }
-            print(
-                f"{name} {dtype}: metric {np.round(runs[dtype]['metric'], 1).tolist()} "
-                f"({runs[dtype]['wall_s']:.0f} s, compiled {runs[dtype]['compiled']})",
-                flush=True,
-            )
+            print(f"{name} {dtype}: metric {np.round(runs[dtype]['metric'], 1).tolist()} "
+                  f"({runs[dtype]['wall_s']:.0f} s, compiled {runs[dtype]['compiled']})", flush=True)
         a, b = runs["float32"], runs["bfloat16"]
         report["configs"][name] = {
-            "membrane": vars(membrane),
-            "sim_time": sim_time,
-            "encoding": encoding,
-            "metric": paired(a["metric"], b["metric"]),
-            "episodes_to_solve": paired(a["to_solve"], b["to_solve"]),
+            "membrane": vars(membrane), "sim_time": sim_time, "encoding": encoding,
+            "metric": paired(a["metric"], b["metric"]), "episodes_to_solve": paired(a["to_solve"], b["to_solve"]),
             "solved": mcnemar(a["solved"], b["solved"]),
-            "per_seed": {
-                dt: {k: np.asarray(v).tolist() for k, v in r.items() if k in ("metric", "to_solve", "solved")}
-                for dt, r in runs.items()
-            },
-            "wall_s": {dt: r["wall_s"] for dt, r in runs.items()},
-            "compiled": {dt: r["compiled"] for dt, r in runs.items()},
+            "per_seed": {dt: {k: np.asarray(v).tolist() for k, v in r.items() if k in ("metric", "to_solve", "solved")}
+                         for dt, r in runs.items()},
+            "wall_s": {dt: r["wall_s"] for dt, r in runs.items()}, "compiled": {dt: r["compiled"] for dt, r in runs.items()},
         }
         print(json.dumps({k: v for k, v in report["configs"][name].items() if k != "per_seed"}), flush=True)
     if args.json:

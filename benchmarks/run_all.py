@@ -3,7 +3,6 @@
 Each benchmark prints its own numbers; record them in docs/BENCHMARKS.md with the machine and command.
 Arguments after `--` are not forwarded: every benchmark runs with its own defaults.
 """
-
 from __future__ import annotations
 
 import subprocess

@@ -9,7 +9,6 @@ together), or fails after WAIT_TIMEOUT_S with one line saying what it saw.
 
     RAY_HEAD=head:6379 WAIT_FOR_CPUS=6 python wait_for_cpus.py
 """
-
 from __future__ import annotations
 
 import os
@@ -36,11 +35,8 @@ def main() -> int:
                 print(f"cluster ready: {cpus} CPUs", flush=True)
                 return 0
             if now - start > limit:
-                print(
-                    f"error: the cluster offers {cpus} CPUs after {limit:.0f} s; waiting for {want} (WAIT_FOR_CPUS)",
-                    file=sys.stderr,
-                    flush=True,
-                )
+                print(f"error: the cluster offers {cpus} CPUs after {limit:.0f} s; waiting for {want} "
+                      "(WAIT_FOR_CPUS)", file=sys.stderr, flush=True)
                 return 1
             time.sleep(1.0)
     finally:

@@ -1,5 +1,4 @@
 """The `snnsweep` command line: parses arguments and delegates; no logic of its own lives here."""
-
 from __future__ import annotations
 
 import os
@@ -45,9 +44,8 @@ def train_cartpole(
     network: str = typer.Option("snn", help="snn | ann (ReLU MLP baseline)."),
     env_id: str = typer.Option("CartPole-v0", "--env-id", help="CartPole-v0 (200 steps) | CartPole-v1 (500)."),
     bf16: bool = typer.Option(False, "--bf16", help="bfloat16 matmuls (fp32 state and master weights)."),
-    compile_: bool = typer.Option(
-        None, "--compile/--no-compile", help="torch.compile the update (default: when the training outlasts compiling)."
-    ),
+    compile_: bool = typer.Option(None, "--compile/--no-compile",
+                                  help="torch.compile the update (default: when the training outlasts compiling)."),
     out: str = typer.Option(None, "--out", help="Run folder (default runs/<timestamp>)."),
 ) -> None:
     """DQN on CartPole: one membrane configuration, its seeds trained together as one population."""
@@ -62,16 +60,9 @@ def train_cartpole(
     folder = run_folder.check_run_dir(Path(out) if out else run_folder.default_run_dir())
     seed_values = run_folder.parse_seeds(seeds, seed_list)
     try:
-        settings = DQNSettings(
-            env_id=env_id,
-            episodes=episodes,
-            network=network,
-            sim_time=sim_time,
-            encoding=encoding,
-            timing=timing,
-            matmul_dtype="bfloat16" if bf16 else "float32",
-            compile="auto" if compile_ is None else compile_,
-        )
+        settings = DQNSettings(env_id=env_id, episodes=episodes, network=network, sim_time=sim_time,
+                               encoding=encoding, timing=timing, matmul_dtype="bfloat16" if bf16 else "float32",
+                               compile="auto" if compile_ is None else compile_)
         settings.validate()
         membrane = Membrane(alpha, beta, threshold, run_folder.resolve_sigma(sigma, randomised))
     except ValueError as exc:
@@ -95,9 +86,7 @@ def _train_td3_command(env: str):
     """One implementation, registered once per environment below."""
 
     def command(
-        variants: str = typer.Option(
-            "ann,snn-uniform,snn-random", help="Comma-separated: ann, snn-uniform, snn-random."
-        ),
+        variants: str = typer.Option("ann,snn-uniform,snn-random", help="Comma-separated: ann, snn-uniform, snn-random."),
         seeds: int = typer.Option(5, help="Train seeds 0..N-1 of every variant (paper: 5)."),
         steps: int = typer.Option(1_000_000, help="Environment steps per member (paper: 1e6)."),
         timing: str = typer.Option("reference", help=option_help("timing")),
@@ -106,12 +95,8 @@ def _train_td3_command(env: str):
         beta: float = typer.Option(None, help=option_help("beta", "default: the paper's Table 2")),
         threshold: float = typer.Option(None, help=option_help("threshold", "default: the paper's Table 2")),
         replay_size: int = typer.Option(1_000_000, "--replay-size", help="Replay capacity per member (paper: 1e6)."),
-        eval_every: int = typer.Option(
-            5000, "--eval-every", help="Env steps between deterministic evaluations (0: none)."
-        ),
-        final_eval_episodes: int = typer.Option(
-            100, "--final-eval-episodes", help="Final evaluation episodes (paper: 100)."
-        ),
+        eval_every: int = typer.Option(5000, "--eval-every", help="Env steps between deterministic evaluations (0: none)."),
+        final_eval_episodes: int = typer.Option(100, "--final-eval-episodes", help="Final evaluation episodes (paper: 100)."),
         bf16: bool = typer.Option(False, "--bf16", help="bfloat16 matmuls (fp32 state and master weights)."),
         out: str = typer.Option(None, "--out", help="Run folder (default runs/<timestamp>)."),
     ) -> None:
@@ -119,23 +104,9 @@ def _train_td3_command(env: str):
 
         from snnsweep.agents.td3_run import run_training
 
-        run_training(
-            env,
-            variants,
-            seeds,
-            steps,
-            timing,
-            sim_time,
-            alpha,
-            beta,
-            threshold,
-            replay_size,
-            eval_every,
-            bf16,
-            Path(out) if out else None,
-            command=f"train {env}",
-            final_eval_episodes=final_eval_episodes,
-        )
+        run_training(env, variants, seeds, steps, timing, sim_time, alpha, beta, threshold, replay_size,
+                     eval_every, bf16, Path(out) if out else None, command=f"train {env}",
+                     final_eval_episodes=final_eval_episodes)
 
     command.__doc__ = f"TD3 on {env}: ANN and spiking actors (Table 2 membranes), variants x seeds as one population."
     return command
@@ -151,22 +122,15 @@ _RUN_OPTIONS = dict(
     name=typer.Option(None, "--name", help="Sweep name (default: the spec's, with -<preset> for non-default presets)."),
     db=typer.Option(None, "--db", help=_DB_HELP),
     storage=typer.Option("storage", "--storage", help="Folder for checkpoints (checkpoints/<sweep>/<trial>.pt)."),
-    address=typer.Option(
-        None,
-        "--address",
-        envvar="RAY_ADDRESS",
-        help="Join an existing Ray cluster: the head's GCS address, e.g. 10.0.0.5:6379 (ray:// addresses need the Ray Client extra, not installed); default: an embedded local Ray.",
-    ),
+    address=typer.Option(None, "--address", envvar="RAY_ADDRESS",
+                         help="Join an existing Ray cluster: the head's GCS address, e.g. 10.0.0.5:6379 (ray:// addresses need the Ray Client extra, not installed); default: an embedded local Ray."),
     executor=typer.Option("ray", "--executor", help="ray (default) | inline (in-process, for debugging)."),
     workers=typer.Option(None, "--workers", help="Populations trained at once (default: all CPUs)."),
     device=typer.Option(None, "--device", help="Torch device for training (default cpu; e.g. cuda)."),
     dashboards=typer.Option("dashboards", "--dashboards", help="Where the sweep's dashboards are rendered."),
-    compile_mode=typer.Option(
-        None,
-        "--compile/--no-compile",
-        help='torch.compile training (default: the spec\'s execution.compile, "auto": '
-        "where a population trains longer than it compiles).",
-    ),
+    compile_mode=typer.Option(None, "--compile/--no-compile",
+                              help="torch.compile training (default: the spec's execution.compile, \"auto\": "
+                                   "where a population trains longer than it compiles)."),
 )
 
 
@@ -181,74 +145,42 @@ def _study_command(kind: str, target_help: str, metavar: str, preset_help: str, 
     def command(
         study: str = typer.Argument(..., help=target_help, metavar=metavar),
         preset: str = typer.Option(None, "--preset", help=preset_help),
-        name: str = _RUN_OPTIONS["name"],
-        db: str = _RUN_OPTIONS["db"],
-        storage: str = _RUN_OPTIONS["storage"],
-        address: str = _RUN_OPTIONS["address"],
-        executor: str = _RUN_OPTIONS["executor"],
-        workers: int = _RUN_OPTIONS["workers"],
-        device: str = _RUN_OPTIONS["device"],
-        dashboards: str = _RUN_OPTIONS["dashboards"],
-        compile_mode: bool = _RUN_OPTIONS["compile_mode"],
+        name: str = _RUN_OPTIONS["name"], db: str = _RUN_OPTIONS["db"], storage: str = _RUN_OPTIONS["storage"],
+        address: str = _RUN_OPTIONS["address"], executor: str = _RUN_OPTIONS["executor"],
+        workers: int = _RUN_OPTIONS["workers"], device: str = _RUN_OPTIONS["device"],
+        dashboards: str = _RUN_OPTIONS["dashboards"], compile_mode: bool = _RUN_OPTIONS["compile_mode"],
     ) -> None:
         from pathlib import Path
 
         from snnsweep.sweep import commands
 
-        _run_exit(
-            commands.run_study(
-                kind,
-                study,
-                preset=preset,
-                name=name,
-                db=db,
-                storage=Path(storage),
-                address=address,
-                executor=executor,
-                workers=workers,
-                device=device,
-                dashboards=Path(dashboards),
-                compile_mode=compile_mode,
-            )
-        )
+        _run_exit(commands.run_study(kind, study, preset=preset, name=name, db=db, storage=Path(storage),
+                                     address=address, executor=executor, workers=workers, device=device,
+                                     dashboards=Path(dashboards), compile_mode=compile_mode))
 
     command.__doc__ = doc
     return command
 
 
-app.command("grid")(
-    _study_command(
-        "grid",
-        "Study name (cartpole -> sweeps/cartpole-grid.toml) or a .toml path.",
-        "study",
-        "paper (default) | quick (minutes) | smoke (seconds).",
-        "Run a membrane-parameter grid (the paper's Section 3); re-running the same command resumes it, Ctrl-C stops "
-        "cleanly (exit 130) and prints the resume command.",
-    )
-)
-app.command("td3")(
-    _study_command(
-        "td3",
-        "pendulum | hopper | halfcheetah | ant (sweeps/td3-<env>.toml) or a .toml path.",
-        "env",
-        "paper (default: 1e6 steps, 5 seeds) | quick | smoke.",
-        "Run the paper's Section 4 comparison on one environment (ANN vs SNN-uniform vs SNN-random, 5 seeds); "
-        "re-running the same command resumes it.",
-    )
-)
+app.command("grid")(_study_command(
+    "grid", "Study name (cartpole -> sweeps/cartpole-grid.toml) or a .toml path.", "study",
+    "paper (default) | quick (minutes) | smoke (seconds).",
+    "Run a membrane-parameter grid (the paper's Section 3); re-running the same command resumes it, Ctrl-C stops "
+    "cleanly (exit 130) and prints the resume command."))
+app.command("td3")(_study_command(
+    "td3", "pendulum | hopper | halfcheetah | ant (sweeps/td3-<env>.toml) or a .toml path.", "env",
+    "paper (default: 1e6 steps, 5 seeds) | quick | smoke.",
+    "Run the paper's Section 4 comparison on one environment (ANN vs SNN-uniform vs SNN-random, 5 seeds); "
+    "re-running the same command resumes it."))
 
 
 @app.command("resume")
 def resume_command(
     sweep: str = typer.Argument(..., help="Name of a recorded sweep (see `snnsweep sweeps`)."),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Also train again the trials that failed."),
-    db: str = _RUN_OPTIONS["db"],
-    storage: str = _RUN_OPTIONS["storage"],
-    address: str = _RUN_OPTIONS["address"],
-    executor: str = _RUN_OPTIONS["executor"],
-    workers: int = _RUN_OPTIONS["workers"],
-    device: str = _RUN_OPTIONS["device"],
-    dashboards: str = _RUN_OPTIONS["dashboards"],
+    db: str = _RUN_OPTIONS["db"], storage: str = _RUN_OPTIONS["storage"], address: str = _RUN_OPTIONS["address"],
+    executor: str = _RUN_OPTIONS["executor"], workers: int = _RUN_OPTIONS["workers"],
+    device: str = _RUN_OPTIONS["device"], dashboards: str = _RUN_OPTIONS["dashboards"],
     compile_mode: bool = _RUN_OPTIONS["compile_mode"],
 ) -> None:
     """Finish an interrupted sweep from its stored spec: trains only the trials without a result."""
@@ -258,32 +190,12 @@ def resume_command(
     from snnsweep.sweep import commands
 
     if is_optuna_sweep(sweep, db):  # an Optuna search continues its study (snnsweep.optuna.search)
-        _run_exit(
-            resume_optuna(
-                sweep,
-                trials=None,
-                db=db,
-                storage=Path(storage),
-                address=address,
-                device=device,
-                dashboards=Path(dashboards),
-            )
-        )
+        _run_exit(resume_optuna(sweep, trials=None, db=db, storage=Path(storage), address=address, device=device,
+                                dashboards=Path(dashboards)))
         return
-    _run_exit(
-        commands.resume(
-            sweep,
-            db=db,
-            storage=Path(storage),
-            address=address,
-            executor=executor,
-            workers=workers,
-            device=device,
-            dashboards=Path(dashboards),
-            retry_failed=retry_failed,
-            compile_mode=compile_mode,
-        )
-    )
+    _run_exit(commands.resume(sweep, db=db, storage=Path(storage), address=address, executor=executor,
+                              workers=workers, device=device, dashboards=Path(dashboards), retry_failed=retry_failed,
+                              compile_mode=compile_mode))
 
 
 @app.command("sweeps")
@@ -298,9 +210,7 @@ def sweeps_command(db: str = _RUN_OPTIONS["db"]) -> None:
 def results_command(
     sweep: str = typer.Argument(..., help="Name of a recorded sweep."),
     top: int = typer.Option(10, "--top", help="How many best configurations to show."),
-    fmt: str = typer.Option(
-        "table", "--format", help="table (plain full-width columns when not a terminal) | csv | json."
-    ),
+    fmt: str = typer.Option("table", "--format", help="table (plain full-width columns when not a terminal) | csv | json."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Best configurations of a sweep and, for grids, the reward-threshold crossings per simulation time and encoding (the paper's Table 1)."""
@@ -313,9 +223,7 @@ def results_command(
 @app.command("export")
 def export_command(
     sweep: str = typer.Argument(..., help="Name of a recorded sweep (see `snnsweep sweeps`)."),
-    out: str = typer.Option(
-        ..., "--out", help="File to write: <name>.csv.gz (every trial's parameters and outcomes, no checkpoints)."
-    ),
+    out: str = typer.Option(..., "--out", help="File to write: <name>.csv.gz (every trial's parameters and outcomes, no checkpoints)."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Write a sweep's results to one compact file that snnsweep reads back like the database (results.load_export)."""
@@ -327,11 +235,9 @@ def export_command(
 
 @app.command("query")
 def query_command(
-    sql: str = typer.Argument(..., help='One SQL statement, e.g. "SELECT alpha, metric FROM snn_trials".'),
+    sql: str = typer.Argument(..., help="One SQL statement, e.g. \"SELECT alpha, metric FROM snn_trials\"."),
     fmt: str = typer.Option("table", "--format", help="table | csv | json (csv and json stream every row)."),
-    limit: int = typer.Option(
-        None, "--limit", help="Rows the table shows (default 1000); it says how many it left out."
-    ),
+    limit: int = typer.Option(None, "--limit", help="Rows the table shows (default 1000); it says how many it left out."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Run one SQL statement on the results database, opened read-only (writes are refused); tables: snn_sweeps, snn_trials, snn_emulator_scores, snn_artifacts, snn_meta."""
@@ -343,23 +249,12 @@ def query_command(
 # --- optuna (snnsweep.optuna.commands, snnsweep.optuna.search) ---
 @app.command("optuna")
 def optuna_command(
-    env: str = typer.Argument(
-        ..., help="pendulum | hopper | halfcheetah | ant (sweeps/optuna-<env>.toml) or a .toml path."
-    ),
-    trials: int = typer.Option(
-        None, "--trials", help="The study's trial budget (default: the preset's); raising it continues the same study."
-    ),
-    preset: str = typer.Option(
-        None, "--preset", help="paper (default: 1e6 steps, 3 seeds) | quick (minutes) | smoke (seconds)."
-    ),
-    concurrency: int = typer.Option(
-        None, "--concurrency", help="Trials at once (default: one per CPU of the Ray cluster)."
-    ),
-    name: str = _RUN_OPTIONS["name"],
-    db: str = _RUN_OPTIONS["db"],
-    storage: str = _RUN_OPTIONS["storage"],
-    address: str = _RUN_OPTIONS["address"],
-    device: str = _RUN_OPTIONS["device"],
+    env: str = typer.Argument(..., help="pendulum | hopper | halfcheetah | ant (sweeps/optuna-<env>.toml) or a .toml path."),
+    trials: int = typer.Option(None, "--trials", help="The study's trial budget (default: the preset's); raising it continues the same study."),
+    preset: str = typer.Option(None, "--preset", help="paper (default: 1e6 steps, 3 seeds) | quick (minutes) | smoke (seconds)."),
+    concurrency: int = typer.Option(None, "--concurrency", help="Trials at once (default: one per CPU of the Ray cluster)."),
+    name: str = _RUN_OPTIONS["name"], db: str = _RUN_OPTIONS["db"], storage: str = _RUN_OPTIONS["storage"],
+    address: str = _RUN_OPTIONS["address"], device: str = _RUN_OPTIONS["device"],
     dashboards: str = _RUN_OPTIONS["dashboards"],
 ) -> None:
     """Optuna search (TPE, ASHA pruning; Ray Tune) of membrane parameters for a spiking TD3 actor; the study lives in the results database (optuna-dashboard <db url>); re-running resumes it, Ctrl-C stops cleanly (exit 130)."""
@@ -367,20 +262,8 @@ def optuna_command(
 
     from snnsweep.optuna.commands import run_optuna
 
-    _run_exit(
-        run_optuna(
-            env,
-            trials=trials,
-            preset=preset,
-            name=name,
-            db=db,
-            storage=Path(storage),
-            address=address,
-            concurrency=concurrency,
-            device=device,
-            dashboards=Path(dashboards),
-        )
-    )
+    _run_exit(run_optuna(env, trials=trials, preset=preset, name=name, db=db, storage=Path(storage), address=address,
+                         concurrency=concurrency, device=device, dashboards=Path(dashboards)))
 
 
 # --- emulate, emulate-checkpoint (snnsweep.emulator) ---
@@ -410,9 +293,7 @@ def _print_emulator_score(title: str, result: dict, as_json: bool) -> None:
 def emulate_command(
     trial_id: int = typer.Argument(..., help="Trial id (see `snnsweep results` / snn_trials.id)."),
     episodes: int = typer.Option(10, "--episodes", help="Closed-loop episodes, run at once (seeds seed..seed+N-1)."),
-    timing: str = typer.Option(
-        "chip", "--timing", help="Engine timing: chip (Lava's one-step delay per layer) | reference (no delay)."
-    ),
+    timing: str = typer.Option("chip", "--timing", help="Engine timing: chip (Lava's one-step delay per layer) | reference (no delay)."),
     seed: int = typer.Option(0, "--seed", help="First environment seed."),
     save: bool = typer.Option(False, "--save", help="Replace the trial's stored emulator score with this one."),
     as_json: bool = typer.Option(False, "--json", help="Print the full score as JSON."),
@@ -430,9 +311,7 @@ def emulate_command(
 @app.command("emulate-checkpoint")
 def emulate_checkpoint_command(
     path: str = typer.Argument(..., help="A member checkpoint (.pt state dict), e.g. from a run folder."),
-    config: str = typer.Option(
-        ..., "--config", help='JSON (or a JSON file): {"env_id", "sim_time", "timing", "readout", "encoding"}.'
-    ),
+    config: str = typer.Option(..., "--config", help='JSON (or a JSON file): {"env_id", "sim_time", "timing", "readout", "encoding"}.'),
     sha256: str = typer.Option(None, "--sha256", help="Expected sha256 of the file."),
     episodes: int = typer.Option(10, "--episodes", help="Closed-loop episodes, run at once."),
     timing: str = typer.Option("chip", "--timing", help="Engine timing: chip | reference."),
@@ -445,44 +324,26 @@ def emulate_checkpoint_command(
 
     check_option("--episodes", episodes)
     check_option("--seed", seed)
-    result = score_checkpoint(
-        load_checkpoint(path, sha256), parse_config(config), episodes=episodes, timing=timing, seed=seed
-    )
+    result = score_checkpoint(load_checkpoint(path, sha256), parse_config(config), episodes=episodes,
+                              timing=timing, seed=seed)
     _print_emulator_score(path, result, as_json)
 
 
 # --- report, serve (snnsweep.dashboards) ---
 @app.command("report")
 def report_command(
-    sweeps: list[str] = typer.Argument(
-        ...,
-        help="Recorded sweeps (see `snnsweep sweeps`); with --study, shell patterns such as 'td3-*' too.",
-        metavar="SWEEP",
-    ),
-    study: str = typer.Option(
-        None,
-        "--study",
-        help="Gather the sweeps into one study page read against the paper: <out>/studies/<NAME>/index.html.",
-    ),
-    images: bool = typer.Option(
-        False, "--images", help="Also write every figure as PNG and SVG (<page folder>/images/; needs Chromium)."
-    ),
-    browser: str = typer.Option(
-        None, "--browser", help="Chromium/Chrome for --images (default: $SNNSWEEP_BROWSER, else chromium on PATH)."
-    ),
+    sweeps: list[str] = typer.Argument(..., help="Recorded sweeps (see `snnsweep sweeps`); with --study, shell patterns such as 'td3-*' too.", metavar="SWEEP"),
+    study: str = typer.Option(None, "--study", help="Gather the sweeps into one study page read against the paper: <out>/studies/<NAME>/index.html."),
+    images: bool = typer.Option(False, "--images", help="Also write every figure as PNG and SVG (<page folder>/images/; needs Chromium)."),
+    browser: str = typer.Option(None, "--browser", help="Chromium/Chrome for --images (default: $SNNSWEEP_BROWSER, else chromium on PATH)."),
     db: str = typer.Option(None, "--db", help=_DB_HELP),
-    out: str = typer.Option(
-        "dashboards", "--out", help="Dashboards folder (<out>/<sweep>/index.html, <out>/index.html)."
-    ),
+    out: str = typer.Option("dashboards", "--out", help="Dashboards folder (<out>/<sweep>/index.html, <out>/index.html)."),
 ) -> None:
     """(Re)render sweeps' static Plotly dashboards (or one study of several sweeps) and the index; open offline."""
     from snnsweep.dashboards import render_study, render_sweep
 
-    pages = (
-        [render_study(db, study, sweeps, out, images=images, browser=browser)]
-        if study
-        else [render_sweep(db, s, out, images=images, browser=browser) for s in sweeps]
-    )
+    pages = [render_study(db, study, sweeps, out, images=images, browser=browser)] if study else [
+        render_sweep(db, s, out, images=images, browser=browser) for s in sweeps]
     for page in pages:
         print(f"dashboard: {page}" + (f"  (images: {page.parent / 'images'})" if images else ""))
 

@@ -1,5 +1,4 @@
 """User-facing errors: the CLI prints their message as one line and exits non-zero."""
-
 from __future__ import annotations
 
 from typing import Any

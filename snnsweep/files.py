@@ -1,5 +1,4 @@
 """Writing files so that nothing is ever half-written: checkpoints, artifacts, dashboard pages."""
-
 from __future__ import annotations
 
 import os

@@ -13,7 +13,6 @@ limit: they are stored in the results database, whose Integer columns are 32-bit
 `require` is for the code's own objects (a membrane, a settings dataclass): `NAME must be >= 0,
 got -1`, without the database's cap.
 """
-
 from __future__ import annotations
 
 import math
@@ -112,10 +111,8 @@ class Param:
         if self.bound is not None:
             return check(where, value, self.bound)
         if value not in self.choices:
-            raise UserError(
-                f"{where}: unknown {self.name} {echo(value)}{did_you_mean(str(value), self.choices)}; "
-                f"expected one of {', '.join(self.choices)}"
-            )
+            raise UserError(f"{where}: unknown {self.name} {echo(value)}{did_you_mean(str(value), self.choices)}; "
+                            f"expected one of {', '.join(self.choices)}")
         return value
 
     def violation(self, value: Any, label: str | None = None) -> str | None:
@@ -136,121 +133,49 @@ class Param:
 # What a trial varies over: a grid's axes (plus `variant`, which a spec defines) and an Optuna search's
 # parameters. A Membrane holds alpha, beta, threshold and sigma; an agent's settings sim_time,
 # encoding and timing; the member its seed.
-PARAMETERS = {
-    p.name: p
-    for p in (
-        Param("alpha", float, UNIT, unit="fraction kept per update", meaning="synaptic current decay"),
-        Param("beta", float, UNIT, unit="fraction kept per update", meaning="membrane voltage decay"),
-        Param(
-            "threshold",
-            float,
-            NON_NEGATIVE,
-            unit="membrane voltage",
-            meaning="firing threshold (a hidden neuron spikes above it, then resets to 0)",
-        ),
-        Param(
-            "sigma",
-            float,
-            NON_NEGATIVE,
-            unit="fraction of the mean",
-            meaning="relative std of the per-neuron draws of alpha, beta and threshold (0: uniform membranes)",
-        ),
-        Param(
-            "sim_time",
-            int,
-            _int(2),
-            unit="simulation steps",
-            meaning="simulation steps per inference",
-            why="T steps give T-1 updates",
-        ),
-        Param(
-            "encoding",
-            str,
-            choices=("one-neuron", "two-neuron"),
-            meaning="observation encoding (two-neuron: the signs split over two input neurons)",
-        ),
-        Param(
-            "timing",
-            str,
-            choices=("reference", "chip"),
-            meaning="spike timing (reference: the published arithmetic; chip: one update of synaptic delay per layer)",
-        ),
-        Param("seed", int, SEED, meaning="a member's seed (weights, environment, replay, exploration)"),
-    )
-}
+PARAMETERS = {p.name: p for p in (
+    Param("alpha", float, UNIT, unit="fraction kept per update", meaning="synaptic current decay"),
+    Param("beta", float, UNIT, unit="fraction kept per update", meaning="membrane voltage decay"),
+    Param("threshold", float, NON_NEGATIVE, unit="membrane voltage",
+          meaning="firing threshold (a hidden neuron spikes above it, then resets to 0)"),
+    Param("sigma", float, NON_NEGATIVE, unit="fraction of the mean",
+          meaning="relative std of the per-neuron draws of alpha, beta and threshold (0: uniform membranes)"),
+    Param("sim_time", int, _int(2), unit="simulation steps",
+          meaning="simulation steps per inference", why="T steps give T-1 updates"),
+    Param("encoding", str, choices=("one-neuron", "two-neuron"),
+          meaning="observation encoding (two-neuron: the signs split over two input neurons)"),
+    Param("timing", str, choices=("reference", "chip"),
+          meaning="spike timing (reference: the published arithmetic; chip: one update of synaptic delay per layer)"),
+    Param("seed", int, SEED, meaning="a member's seed (weights, environment, replay, exploration)"),
+)}
 ENCODINGS = PARAMETERS["encoding"].choices
 TIMINGS = PARAMETERS["timing"].choices
 
 # a grid spec's [execution] section
 EXECUTION = {"population_size": COUNT, "max_trials": _int(1, MAX_TRIALS), "emulator_episodes": _int(0, 100_000)}
 # an Optuna spec's [optuna] and [pruning] sections (concurrency 0: one trial per CPU of the cluster)
-OPTUNA = {
-    "trials": _int(1, MAX_TRIALS),
-    "seeds": SEED,
-    "sampler_seed": SEED,
-    "startup_trials": _int(0, MAX_TRIALS),
-    "concurrency": _int(0, MAX_PARALLEL),
-    "grace_evals": COUNT,
-    "reduction_factor": _int(2, 1000),
-}
+OPTUNA = {"trials": _int(1, MAX_TRIALS), "seeds": SEED, "sampler_seed": SEED, "startup_trials": _int(0, MAX_TRIALS),
+          "concurrency": _int(0, MAX_PARALLEL), "grace_evals": COUNT, "reduction_factor": _int(2, 1000)}
 # the agents' settings dataclasses (snnsweep.agents.settings: DQNSettings, TD3Settings), as an [agent] section may
 # set them and as their own validation checks them; `hidden` is checked per layer width; a test ties these to
 # the dataclasses' fields
 _SIM_TIME = PARAMETERS["sim_time"].bound
 AGENT = {
-    "dqn": {
-        "episodes": COUNT,
-        "hidden": _int(1, 65_536),
-        "sim_time": _SIM_TIME,
-        "weight_scale": POSITIVE,
-        "batch_size": COUNT,
-        "gamma": UNIT,
-        "eps_start": UNIT,
-        "eps_end": UNIT,
-        "eps_decay": UNIT,
-        "learn_every": COUNT,
-        "target_every": COUNT,
-        "lr": POSITIVE,
-        "replay_size": COUNT,
-        "member_chunk": COUNT0,
-    },  # 0: the whole population in one update call
-    "td3": {
-        "steps": COUNT,
-        "warmup_steps": COUNT0,
-        "batch_size": COUNT,
-        "gamma": UNIT,
-        "tau": UNIT,
-        "policy_delay": COUNT,
-        "policy_noise": NON_NEGATIVE,
-        "noise_clip": NON_NEGATIVE,
-        "exploration_noise": NON_NEGATIVE,
-        "actor_lr": POSITIVE,
-        "critic_lr": POSITIVE,
-        "hidden": _int(1, 65_536),
-        "replay_size": COUNT,
-        "eval_every": COUNT0,
-        "eval_episodes": COUNT,
-        "final_eval_episodes": COUNT,
-        "eval_seed": SEED,
-        "eval_parallel": COUNT,
-        "sim_time": _SIM_TIME,
-        "weight_scale": POSITIVE,
-        "memory_fraction": Bound(0.0, 1.0, low_open=True),
-        "progress_every": COUNT,
-    },
+    "dqn": {"episodes": COUNT, "hidden": _int(1, 65_536), "sim_time": _SIM_TIME, "weight_scale": POSITIVE,
+            "batch_size": COUNT, "gamma": UNIT, "eps_start": UNIT, "eps_end": UNIT, "eps_decay": UNIT,
+            "learn_every": COUNT, "target_every": COUNT, "lr": POSITIVE, "replay_size": COUNT,
+            "member_chunk": COUNT0},  # 0: the whole population in one update call
+    "td3": {"steps": COUNT, "warmup_steps": COUNT0, "batch_size": COUNT, "gamma": UNIT, "tau": UNIT,
+            "policy_delay": COUNT, "policy_noise": NON_NEGATIVE, "noise_clip": NON_NEGATIVE,
+            "exploration_noise": NON_NEGATIVE, "actor_lr": POSITIVE, "critic_lr": POSITIVE, "hidden": _int(1, 65_536),
+            "replay_size": COUNT, "eval_every": COUNT0, "eval_episodes": COUNT, "final_eval_episodes": COUNT,
+            "eval_seed": SEED, "eval_parallel": COUNT, "sim_time": _SIM_TIME, "weight_scale": POSITIVE,
+            "memory_fraction": Bound(0.0, 1.0, low_open=True), "progress_every": COUNT},
 }
 # command-line options (and arguments) that take a number
-OPTIONS = {
-    "--workers": _int(1, MAX_PARALLEL),
-    "--concurrency": _int(1, MAX_PARALLEL),
-    "--trials": OPTUNA["trials"],
-    "--top": _int(1, 1_000_000),
-    "--limit": _int(1, 10_000_000),
-    "trial id": _int(1),
-    "--episodes": _int(1, 100_000),
-    "--seed": SEED,
-    "--port": _int(0, 65_535),
-}
+OPTIONS = {"--workers": _int(1, MAX_PARALLEL), "--concurrency": _int(1, MAX_PARALLEL), "--trials": OPTUNA["trials"],
+           "--top": _int(1, 1_000_000), "--limit": _int(1, 10_000_000), "trial id": _int(1),
+           "--episodes": _int(1, 100_000), "--seed": SEED, "--port": _int(0, 65_535)}
 
 
 def check(where: str, value: Any, bound: Bound) -> int | float:
@@ -294,10 +219,8 @@ def check_settings(algorithm: str, settings: Any, error: type[Exception] = Value
         why = PARAMETERS[name].why if name in PARAMETERS else ""
         if isinstance(value, (tuple, list)):
             if not value or not all(bound.admits(v, stored=False) for v in value):
-                raise error(
-                    f"{label} layer widths must {bound.requirement(stored=False)} (one or more layers), "
-                    f"got {tuple(value)}"
-                )
+                raise error(f"{label} layer widths must {bound.requirement(stored=False)} (one or more layers), "
+                            f"got {tuple(value)}")
         else:
             require(label, value, bound, why, error)
 

@@ -9,15 +9,14 @@ results (`snnsweep export`, read back with `snnsweep.results.load_export`), neve
 A generated block sits between `<!-- generated: NAME -->` and `<!-- end: NAME -->`; the prose
 around the blocks is written by hand and says what the numbers mean.
 """
-
 from __future__ import annotations
 
 import argparse
 import re
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pandas as pd
@@ -72,11 +71,8 @@ def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
         cells = []
         for c in frame.columns:
             v = r[c]
-            cells.append(
-                "n/a"
-                if v is None or (not isinstance(v, (list, dict)) and pd.isna(v))
-                else (formats[c].format(v) if c in formats else str(v))
-            )
+            cells.append("n/a" if v is None or (not isinstance(v, (list, dict)) and pd.isna(v)) else
+                         (formats[c].format(v) if c in formats else str(v)))
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join([head, rule, *rows])
 
@@ -87,32 +83,17 @@ def table1(trials: pd.DataFrame) -> pd.DataFrame:
     counts = crossing_counts(finished)
     counts["paper %"] = [paper_values.table1(t, e) for t, e in zip(counts["sim_time"], counts["encoding"])]
     counts["difference (points)"] = counts["percent_solved"] - counts["paper %"]
-    return counts.rename(
-        columns={
-            "sim_time": "T",
-            "trials": "trials",
-            "solved": "solved",
-            "percent_solved": "ours %",
-            "mean_metric": "mean metric (Fig. 4)",
-        }
-    )[["T", "encoding", "trials", "solved", "ours %", "paper %", "difference (points)", "mean metric (Fig. 4)"]]
+    return counts.rename(columns={"sim_time": "T", "trials": "trials", "solved": "solved",
+                                  "percent_solved": "ours %", "mean_metric": "mean metric (Fig. 4)"})[
+        ["T", "encoding", "trials", "solved", "ours %", "paper %", "difference (points)", "mean metric (Fig. 4)"]]
 
 
 def table1_block(trials: pd.DataFrame) -> str:
     if trials.empty:
         return "No exported CartPole results yet."
     t = table1(trials)
-    return _md(
-        t,
-        {
-            "trials": "{:d}",
-            "solved": "{:d}",
-            "ours %": "{:.2f}",
-            "paper %": "{:.2f}",
-            "difference (points)": "{:+.2f}",
-            "mean metric (Fig. 4)": "{:.1f}",
-        },
-    )
+    return _md(t, {"trials": "{:d}", "solved": "{:d}", "ours %": "{:.2f}", "paper %": "{:.2f}",
+                   "difference (points)": "{:+.2f}", "mean metric (Fig. 4)": "{:.1f}"})
 
 
 def progress_block(trials: pd.DataFrame) -> str:
@@ -120,21 +101,12 @@ def progress_block(trials: pd.DataFrame) -> str:
     if trials.empty:
         return "No exported CartPole results yet."
     g = trials.groupby(["sim_time", "encoding"])
-    frame = (
-        pd.DataFrame(
-            {
-                "trials": g.size(),
-                "completed": g["status"].apply(lambda s: int((s == "completed").sum())),
-                "failed": g["status"].apply(lambda s: int((s == "failed").sum())),
-                "env-steps per trial (median)": g["env_steps"].median(),
-            }
-        )
-        .reset_index()
-        .rename(columns={"sim_time": "T"})
-    )
-    return _md(
-        frame, {"trials": "{:d}", "completed": "{:d}", "failed": "{:d}", "env-steps per trial (median)": "{:,.0f}"}
-    )
+    frame = pd.DataFrame({
+        "trials": g.size(), "completed": g["status"].apply(lambda s: int((s == "completed").sum())),
+        "failed": g["status"].apply(lambda s: int((s == "failed").sum())),
+        "env-steps per trial (median)": g["env_steps"].median(),
+    }).reset_index().rename(columns={"sim_time": "T"})
+    return _md(frame, {"trials": "{:d}", "completed": "{:d}", "failed": "{:d}", "env-steps per trial (median)": "{:,.0f}"})
 
 
 def emulator_block(trials: pd.DataFrame) -> str:
@@ -143,65 +115,24 @@ def emulator_block(trials: pd.DataFrame) -> str:
         return "No emulator scores in the exports yet."
     # the float model run in the chip's timing too: what the timing alone costs, apart from the integers
     scored = trials[trials["emulator"].notna()]
-    same = pd.DataFrame(
-        [
-            {k: (e or {}).get(k) for k in ("float_same_timing_return_mean", "retention_same_timing")}
-            for e in scored["emulator"]
-        ],
-        index=scored.index,
-    )
-    same = (
-        pd.concat([scored[["timing", "sim_time", "encoding"]], same], axis=1)
-        .groupby(["timing", "sim_time", "encoding"], dropna=False)
-        .mean()
-        .reset_index()
-    )
+    same = pd.DataFrame([{k: (e or {}).get(k) for k in ("float_same_timing_return_mean", "retention_same_timing")}
+                         for e in scored["emulator"]], index=scored.index)
+    same = pd.concat([scored[["timing", "sim_time", "encoding"]], same], axis=1).groupby(
+        ["timing", "sim_time", "encoding"], dropna=False).mean().reset_index()
     summary = summary.merge(same, on=["timing", "sim_time", "encoding"], how="left")
-    summary = summary[
-        [
-            "timing",
-            "sim_time",
-            "encoding",
-            "scored",
-            "float_return",
-            "float_same_timing_return_mean",
-            "emulated_return",
-            "retention_mean",
-            "retention_min",
-            "retention_same_timing",
-            "energy_nj_est",
-            "ann_energy_nj_est",
-        ]
-    ]
-    summary = summary.rename(
-        columns={
-            "timing": "trained in",
-            "sim_time": "T",
-            "scored": "models",
-            "float_return": "float return",
-            "float_same_timing_return_mean": "float return, chip timing",
-            "retention_same_timing": "retention vs float in chip timing",
-            "emulated_return": "emulated return",
-            "retention_mean": "retention (mean)",
-            "retention_min": "retention (min)",
-            "energy_nj_est": "energy / inference, nJ (est.)",
-            "ann_energy_nj_est": "ANN MACs, nJ (est.)",
-        }
-    )
-    return _md(
-        summary,
-        {
-            "models": "{:d}",
-            "float return": "{:.1f}",
-            "emulated return": "{:.1f}",
-            "float return, chip timing": "{:.1f}",
-            "retention vs float in chip timing": "{:.3f}",
-            "retention (mean)": "{:.3f}",
-            "retention (min)": "{:.3f}",
-            "energy / inference, nJ (est.)": "{:.2f}",
-            "ANN MACs, nJ (est.)": "{:.2f}",
-        },
-    )
+    summary = summary[["timing", "sim_time", "encoding", "scored", "float_return", "float_same_timing_return_mean",
+                       "emulated_return", "retention_mean", "retention_min", "retention_same_timing",
+                       "energy_nj_est", "ann_energy_nj_est"]]
+    summary = summary.rename(columns={"timing": "trained in", "sim_time": "T", "scored": "models", "float_return": "float return",
+                                      "float_same_timing_return_mean": "float return, chip timing",
+                                      "retention_same_timing": "retention vs float in chip timing",
+                                      "emulated_return": "emulated return", "retention_mean": "retention (mean)",
+                                      "retention_min": "retention (min)", "energy_nj_est": "energy / inference, nJ (est.)",
+                                      "ann_energy_nj_est": "ANN MACs, nJ (est.)"})
+    return _md(summary, {"models": "{:d}", "float return": "{:.1f}", "emulated return": "{:.1f}",
+                         "float return, chip timing": "{:.1f}", "retention vs float in chip timing": "{:.3f}",
+                         "retention (mean)": "{:.3f}", "retention (min)": "{:.3f}",
+                         "energy / inference, nJ (est.)": "{:.2f}", "ANN MACs, nJ (est.)": "{:.2f}"})
 
 
 def _share(t1: pd.DataFrame, sim_time: int, encoding: str) -> float | None:
@@ -227,39 +158,21 @@ def claims_block(trials: pd.DataFrame) -> str:
     one = {int(t): _share(t1, int(t), "one-neuron") for t in t1.loc[t1["encoding"] == "one-neuron", "T"]}
     ts = sorted(one)
     rising = None if len(ts) < 2 else all(one[a] < one[b] for a, b in zip(ts, ts[1:]))
-    rows.append(
-        (
-            "one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)",
-            ", ".join(f"T = {t}: {one[t]:.2f}%" for t in ts) or "n/a",
-            _verdict(rising),
-        )
-    )
+    rows.append(("one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)",
+                 ", ".join(f"T = {t}: {one[t]:.2f}%" for t in ts) or "n/a", _verdict(rising)))
     both = [t for t in ts if _share(t1, t, "two-neuron") is not None]
     above = None if not both else all(_share(t1, t, "two-neuron") > one[t] for t in both)
-    rows.append(
-        (
-            "two-neuron above one-neuron at every T",
-            ", ".join(f"T = {t}: {_share(t1, t, 'two-neuron'):.2f}% vs {one[t]:.2f}%" for t in both) or "n/a",
-            _verdict(above),
-        )
-    )
+    rows.append(("two-neuron above one-neuron at every T",
+                 ", ".join(f"T = {t}: {_share(t1, t, 'two-neuron'):.2f}% vs {one[t]:.2f}%" for t in both) or "n/a",
+                 _verdict(above)))
     for t, paper in ((3, 30.74), (5, 48.19)):
         ours = _share(t1, t, "two-neuron")
-        rows.append(
-            (
-                f"two-neuron {paper:.2f}% at T = {t}",
-                "n/a" if ours is None else f"{ours:.2f}%",
-                "not measured yet" if ours is None else _distance(ours, paper),
-            )
-        )
+        rows.append((f"two-neuron {paper:.2f}% at T = {t}", "n/a" if ours is None else f"{ours:.2f}%",
+                     "not measured yet" if ours is None else _distance(ours, paper)))
     two5, one10 = _share(t1, 5, "two-neuron"), _share(t1, 10, "one-neuron")
-    rows.append(
-        (
-            "two-neuron at T = 5 above one-neuron at T = 10",
-            "n/a" if None in (two5, one10) else f"{two5:.2f}% vs {one10:.2f}%",
-            _verdict(None if None in (two5, one10) else two5 > one10),
-        )
-    )
+    rows.append(("two-neuron at T = 5 above one-neuron at T = 10",
+                 "n/a" if None in (two5, one10) else f"{two5:.2f}% vs {one10:.2f}%",
+                 _verdict(None if None in (two5, one10) else two5 > one10)))
     for t in ts:
         paper = paper_values.table1(t, "one-neuron")
         rows.append((f"one-neuron {paper:.2f}% at T = {t}", f"{one[t]:.2f}%", _distance(one[t], paper)))
@@ -299,38 +212,20 @@ def td3_runs(td3: pd.DataFrame) -> pd.DataFrame:
     for variant, g in td3.groupby("variant", sort=False):
         done = g[g["status"] == "completed"]
         steps, curve = _mean_curve(done)
-        rows.append(
-            {
-                "variant": variant,
-                "seeds": len(g),
-                "completed": len(done),
-                "steps per seed": done["budget"].max() if len(done) else None,
-                "final evaluation (mean)": done["metric"].mean(),
-                "(sd over seeds)": done["metric"].std(ddof=1),
-                "best seed": done["metric"].max(),
-                "worst seed": done["metric"].min(),
-                "plateau from step": plateau_step(steps, curve),
-            }
-        )
+        rows.append({"variant": variant, "seeds": len(g), "completed": len(done),
+                     "steps per seed": done["budget"].max() if len(done) else None,
+                     "final evaluation (mean)": done["metric"].mean(), "(sd over seeds)": done["metric"].std(ddof=1),
+                     "best seed": done["metric"].max(), "worst seed": done["metric"].min(),
+                     "plateau from step": plateau_step(steps, curve)})
     return pd.DataFrame(rows)
 
 
 def td3_runs_block(exports: Exports) -> str:
     if exports.td3.empty:
         return NO_TD3
-    return _md(
-        td3_runs(exports.td3),
-        {
-            "seeds": "{:d}",
-            "completed": "{:d}",
-            "steps per seed": "{:,.0f}",
-            "final evaluation (mean)": "{:.1f}",
-            "(sd over seeds)": "{:.1f}",
-            "best seed": "{:.1f}",
-            "worst seed": "{:.1f}",
-            "plateau from step": "{:,.0f}",
-        },
-    )
+    return _md(td3_runs(exports.td3), {"seeds": "{:d}", "completed": "{:d}", "steps per seed": "{:,.0f}",
+                                       "final evaluation (mean)": "{:.1f}", "(sd over seeds)": "{:.1f}",
+                                       "best seed": "{:.1f}", "worst seed": "{:.1f}", "plateau from step": "{:,.0f}"})
 
 
 def _p(p: float) -> str:
@@ -344,31 +239,16 @@ def table3_block(exports: Exports) -> str:
     rows = []
     for r in stats.paired_training_ttest(exports.td3):
         paper = paper_values.table3_t(r.env_id)
-        rows.append(
-            (
-                f"{r.env_id}: paper's test, training episode k of uniform vs k of random (seed means)",
-                f"{r.n_pairs} episodes",
-                "n/a" if r.reason else f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
-                r.reason or f"t = {r.t:.2f}, p = {_p(r.p)}",
-                "n/a",
-                "n/a" if paper is None else f"t = {paper:.2f}, p < {paper_values.TABLE3_P_BELOW:g}",
-            )
-        )
+        rows.append((f"{r.env_id}: paper's test, training episode k of uniform vs k of random (seed means)",
+                     f"{r.n_pairs} episodes", "n/a" if r.reason else f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
+                     r.reason or f"t = {r.t:.2f}, p = {_p(r.p)}", "n/a",
+                     "n/a" if paper is None else f"t = {paper:.2f}, p < {paper_values.TABLE3_P_BELOW:g}"))
     for r in stats.paired_seed_test(exports.td3):
-        rows.append(
-            (
-                f"{r.env_id}: seeds paired, 100-episode final evaluation of uniform vs random",
-                f"{r.n_pairs} seeds",
-                f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
-                f"t = {r.t:.2f}, p = {_p(r.p)}; Wilcoxon p = {_p(r.wilcoxon_p)}",
-                f"{r.d_z:+.2f}",
-                "not reported",
-            )
-        )
-    return _md(
-        pd.DataFrame(rows, columns=["test", "pairs", "mean return (uniform vs random)", "ours", "effect d_z", "paper"]),
-        {},
-    )
+        rows.append((f"{r.env_id}: seeds paired, 100-episode final evaluation of uniform vs random",
+                     f"{r.n_pairs} seeds", f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
+                     f"t = {r.t:.2f}, p = {_p(r.p)}; Wilcoxon p = {_p(r.wilcoxon_p)}", f"{r.d_z:+.2f}", "not reported"))
+    return _md(pd.DataFrame(rows, columns=["test", "pairs", "mean return (uniform vs random)", "ours", "effect d_z",
+                                           "paper"]), {})
 
 
 def table4_block(exports: Exports) -> str:
@@ -378,27 +258,11 @@ def table4_block(exports: Exports) -> str:
     rows = []
     for _, r in f.iterrows():
         paper = paper_values.table4(r["env_id"]) or (None, None)
-        rows.append(
-            {
-                "environment": r["env_id"],
-                "variant": r["variant"],
-                "seeds": int(r["n"]),
-                "layer 1 ours %": 100 * r["l1_mean"],
-                "layer 1 paper %": paper[0],
-                "layer 2 ours %": 100 * r["l2_mean"],
-                "layer 2 paper %": paper[1],
-            }
-        )
-    return _md(
-        pd.DataFrame(rows),
-        {
-            "seeds": "{:d}",
-            "layer 1 ours %": "{:.2f}",
-            "layer 1 paper %": "{:.2f}",
-            "layer 2 ours %": "{:.2f}",
-            "layer 2 paper %": "{:.2f}",
-        },
-    )
+        rows.append({"environment": r["env_id"], "variant": r["variant"], "seeds": int(r["n"]),
+                     "layer 1 ours %": 100 * r["l1_mean"], "layer 1 paper %": paper[0],
+                     "layer 2 ours %": 100 * r["l2_mean"], "layer 2 paper %": paper[1]})
+    return _md(pd.DataFrame(rows), {"seeds": "{:d}", "layer 1 ours %": "{:.2f}", "layer 1 paper %": "{:.2f}",
+                                    "layer 2 ours %": "{:.2f}", "layer 2 paper %": "{:.2f}"})
 
 
 def td3_emulator_block(exports: Exports) -> str:
@@ -409,30 +273,14 @@ def td3_emulator_block(exports: Exports) -> str:
     rows = []
     for variant, g in scored.groupby("variant", sort=False):
         e = pd.DataFrame(list(g["emulator"]))
-        rows.append(
-            {
-                "variant": variant,
-                "models": len(g),
-                "float return": e["float_return_mean"].mean(),
-                "emulated return": e["emulated_return_mean"].mean(),
-                "retention (mean)": g["emulator_retention"].mean(),
-                "retention (min)": g["emulator_retention"].min(),
-                "energy / inference, nJ (est.)": e["energy_total_nj"].mean(),
-                "ANN MACs, nJ (est.)": e["energy_ann_nj"].mean(),
-            }
-        )
-    return _md(
-        pd.DataFrame(rows),
-        {
-            "models": "{:d}",
-            "float return": "{:.1f}",
-            "emulated return": "{:.1f}",
-            "retention (mean)": "{:.3f}",
-            "retention (min)": "{:.3f}",
-            "energy / inference, nJ (est.)": "{:.0f}",
-            "ANN MACs, nJ (est.)": "{:.0f}",
-        },
-    )
+        rows.append({"variant": variant, "models": len(g), "float return": e["float_return_mean"].mean(),
+                     "emulated return": e["emulated_return_mean"].mean(),
+                     "retention (mean)": g["emulator_retention"].mean(), "retention (min)": g["emulator_retention"].min(),
+                     "energy / inference, nJ (est.)": e["energy_total_nj"].mean(),
+                     "ANN MACs, nJ (est.)": e["energy_ann_nj"].mean()})
+    return _md(pd.DataFrame(rows), {"models": "{:d}", "float return": "{:.1f}", "emulated return": "{:.1f}",
+                                    "retention (mean)": "{:.3f}", "retention (min)": "{:.3f}",
+                                    "energy / inference, nJ (est.)": "{:.0f}", "ANN MACs, nJ (est.)": "{:.0f}"})
 
 
 def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
@@ -440,20 +288,14 @@ def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
 
 
 BLOCKS: dict[str, Callable[[Exports], str]] = {
-    "grid-progress": _on_grid(progress_block),
-    "table1": _on_grid(table1_block),
-    "claims": _on_grid(claims_block),
-    "emulator": _on_grid(emulator_block),
-    "td3-runs": td3_runs_block,
-    "table3": table3_block,
-    "table4": table4_block,
-    "td3-emulator": td3_emulator_block,
+    "grid-progress": _on_grid(progress_block), "table1": _on_grid(table1_block), "claims": _on_grid(claims_block),
+    "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
+    "table4": table4_block, "td3-emulator": td3_emulator_block,
 }
 
 
 def fill(document: str, exports: Exports) -> str:
     """The document with every generated block recomputed from the exports."""
-
     def replace(match: re.Match[str]) -> str:
         name = match.group(1)
         if name not in BLOCKS:
@@ -476,14 +318,11 @@ def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[
     wanted = {}
     trials = exports.grid
     if not trials.empty:
-        wanted = {
-            "fig4-mean-reward.png": mean_reward_vs_sim_time(trials),
-            "table1-vs-paper.png": table1_vs_paper_figure(trials),
-        }
+        wanted = {"fig4-mean-reward.png": mean_reward_vs_sim_time(trials),
+                  "table1-vs-paper.png": table1_vs_paper_figure(trials)}
         for t in sorted(trials["sim_time"].dropna().unique()):
-            wanted[f"fig3-surfaces-T{int(t)}.png"] = reward_surfaces(
-                trials[trials["sim_time"] == t], solved_level=paper_values.TABLE1_THRESHOLD
-            )
+            wanted[f"fig3-surfaces-T{int(t)}.png"] = reward_surfaces(trials[trials["sim_time"] == t],
+                                                                     solved_level=paper_values.TABLE1_THRESHOLD)
     for env in sorted(exports.td3["env_id"].dropna().unique()) if not exports.td3.empty else []:
         wanted[f"fig5-{env}.png"] = learning_curves(exports.td3, env)
         wanted[f"training-{env}.png"] = training_curves(exports.td3, env)
@@ -504,10 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     updated = fill(document, exports)
     if args.check:
         if updated != document:
-            print(
-                f"{DOC} differs from what the exports in {EXPORTS} give: run python -m snnsweep.reproduction",
-                file=sys.stderr,
-            )
+            print(f"{DOC} differs from what the exports in {EXPORTS} give: run python -m snnsweep.reproduction",
+                  file=sys.stderr)
             return 1
         return 0
     DOC.write_text(updated)

@@ -15,7 +15,6 @@ Validation fails with one clear line (`UserError`) naming the file and key, befo
 written: unknown keys (with a "did you mean"), wrong types, out-of-range values, empty axes, and a
 grid too large to fit (its size is computed from the axis lengths, never by expanding it).
 """
-
 from __future__ import annotations
 
 import copy
@@ -29,8 +28,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from snnsweep import params
 from snnsweep.agents.compiling import is_mode as is_compile_mode
+from snnsweep import params
 from snnsweep.errors import UserError, did_you_mean, echo
 
 SPEC_KINDS = ("grid", "td3")
@@ -181,10 +180,8 @@ def _axis(where: str, raw: Any, max_len: int) -> tuple[Any, ...]:
         rng = Range(start, stop, step)
         steps = (stop - start) / step  # may overflow to inf (stop = 1e300, step = 1e-300): count before len()
         if not steps < max_len:
-            raise UserError(
-                f"{where}: the range has {f'{steps + 1:,.0f}' if math.isfinite(steps) else 'too many'} "
-                f"values, more than max_trials = {max_len:,}"
-            )
+            raise UserError(f"{where}: the range has {f'{steps + 1:,.0f}' if math.isfinite(steps) else 'too many'} "
+                            f"values, more than max_trials = {max_len:,}")
         values: list[Any] = rng.values()
         if all(isinstance(raw[k], int) for k in RANGE_KEYS):
             values = [int(v) for v in values]
@@ -206,9 +203,7 @@ def _check_axis_values(where: str, axis: str, values: tuple[Any, ...], variants:
             params.PARAMETERS[axis].check(where, v)
         elif axis == "variant":
             if v not in variants:
-                raise UserError(
-                    f"{where}: unknown variant {echo(v)}{did_you_mean(str(v), variants)}; define it in [variants.{echo(v, 40)}]"
-                )
+                raise UserError(f"{where}: unknown variant {echo(v)}{did_you_mean(str(v), variants)}; define it in [variants.{echo(v, 40)}]")
 
 
 def check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
@@ -311,14 +306,12 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
     name = check_sweep_name(head["name"])
     kind, algorithm = head["kind"], head["algorithm"]
     if kind not in SPEC_KINDS:
-        raise UserError(
-            f"{where}: sweep.kind {echo(kind)}{did_you_mean(str(kind), SPEC_KINDS)} is not one of {', '.join(SPEC_KINDS)}"
-        )
+        raise UserError(f"{where}: sweep.kind {echo(kind)}{did_you_mean(str(kind), SPEC_KINDS)} is not one of {', '.join(SPEC_KINDS)}")
 
     ex_raw = expect_table(f"{where}: [execution]", doc.get("execution", {}))
     check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
     if "compile" in ex_raw and not is_compile_mode(ex_raw["compile"]):
-        raise UserError(f'{where}: execution.compile = {echo(ex_raw["compile"])}: expected true, false or "auto"')
+        raise UserError(f"{where}: execution.compile = {echo(ex_raw['compile'])}: expected true, false or \"auto\"")
     for key, value in ex_raw.items():
         if key != "compile":
             params.check(f"{where}: execution.{key}", value, params.EXECUTION[key])
@@ -349,7 +342,7 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
         axes[axis] = _axis(aw, grid_raw[axis], execution.max_trials)
         _check_axis_values(aw, axis, axes[axis], variants)
     if beta_tied and "alpha" not in axes:
-        raise UserError(f'{where}: grid.beta = "alpha" needs a grid.alpha axis')
+        raise UserError(f"{where}: grid.beta = \"alpha\" needs a grid.alpha axis")
     size = math.prod(len(v) for v in axes.values())
     if size > execution.max_trials:
         raise UserError(
@@ -365,21 +358,9 @@ def parse_spec(text: str, path: str = "<spec>", preset: str | None = None) -> Sw
     check_agent(f"{where}: agent", algorithm, agent)
     resolved = {**doc, "sweep": {k: v for k, v in head.items() if k not in ("description", "default_preset")}}
     return SweepSpec(
-        name=name,
-        kind=kind,
-        algorithm=algorithm,
-        description=head.get("description", ""),
-        preset=chosen or "",
-        default_preset=default_preset,
-        presets=presets,
-        agent=dict(agent),
-        axes=axes,
-        beta_tied=beta_tied,
-        variants=variants,
-        execution=execution,
-        source=text,
-        path=str(path),
-        resolved=resolved,
+        name=name, kind=kind, algorithm=algorithm, description=head.get("description", ""),
+        preset=chosen or "", default_preset=default_preset, presets=presets, agent=dict(agent), axes=axes, beta_tied=beta_tied,
+        variants=variants, execution=execution, source=text, path=str(path), resolved=resolved,
     )
 
 
@@ -415,9 +396,7 @@ def read_spec_file(path: Path) -> str:
     except OSError as exc:
         raise UserError(f"cannot read spec {path}: {exc.strerror}") from None
     except UnicodeDecodeError as exc:
-        raise UserError(
-            f"spec {path} is not UTF-8 text (byte {exc.start:,}: {exc.reason}); a spec is a TOML file"
-        ) from None
+        raise UserError(f"spec {path} is not UTF-8 text (byte {exc.start:,}: {exc.reason}); a spec is a TOML file") from None
 
 
 def load_spec(path: str | Path, preset: str | None = None) -> SweepSpec:

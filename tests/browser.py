@@ -5,7 +5,6 @@
 and returns what the page logged (console errors, uncaught exceptions, failed loads), the result
 of a JavaScript check of every `.js-plotly-plot`, and a full-page PNG screenshot.
 """
-
 from __future__ import annotations
 
 import base64
@@ -122,7 +121,7 @@ class Chromium:
         self._next_id = 0
         self._events: list[dict] = []
 
-    def __enter__(self) -> Chromium:
+    def __enter__(self) -> "Chromium":
         self._proc = subprocess.Popen(
             [self.binary, *FLAGS, f"--user-data-dir={self._profile}", "about:blank"],
             stdout=subprocess.DEVNULL,

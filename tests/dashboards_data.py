@@ -7,7 +7,6 @@ the same file. Two more with the edge cases of a smoke run: a finished TD3 sweep
 and one training episode per seed, and Optuna rows of which two trials were pruned. Outcomes are synthetic but deterministic; the metrics come from the agents'
 own `paper_metrics`, the raster file from the TD3 agent's own writer.
 """
-
 from __future__ import annotations
 
 import hashlib
@@ -21,13 +20,7 @@ from snnsweep.agents.common import paper_metrics
 from snnsweep.agents.td3 import raster_npz
 from snnsweep.results import connect
 from snnsweep.results.store import (
-    TrialRecord,
-    claim_sweep,
-    create_or_verify_sweep,
-    mark_running,
-    record_results,
-    release_sweep,
-    todo_trials,
+    TrialRecord, claim_sweep, create_or_verify_sweep, mark_running, record_results, release_sweep, todo_trials,
 )
 
 GRID = "grid-demo"
@@ -41,62 +34,20 @@ GRID_TIMES = [3, 5, 7]
 GRID_EPISODES = 120
 
 
-def _trial(
-    index: int,
-    *,
-    algorithm="dqn",
-    env_id="CartPole-v0",
-    variant="snn-uniform",
-    network="snn",
-    alpha=None,
-    beta=None,
-    threshold=None,
-    sigma=0.0,
-    sim_time=None,
-    encoding=None,
-    timing="reference",
-    seed=0,
-    budget=GRID_EPISODES,
-    budget_unit="episodes",
-    settings=None,
-) -> dict:
+def _trial(index: int, *, algorithm="dqn", env_id="CartPole-v0", variant="snn-uniform", network="snn", alpha=None,
+           beta=None, threshold=None, sigma=0.0, sim_time=None, encoding=None, timing="reference", seed=0,
+           budget=GRID_EPISODES, budget_unit="episodes", settings=None) -> dict:
     key = f"{algorithm}|{env_id}|{variant}|{alpha}|{beta}|{threshold}|{sigma}|{sim_time}|{encoding}|{timing}|{seed}"
-    return dict(
-        index=index,
-        key=key,
-        population=f"{sim_time}-{encoding}-{timing}",
-        algorithm=algorithm,
-        env_id=env_id,
-        variant=variant,
-        network=network,
-        alpha=alpha,
-        beta=beta,
-        threshold=threshold,
-        sigma=sigma,
-        sim_time=sim_time,
-        encoding=encoding,
-        timing=timing,
-        seed=seed,
-        budget=budget,
-        budget_unit=budget_unit,
-        settings=settings or {},
-    )
+    return dict(index=index, key=key, population=f"{sim_time}-{encoding}-{timing}", algorithm=algorithm,
+                env_id=env_id, variant=variant, network=network, alpha=alpha, beta=beta, threshold=threshold,
+                sigma=sigma, sim_time=sim_time, encoding=encoding, timing=timing, seed=seed, budget=budget,
+                budget_unit=budget_unit, settings=settings or {})
 
 
 def _create(engine, name: str, kind: str, algorithm: str, trials: list[dict]) -> tuple[int, dict[str, int]]:
     h = hashlib.sha256(name.encode()).hexdigest()
-    sid = create_or_verify_sweep(
-        engine,
-        name=name,
-        kind=kind,
-        algorithm=algorithm,
-        preset="test",
-        spec_path="",
-        spec_toml="",
-        spec_json={},
-        spec_hash=h,
-        trials=trials,
-    )
+    sid = create_or_verify_sweep(engine, name=name, kind=kind, algorithm=algorithm, preset="test", spec_path="",
+                                 spec_toml="", spec_json={}, spec_hash=h, trials=trials)
     claim_sweep(engine, sid)
     return sid, todo_trials(engine, sid)
 
@@ -130,9 +81,8 @@ def build_grid(engine, checkpoint_dir: Path) -> None:
             for enc in ("one-neuron", "two-neuron"):
                 for a in GRID_ALPHAS:
                     for th in GRID_THRESHOLDS:
-                        trials.append(
-                            _trial(len(trials), alpha=a, beta=a, threshold=th, sim_time=t, encoding=enc, timing=timing)
-                        )
+                        trials.append(_trial(len(trials), alpha=a, beta=a, threshold=th, sim_time=t, encoding=enc,
+                                             timing=timing))
     sid, ids = _create(engine, GRID, "grid", "dqn", trials)
     records, running = [], []
     for i, tr in enumerate(trials):
@@ -143,55 +93,22 @@ def build_grid(engine, checkpoint_dir: Path) -> None:
         if i % 89 == 7:
             continue  # stays pending
         if i % 71 == 3:
-            records.append(
-                TrialRecord(
-                    trial_id=tid,
-                    status="failed",
-                    error="loss became non-finite at episode 40",
-                    host="test",
-                    wall_time_s=1.0,
-                    env_steps=500,
-                    returns=[9.0] * 40,
-                    metric=None,
-                    solved=False,
-                    episodes_to_solve=None,
-                    firing_rates=[],
-                    extra={},
-                )
-            )
+            records.append(TrialRecord(trial_id=tid, status="failed", error="loss became non-finite at episode 40",
+                                       host="test", wall_time_s=1.0, env_steps=500, returns=[9.0] * 40, metric=None,
+                                       solved=False, episodes_to_solve=None, firing_rates=[], extra={}))
             continue
         rets = grid_returns(tr["alpha"], tr["threshold"], tr["sim_time"], tr["encoding"], tr["timing"], rng)
         metric, solved, ets = paper_metrics(rets, CARTPOLE_THRESHOLD)
         rates = [float(0.02 + 0.2 * tr["alpha"] * (1.1 - tr["threshold"])), float(0.01 + 0.1 * tr["alpha"])]
         emu = None
         if tr["sim_time"] == 5 and tr["timing"] == "chip":  # a few scored on the emulator
-            emu = {
-                "float_return_mean": metric,
-                "emulated_return_mean": metric * (0.7 + 0.3 * tr["alpha"]),
-                "retention": 0.7 + 0.3 * tr["alpha"],
-                "energy_total_nj": 10.0 * (1 + 10 * rates[0]),
-                "energy_ann_nj": 45.0,
-                "timing": "chip",
-                "sim_time": tr["sim_time"],
-            }
-        records.append(
-            TrialRecord(
-                trial_id=tid,
-                status="completed",
-                error=None,
-                host="test",
-                wall_time_s=2.0,
-                env_steps=int(sum(rets)),
-                returns=rets,
-                metric=metric,
-                solved=solved,
-                episodes_to_solve=ets,
-                firing_rates=rates,
-                extra={},
-                emulator=emu,
-                emulator_episodes=5 if emu else None,
-            )
-        )
+            emu = {"float_return_mean": metric, "emulated_return_mean": metric * (0.7 + 0.3 * tr["alpha"]),
+                   "retention": 0.7 + 0.3 * tr["alpha"], "energy_total_nj": 10.0 * (1 + 10 * rates[0]),
+                   "energy_ann_nj": 45.0, "timing": "chip", "sim_time": tr["sim_time"]}
+        records.append(TrialRecord(trial_id=tid, status="completed", error=None, host="test", wall_time_s=2.0,
+                                   env_steps=int(sum(rets)), returns=rets, metric=metric, solved=solved,
+                                   episodes_to_solve=ets, firing_rates=rates, extra={}, emulator=emu,
+                                   emulator_episodes=5 if emu else None))
     start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
     record_results(engine, sid, records, checkpoint_dir / GRID)
     mark_running(engine, sid, running)
@@ -218,25 +135,12 @@ def build_td3(engine, checkpoint_dir: Path) -> None:
     for variant in ("ann", "snn-uniform", "snn-random"):
         for seed in TD3_SEEDS:
             snn = variant != "ann"
-            trials.append(
-                _trial(
-                    len(trials),
-                    algorithm="td3",
-                    env_id=TD3_ENV,
-                    variant=variant,
-                    network="snn" if snn else "ann",
-                    alpha=0.5 if snn else None,
-                    beta=0.5 if snn else None,
-                    threshold=1.0 if snn else None,
-                    sigma=0.1 if variant == "snn-random" else 0.0,
-                    sim_time=TD3_SIM_TIME if snn else None,
-                    encoding="two-neuron" if snn else None,
-                    timing="reference",
-                    seed=seed,
-                    budget=10_000,
-                    budget_unit="steps",
-                )
-            )
+            trials.append(_trial(len(trials), algorithm="td3", env_id=TD3_ENV, variant=variant,
+                                 network="snn" if snn else "ann", alpha=0.5 if snn else None,
+                                 beta=0.5 if snn else None, threshold=1.0 if snn else None,
+                                 sigma=0.1 if variant == "snn-random" else 0.0, sim_time=TD3_SIM_TIME if snn else None,
+                                 encoding="two-neuron" if snn else None, timing="reference", seed=seed,
+                                 budget=10_000, budget_unit="steps"))
     sid, ids = _create(engine, TD3, "td3", "td3", trials)
     records = []
     for tr in trials:
@@ -252,24 +156,11 @@ def build_td3(engine, checkpoint_dir: Path) -> None:
             artifacts["raster.npz"] = raster_npz(layers, TD3_SIM_TIME)
             rates = [float(layer.sum() / (layer.shape[0] * layer.shape[2] * TD3_SIM_TIME)) for layer in layers]
         final = curve[-1][1]
-        records.append(
-            TrialRecord(
-                trial_id=ids[tr["key"]],
-                status="completed",
-                error=None,
-                host="test",
-                wall_time_s=3.0,
-                env_steps=10_000,
-                returns=rets,
-                metric=final,
-                solved=False,
-                episodes_to_solve=None,
-                firing_rates=rates,
-                extra={"eval_curve": curve, "final_eval_mean": final, "final_eval_std": 12.0},
-                checkpoint=b"not a real checkpoint",
-                artifacts=artifacts,
-            )
-        )
+        records.append(TrialRecord(
+            trial_id=ids[tr["key"]], status="completed", error=None, host="test", wall_time_s=3.0, env_steps=10_000,
+            returns=rets, metric=final, solved=False, episodes_to_solve=None, firing_rates=rates,
+            extra={"eval_curve": curve, "final_eval_mean": final, "final_eval_std": 12.0},
+            checkpoint=b"not a real checkpoint", artifacts=artifacts))
     start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
     record_results(engine, sid, records, checkpoint_dir / TD3)
     release_sweep(engine, sid, "completed")
@@ -281,9 +172,8 @@ OPTUNA_TRIALS = 12
 def build_optuna(engine, url: str, checkpoint_dir: Path) -> None:
     rng = np.random.default_rng(2)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(
-        study_name=OPTUNA, storage=url, direction="maximize", sampler=optuna.samplers.RandomSampler(seed=0)
-    )
+    study = optuna.create_study(study_name=OPTUNA, storage=url, direction="maximize",
+                                sampler=optuna.samplers.RandomSampler(seed=0))
     params = []
 
     def objective(trial: optuna.Trial) -> float:
@@ -297,49 +187,19 @@ def build_optuna(engine, url: str, checkpoint_dir: Path) -> None:
         return value
 
     study.optimize(objective, n_trials=OPTUNA_TRIALS)
-    trials = [
-        _trial(
-            i,
-            algorithm="td3",
-            env_id="Hopper-v5",
-            variant="snn-uniform",
-            alpha=a,
-            beta=a,
-            threshold=th,
-            sim_time=t,
-            sigma=sigma,
-            encoding=enc,
-            seed=0,
-            budget=1000,
-            budget_unit="steps",
-        )
-        for i, (a, th, t, sigma, enc, _) in enumerate(params)
-    ]
+    trials = [_trial(i, algorithm="td3", env_id="Hopper-v5", variant="snn-uniform", alpha=a, beta=a, threshold=th,
+                     sim_time=t, sigma=sigma, encoding=enc, seed=0, budget=1000, budget_unit="steps")
+              for i, (a, th, t, sigma, enc, _) in enumerate(params)]
     sid, ids = _create(engine, OPTUNA, "optuna", "td3", trials)
     records = []
     for tr, (*_, value) in zip(trials, params):
         rets = [float(value + v) for v in rng.normal(0, 20, 30)]
-        records.append(
-            TrialRecord(
-                trial_id=ids[tr["key"]],
-                status="completed",
-                error=None,
-                host="test",
-                wall_time_s=1.0,
-                env_steps=1000,
-                returns=rets,
-                metric=value,
-                solved=False,
-                episodes_to_solve=None,
-                firing_rates=[float(0.1 * tr["alpha"]), float(0.05 * tr["threshold"])],
-                extra={
-                    "eval_curve": [[500, value - 50], [1000, value]],
-                    "final_eval_mean": value,
-                    "optuna_trial": tr["index"],
-                    "study": OPTUNA,
-                },
-            )
-        )
+        records.append(TrialRecord(
+            trial_id=ids[tr["key"]], status="completed", error=None, host="test", wall_time_s=1.0, env_steps=1000,
+            returns=rets, metric=value, solved=False, episodes_to_solve=None,
+            firing_rates=[float(0.1 * tr["alpha"]), float(0.05 * tr["threshold"])],
+            extra={"eval_curve": [[500, value - 50], [1000, value]], "final_eval_mean": value,
+                   "optuna_trial": tr["index"], "study": OPTUNA}))
     record_results(engine, sid, records, checkpoint_dir / OPTUNA)
     release_sweep(engine, sid, "completed")
 
@@ -356,43 +216,18 @@ def build_short_td3(engine, checkpoint_dir: Path) -> None:
     for variant in ("ann", "snn-uniform", "snn-random"):
         for seed in (0, 1):
             snn = variant != "ann"
-            trials.append(
-                _trial(
-                    len(trials),
-                    algorithm="td3",
-                    env_id=SHORT_TD3_ENV,
-                    variant=variant,
-                    network="snn" if snn else "ann",
-                    alpha=0.5 if snn else None,
-                    beta=0.5 if snn else None,
-                    threshold=2.0 if snn else None,
-                    sigma=0.1 if variant == "snn-random" else 0.0,
-                    sim_time=5 if snn else None,
-                    encoding="two-neuron" if snn else None,
-                    seed=seed,
-                    budget=300,
-                    budget_unit="steps",
-                    settings={"eval_every": 0, "steps": 300},
-                )
-            )
+            trials.append(_trial(len(trials), algorithm="td3", env_id=SHORT_TD3_ENV, variant=variant,
+                                 network="snn" if snn else "ann", alpha=0.5 if snn else None,
+                                 beta=0.5 if snn else None, threshold=2.0 if snn else None,
+                                 sigma=0.1 if variant == "snn-random" else 0.0, sim_time=5 if snn else None,
+                                 encoding="two-neuron" if snn else None, seed=seed, budget=300, budget_unit="steps",
+                                 settings={"eval_every": 0, "steps": 300}))
     sid, ids = _create(engine, SHORT_TD3, "td3", "td3", trials)
-    records = [
-        TrialRecord(
-            trial_id=ids[tr["key"]],
-            status="completed",
-            error=None,
-            host="test",
-            wall_time_s=1.5,
-            env_steps=300,
-            returns=[float(-300 - 10 * i)],
-            metric=float(-200 - i),
-            solved=False,
-            episodes_to_solve=None,
-            firing_rates=[0.04, 0.09] if tr["network"] == "snn" else [],
-            extra={"eval_curve": [], "final_eval_mean": float(-200 - i)},
-        )
-        for i, tr in enumerate(trials)
-    ]
+    records = [TrialRecord(
+        trial_id=ids[tr["key"]], status="completed", error=None, host="test", wall_time_s=1.5, env_steps=300,
+        returns=[float(-300 - 10 * i)], metric=float(-200 - i), solved=False, episodes_to_solve=None,
+        firing_rates=[0.04, 0.09] if tr["network"] == "snn" else [],
+        extra={"eval_curve": [], "final_eval_mean": float(-200 - i)}) for i, tr in enumerate(trials)]
     start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
     record_results(engine, sid, records, checkpoint_dir / SHORT_TD3)
     release_sweep(engine, sid, "completed")
@@ -400,41 +235,18 @@ def build_short_td3(engine, checkpoint_dir: Path) -> None:
 
 def build_pruned_optuna(engine, checkpoint_dir: Path) -> None:
     """An Optuna sweep's rows: 3 trials completed, 2 pruned by ASHA (no study: the page says so)."""
-    trials = [
-        _trial(
-            i,
-            algorithm="td3",
-            env_id="Pendulum-v1",
-            alpha=0.2 * (i + 1),
-            beta=0.2 * (i + 1),
-            threshold=1.0,
-            sim_time=5,
-            encoding="two-neuron",
-            budget=1000,
-            budget_unit="steps",
-        )
-        for i in range(5)
-    ]
+    trials = [_trial(i, algorithm="td3", env_id="Pendulum-v1", alpha=0.2 * (i + 1), beta=0.2 * (i + 1),
+                     threshold=1.0, sim_time=5, encoding="two-neuron", budget=1000, budget_unit="steps")
+              for i in range(5)]
     sid, ids = _create(engine, PRUNED, "optuna", "td3", trials)
     records = []
     for i, tr in enumerate(trials):
         pruned = i >= 3
-        records.append(
-            TrialRecord(
-                trial_id=ids[tr["key"]],
-                status="pruned" if pruned else "completed",
-                error=None,
-                host="test",
-                wall_time_s=0.0 if pruned else 2.0,
-                env_steps=500 if pruned else 1000,
-                returns=[-900.0, -800.0],
-                metric=None if pruned else -700.0 + i,
-                solved=False,
-                episodes_to_solve=None,
-                firing_rates=[0.1, 0.05],
-                extra={"optuna_trial": i, "study": PRUNED},
-            )
-        )
+        records.append(TrialRecord(
+            trial_id=ids[tr["key"]], status="pruned" if pruned else "completed", error=None, host="test",
+            wall_time_s=0.0 if pruned else 2.0, env_steps=500 if pruned else 1000, returns=[-900.0, -800.0],
+            metric=None if pruned else -700.0 + i, solved=False, episodes_to_solve=None, firing_rates=[0.1, 0.05],
+            extra={"optuna_trial": i, "study": PRUNED}))
     start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
     record_results(engine, sid, records, checkpoint_dir / PRUNED)
     release_sweep(engine, sid, "completed")

@@ -1,5 +1,4 @@
 """Test helper: a free TCP port on a loopback address (servers the tests start bind only there)."""
-
 from __future__ import annotations
 
 import socket

@@ -5,7 +5,6 @@ fresh data folder, listening on 127.0.0.1 and a free port only, with fsync off (
 it with everything it wrote. PostgreSQL refuses to run as root: under root the server runs as the
 package's `postgres` user. `fresh_url()` creates an empty database per test.
 """
-
 from __future__ import annotations
 
 import glob

@@ -1,5 +1,4 @@
 """Batched CartPole against gymnasium's CartPoleEnv, stepped side by side with the same actions."""
-
 from __future__ import annotations
 
 import warnings

@@ -19,7 +19,6 @@ driver may have a non-loopback address at either end. The cluster is always torn
 process of the session each `ray start` created, and every descendant of those, is killed by pid
 (never `ray stop`, which would stop every Ray on the machine), and the temp dirs are removed.
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -40,9 +39,8 @@ import time
 from pathlib import Path
 
 import pytest
-
-from netutil import free_port
 from test_reliability import _grid_spec
+from netutil import free_port
 
 RAY = str(Path(sys.executable).with_name("ray"))
 SNNSWEEP = str(Path(sys.executable).with_name("snnsweep"))
@@ -115,20 +113,10 @@ class LoopbackCluster:
         log = self.root / f"{name}.log"
         with log.open("w") as out:
             proc = subprocess.Popen(
-                [
-                    RAY,
-                    "start",
-                    *args,
-                    "--num-cpus=1",
-                    f"--memory={NODE_MEMORY}",
-                    f"--object-store-memory={NODE_OBJECT_STORE}",
-                    f"--temp-dir={self.root / name}",
-                    "--disable-usage-stats",
-                ],
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-                start_new_session=True,
+                [RAY, "start", *args, "--num-cpus=1", f"--memory={NODE_MEMORY}",
+                 f"--object-store-memory={NODE_OBJECT_STORE}", f"--temp-dir={self.root / name}",
+                 "--disable-usage-stats"],
+                env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
             )
             self.adopt(proc.pid)
             try:
@@ -145,17 +133,13 @@ class LoopbackCluster:
         self.join_worker()
 
     def start_head(self) -> None:
-        self._ray_start(
-            ["--head", f"--node-ip-address={HEAD_IP}", f"--port={self.port}", "--include-dashboard=false"],
-            self.env,
-            "h",
-        )
+        self._ray_start(["--head", f"--node-ip-address={HEAD_IP}", f"--port={self.port}",
+                         "--include-dashboard=false"], self.env, "h")
 
     def join_worker(self) -> None:
         worker_env = {k: v for k, v in self.env.items() if k != "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"}
-        self._ray_start(
-            [f"--address=[::ffff:{HEAD_IP}]:{self.port}", f"--node-ip-address={WORKER_IP}"], worker_env, "w"
-        )
+        self._ray_start([f"--address=[::ffff:{HEAD_IP}]:{self.port}", f"--node-ip-address={WORKER_IP}"],
+                        worker_env, "w")
 
     def adopt(self, pid: int) -> None:
         """Count a process this test started (the driver) as part of the cluster for ss and teardown."""
@@ -165,15 +149,8 @@ class LoopbackCluster:
 
     def launch(self, cmd: list[str], cwd: Path | None = None, **env: str) -> subprocess.Popen:
         """Start a client of the cluster (adopted, so ss watches it and teardown kills it); stderr joins stdout."""
-        proc = subprocess.Popen(
-            cmd,
-            env={**self.env, **env},
-            cwd=cwd,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            start_new_session=True,
-        )
+        proc = subprocess.Popen(cmd, env={**self.env, **env}, cwd=cwd, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True, start_new_session=True)
         self.adopt(proc.pid)
         return proc
 
@@ -185,11 +162,8 @@ class LoopbackCluster:
     def pids(self) -> set[int]:
         """Every live process of the cluster: its sessions' groups and all their descendants."""
         table = _proc_table()
-        found = {
-            p
-            for p, (_, pgid, start) in table.items()
-            if (pgid in self.sessions and start >= self.sessions[pgid]) or self.roots.get(p) == start
-        }
+        found = {p for p, (_, pgid, start) in table.items()
+                 if (pgid in self.sessions and start >= self.sessions[pgid]) or self.roots.get(p) == start}
         grew = True
         while grew:
             more = {p for p, (ppid, _, _) in table.items() if ppid in found} - found
@@ -298,9 +272,8 @@ def test_two_node_cluster_on_loopback_runs_tasks_on_both_nodes(cluster):
         ran = cluster.run([sys.executable, "-c", TRIVIAL_DRIVER, cluster.address], timeout=90)
         # the docker driver's wait for workers, on a real cluster: 2 CPUs are there, 3 never come
         ready = cluster.run(wait_for_cpus, 90, RAY_HEAD=cluster.address, WAIT_FOR_CPUS="2", SETTLE_S="0")
-        short = cluster.run(
-            wait_for_cpus, 90, RAY_HEAD=cluster.address, WAIT_FOR_CPUS="3", SETTLE_S="0", WAIT_TIMEOUT_S="1"
-        )
+        short = cluster.run(wait_for_cpus, 90, RAY_HEAD=cluster.address, WAIT_FOR_CPUS="3", SETTLE_S="0",
+                            WAIT_TIMEOUT_S="1")
         # token authentication is on: the same request with another token is refused
         health = [RAY, "health-check", f"--address={cluster.address}"]
         wrong = cluster.run(health, 60, RAY_AUTH_TOKEN=secrets.token_hex(32))
@@ -344,8 +317,7 @@ def test_smoke_grid_through_address_trains_on_both_nodes_and_lands_every_result(
     con.close()
     # every trial of the spec has exactly one row, and every one finished with its full result
     assert sorted((r["alpha"], r["threshold"], r["encoding"]) for r in rows) == sorted(
-        (p.alpha, p.threshold, p.encoding) for p in plans
-    )
+        (p.alpha, p.threshold, p.encoding) for p in plans)
     episodes = spec.agent["episodes"]
     for r in rows:
         assert r["status"] == "completed" and r["error"] is None, dict(r)
@@ -363,9 +335,7 @@ def test_smoke_grid_through_address_trains_on_both_nodes_and_lands_every_result(
     assert set(node_of.values()) == {HEAD_IP, WORKER_IP}, {r["host"] for r in rows}
 
 
-ELASTIC_SPEC = _grid_spec(
-    "elastic", [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], episodes=60
-)  # 8 one-trial populations, seconds each
+ELASTIC_SPEC = _grid_spec("elastic", [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], episodes=60)  # 8 one-trial populations, seconds each
 
 
 @pytest.mark.slow
@@ -381,9 +351,8 @@ def test_a_node_that_joins_during_a_sweep_gets_work(tmp_path):
         spec.write_text(ELASTIC_SPEC)
         db = tmp_path / "e.db"
         with ConnectionWatch(late) as watch:
-            proc = late.launch(
-                [SNNSWEEP, "grid", str(spec), "--address", late.address, "--db", f"sqlite:///{db}"], cwd=tmp_path
-            )
+            proc = late.launch([SNNSWEEP, "grid", str(spec), "--address", late.address, "--db", f"sqlite:///{db}"],
+                               cwd=tmp_path)
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline and proc.poll() is None:  # the first population is in flight
                 try:

@@ -1,6 +1,5 @@
 """Compiled training: the chunked update changes no member's numbers, "auto" decides, a machine
 that cannot compile trains eagerly after one notice, and compiled learning equals eager learning."""
-
 from __future__ import annotations
 
 import dataclasses
@@ -14,13 +13,7 @@ import pytest
 import torch
 
 from snnsweep.agents.dqn import (
-    AUTO_COMPILE_MEMBER_EPISODES,
-    DQNMember,
-    DQNPopulation,
-    DQNSettings,
-    WorkingSet,
-    build_q_network,
-    member_chunks,
+    AUTO_COMPILE_MEMBER_EPISODES, DQNMember, DQNPopulation, DQNSettings, WorkingSet, build_q_network, member_chunks,
 )
 from snnsweep.errors import UserError
 from snnsweep.snn import Membrane
@@ -103,7 +96,7 @@ def test_execution_compile_is_validated_and_not_part_of_the_sweep_identity():
     pops = split_populations(off, plans, list(range(len(plans))), workers=1)
     assert pops and all(p.settings.compile is False for p in pops)
     with pytest.raises(UserError, match="execution.compile"):
-        parse_spec(text.replace("[execution]\n", '[execution]\ncompile = "sometimes"\n', 1), str(path), "smoke")
+        parse_spec(text.replace("[execution]\n", "[execution]\ncompile = \"sometimes\"\n", 1), str(path), "smoke")
     with pytest.raises(UserError, match=r"set it in \[execution\]"):
         parse_spec(text.replace("[agent]", "[agent]\ncompile = true\n#", 1), str(path), "smoke")
 
@@ -133,24 +126,9 @@ def test_compile_flag_reaches_the_workers_and_keeps_the_sweep(tmp_path):
     from snnsweep.results import load_trials
 
     def grid(*flags: str) -> subprocess.CompletedProcess:
-        cmd = [
-            sys.executable,
-            "-m",
-            "snnsweep.cli",
-            "grid",
-            "cartpole",
-            "--preset",
-            "smoke",
-            "--executor",
-            "inline",
-            "--db",
-            str(tmp_path / "r.db"),
-            "--storage",
-            str(tmp_path / "st"),
-            "--dashboards",
-            str(tmp_path / "d"),
-            *flags,
-        ]
+        cmd = [sys.executable, "-m", "snnsweep.cli", "grid", "cartpole", "--preset", "smoke", "--executor", "inline",
+               "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "d"),
+               *flags]
         env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}  # the sweep picks the cache
         return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
 

@@ -1,6 +1,5 @@
 """Dashboards: figure values equal the database's, the paper's tables against hand-computed values,
 the site writer (atomic files, name validation, plotly.js once), the CLI and the loopback server."""
-
 from __future__ import annotations
 
 import json
@@ -21,6 +20,7 @@ from scipy import stats as sps
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
+
 from snnsweep import files, results  # noqa: E402
 from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, td3  # noqa: E402
 from snnsweep.dashboards.serve import make_server  # noqa: E402
@@ -38,16 +38,11 @@ def trials_of(url: str, sweep: str) -> pd.DataFrame:
 
 # --- grid sweeps: Fig. 3, Fig. 4, Table 1, heatmaps --------------------------------------------
 
-
 def test_reward_surfaces_hold_the_database_metrics(db):
     t = trials_of(db, data.GRID)
     fig = grid.reward_surfaces(t[t["timing"] == "reference"])
-    rows = sql(
-        db,
-        "SELECT sim_time, encoding, alpha, threshold, metric FROM snn_trials t JOIN snn_sweeps s "
-        "ON s.id = t.sweep_id WHERE s.name = :n AND timing = 'reference'",
-        n=data.GRID,
-    )
+    rows = sql(db, "SELECT sim_time, encoding, alpha, threshold, metric FROM snn_trials t JOIN snn_sweeps s "
+                   "ON s.id = t.sweep_id WHERE s.name = :n AND timing = 'reference'", n=data.GRID)
     expected = {(r.sim_time, r.encoding, r.alpha, r.threshold): r.metric for r in rows}
     # a complete plane is a surface, one with failed or pending cells a mesh through its measured cells
     planes = [tr for tr in fig.data if tr.type in ("surface", "mesh3d")]
@@ -83,21 +78,10 @@ def test_reward_surfaces_hold_the_database_metrics(db):
 
 
 def test_one_dimensional_slice_is_drawn_as_points():
-    df = pd.DataFrame(
-        {
-            "alpha": [0.5, 1.0],
-            "beta": [0.5, 1.0],
-            "threshold": [0.5, 0.5],
-            "sim_time": [3, 3],
-            "encoding": ["one-neuron"] * 2,
-            "status": ["completed"] * 2,
-            "metric": [20.0, 30.0],
-            "solved": [False, False],
-            "episodes_to_solve": [None, None],
-            "firing_rate_l1": [0.1, 0.2],
-            "firing_rate_l2": [0.1, 0.1],
-        }
-    )
+    df = pd.DataFrame({"alpha": [0.5, 1.0], "beta": [0.5, 1.0], "threshold": [0.5, 0.5], "sim_time": [3, 3],
+                       "encoding": ["one-neuron"] * 2, "status": ["completed"] * 2, "metric": [20.0, 30.0],
+                       "solved": [False, False], "episodes_to_solve": [None, None],
+                       "firing_rate_l1": [0.1, 0.2], "firing_rate_l2": [0.1, 0.1]})
     fig = grid.reward_surfaces(df)
     assert [tr.type for tr in fig.data] == ["scatter3d"]
     assert list(fig.data[0].z) == [20.0, 30.0]
@@ -106,13 +90,9 @@ def test_one_dimensional_slice_is_drawn_as_points():
 def test_mean_reward_vs_sim_time_equals_sql_average(db):
     t = trials_of(db, data.GRID)
     fig = grid.mean_reward_vs_sim_time(t, ["encoding", "timing"])
-    rows = sql(
-        db,
-        "SELECT sim_time, encoding, timing, AVG(metric) AS m, COUNT(*) AS n FROM snn_trials t WHERE "
-        "t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) AND metric IS NOT NULL AND status IN "
-        "('completed', 'failed') GROUP BY sim_time, encoding, timing",
-        n=data.GRID,
-    )
+    rows = sql(db, "SELECT sim_time, encoding, timing, AVG(metric) AS m, COUNT(*) AS n FROM snn_trials t WHERE "
+                   "t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) AND metric IS NOT NULL AND status IN "
+                   "('completed', 'failed') GROUP BY sim_time, encoding, timing", n=data.GRID)
     assert len(fig.data) == 4
     for r in rows:
         tr = next(tr for tr in fig.data if tr.name == f"{r.encoding} · {r.timing}")
@@ -126,18 +106,13 @@ def hand_frame() -> pd.DataFrame:
     """Six trials at T=3 and four at T=5 with known outcomes."""
     rows = [
         # T=3 one-neuron: 1 solved of 3 finished (a failure counts as not solved; pending left out)
-        (3, "one-neuron", "completed", True, 199.0),
-        (3, "one-neuron", "completed", False, 50.0),
-        (3, "one-neuron", "failed", None, None),
-        (3, "one-neuron", "pending", None, None),
+        (3, "one-neuron", "completed", True, 199.0), (3, "one-neuron", "completed", False, 50.0),
+        (3, "one-neuron", "failed", None, None), (3, "one-neuron", "pending", None, None),
         # T=3 two-neuron: 1 of 2
-        (3, "two-neuron", "completed", True, 196.0),
-        (3, "two-neuron", "completed", False, 100.0),
+        (3, "two-neuron", "completed", True, 196.0), (3, "two-neuron", "completed", False, 100.0),
         # T=5 one-neuron: 2 of 2 (best of its column); T=5 two-neuron: 0 of 2
-        (5, "one-neuron", "completed", True, 200.0),
-        (5, "one-neuron", "completed", True, 197.0),
-        (5, "two-neuron", "completed", False, 30.0),
-        (5, "two-neuron", "running", None, None),
+        (5, "one-neuron", "completed", True, 200.0), (5, "one-neuron", "completed", True, 197.0),
+        (5, "two-neuron", "completed", False, 30.0), (5, "two-neuron", "running", None, None),
         (5, "two-neuron", "completed", False, 10.0),
     ]
     df = pd.DataFrame(rows, columns=["sim_time", "encoding", "status", "solved", "metric"])
@@ -156,7 +131,7 @@ def test_crossing_table_matches_hand_counts():
     assert table.columns == ["simulation time", "one-neuron encoding", "two-neuron encoding"]
     cells = [[(cell.text, cell.best) for cell in row] for row in table.rows]
     assert cells == [
-        [("3", False), ("33.33%", False), ("50.00%", True)],  # two-neuron's best is T=3
+        [("3", False), ("33.33%", False), ("50.00%", True)],   # two-neuron's best is T=3
         [("5", False), ("100.00%", True), ("0.00%", False)],
     ]
     html = page.table_html(table)
@@ -167,13 +142,9 @@ def test_crossing_table_matches_hand_counts():
 def test_crossing_table_equals_sql_counts(db):
     t = trials_of(db, data.GRID)
     c = stats.crossing_counts(t, ["encoding", "timing"]).set_index(["sim_time", "series"])
-    rows = sql(
-        db,
-        "SELECT sim_time, encoding, timing, SUM(CASE WHEN t.status = 'completed' AND solved THEN 1 ELSE 0 END)"
-        " AS solved, COUNT(*) AS total FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE "
-        "s.name = :n AND t.status IN ('completed', 'failed') GROUP BY sim_time, encoding, timing",
-        n=data.GRID,
-    )
+    rows = sql(db, "SELECT sim_time, encoding, timing, SUM(CASE WHEN t.status = 'completed' AND solved THEN 1 ELSE 0 END)"
+                   " AS solved, COUNT(*) AS total FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE "
+                   "s.name = :n AND t.status IN ('completed', 'failed') GROUP BY sim_time, encoding, timing", n=data.GRID)
     assert len(rows) == len(c) == 12
     for r in rows:
         got = c.loc[(r.sim_time, f"{r.encoding} · {r.timing}")]
@@ -191,7 +162,7 @@ def test_heatmaps_hold_metric_speed_and_firing_rate(db):
         for _, r in want.iterrows():
             z = tr.z[list(tr.y).index(r["threshold"])][list(tr.x).index(r["alpha"])]
             v = r[col]
-            assert np.isnan(z) if pd.isna(v) else z == pytest.approx(float(v) * scale)
+            assert (np.isnan(z) if pd.isna(v) else z == pytest.approx(float(v) * scale))
     fig = grid.metric_heatmaps(ref, "firing_rate")
     r = ref[ref["metric"].notna()].iloc[0]
     tr = next(tr for tr in fig.data if tr.name == f"T={r['sim_time']} · {r['encoding']}")
@@ -202,27 +173,19 @@ def test_heatmaps_hold_metric_speed_and_firing_rate(db):
 def test_top_table_is_sorted_by_metric(db):
     t = trials_of(db, data.GRID)
     table = grid.top_table(t, 5)
-    best = sql(
-        db,
-        "SELECT t.id, metric FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) "
-        "AND status = 'completed' ORDER BY metric DESC LIMIT 5",
-        n=data.GRID,
-    )
+    best = sql(db, "SELECT t.id, metric FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) "
+                   "AND status = 'completed' ORDER BY metric DESC LIMIT 5", n=data.GRID)
     col = table.columns.index("reward")
     assert [float(r[col].text) for r in table.rows] == pytest.approx([round(b.metric, 2) for b in best], abs=0.006)
 
 
 # --- TD3: Fig. 5, Table 3, Table 4, Fig. 6 -------------------------------------------------------
 
-
 def test_learning_curve_band_is_percentiles_of_the_seeds(db):
     t = trials_of(db, data.TD3)
     fig = td3.learning_curves(t, data.TD3_ENV)
-    rows = sql(
-        db,
-        "SELECT variant, extra FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n)",
-        n=data.TD3,
-    )
+    rows = sql(db, "SELECT variant, extra FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n)",
+               n=data.TD3)
     for variant in ("ann", "snn-uniform", "snn-random"):
         curves = np.array([[p[1] for p in json.loads(r.extra)["eval_curve"]] for r in rows if r.variant == variant])
         mean = next(tr for tr in fig.data if tr.name == variant)
@@ -236,14 +199,11 @@ def test_learning_curve_band_is_percentiles_of_the_seeds(db):
 
 
 def test_paired_ttest_hand_computed():
-    df = pd.DataFrame(
-        {
-            "env_id": ["E"] * 4,
-            "status": ["completed"] * 4,
-            "variant": ["snn-uniform", "snn-uniform", "snn-random", "snn-random"],
-            "returns": [[1, 2, 3, 4], [3, 5, 4], [2, 4, 7, 8, 10], [4, 4, 4, 4]],
-        }
-    )
+    df = pd.DataFrame({
+        "env_id": ["E"] * 4, "status": ["completed"] * 4,
+        "variant": ["snn-uniform", "snn-uniform", "snn-random", "snn-random"],
+        "returns": [[1, 2, 3, 4], [3, 5, 4], [2, 4, 7, 8, 10], [4, 4, 4, 4]],
+    })
     (res,) = stats.paired_training_ttest(df)
     # pairs over the shortest curve (3 episodes): uniform means [2, 3.5, 3.5], random means [3, 4, 5.5]
     # differences [-1, -0.5, -2]: mean -7/6, sample std sqrt(7/12), t = mean / (std / sqrt(3)) = -sqrt(7)
@@ -257,11 +217,8 @@ def test_paired_ttest_hand_computed():
 
 def test_ttest_table_from_database(db):
     t = trials_of(db, data.TD3)
-    rows = sql(
-        db,
-        "SELECT variant, seed, returns FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n",
-        n=data.TD3,
-    )
+    rows = sql(db, "SELECT variant, seed, returns FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id "
+                   "WHERE s.name = :n", n=data.TD3)
     u = [json.loads(r.returns) for r in rows if r.variant == "snn-uniform"]
     r_ = [json.loads(r.returns) for r in rows if r.variant == "snn-random"]
     k = min(map(len, u + r_))
@@ -274,13 +231,9 @@ def test_ttest_table_from_database(db):
 def test_firing_rate_table_equals_sql_average(db):
     t = trials_of(db, data.TD3)
     table = td3.firing_table(t)
-    rows = sql(
-        db,
-        "SELECT variant, AVG(firing_rate_l1) AS l1, AVG(firing_rate_l2) AS l2, COUNT(*) AS n FROM "
-        "snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) AND network = 'snn' "
-        "GROUP BY variant",
-        n=data.TD3,
-    )
+    rows = sql(db, "SELECT variant, AVG(firing_rate_l1) AS l1, AVG(firing_rate_l2) AS l2, COUNT(*) AS n FROM "
+                   "snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) AND network = 'snn' "
+                   "GROUP BY variant", n=data.TD3)
     got = {r[1].text: r for r in table.rows}
     assert set(got) == {"snn-uniform", "snn-random"}  # the ANN has no spikes
     for r in rows:
@@ -297,9 +250,9 @@ def decode_png(uri: str) -> np.ndarray:
     w, h = struct.unpack(">II", png[16:24])
     pos, idat = 8, b""
     while pos < len(png):
-        n = struct.unpack(">I", png[pos : pos + 4])[0]
-        if png[pos + 4 : pos + 8] == b"IDAT":
-            idat += png[pos + 8 : pos + 8 + n]
+        n = struct.unpack(">I", png[pos:pos + 4])[0]
+        if png[pos + 4:pos + 8] == b"IDAT":
+            idat += png[pos + 8:pos + 8 + n]
         pos += 12 + n
     raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, w + 1)
     return raw[:, 1:]
@@ -325,7 +278,6 @@ def test_raster_figure_shows_the_recorded_spikes(db):
 
 # --- Optuna and the emulator --------------------------------------------------------------------
 
-
 def test_optuna_figures_come_from_the_study(db):
     study = optuna_figs.load_study(db, data.OPTUNA)
     blocks = optuna_figs.study_figures(study)
@@ -335,11 +287,8 @@ def test_optuna_figures_come_from_the_study(db):
     history = blocks[0]
     values = [t.value for t in study.trials]
     assert list(history.data[0].y) == pytest.approx(values)
-    stored = sql(
-        db,
-        "SELECT metric FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) ORDER BY t.id",
-        n=data.OPTUNA,
-    )
+    stored = sql(db, "SELECT metric FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) "
+                     "ORDER BY t.id", n=data.OPTUNA)
     assert [r.metric for r in stored] == pytest.approx(values)  # the sweep's table and the study agree
     assert optuna_figs.load_study(db, "no-such-study") is None
 
@@ -381,13 +330,9 @@ def test_results_emulator_summary_equals_sql(db):
     from snnsweep.results import emulator_summary
 
     summary = emulator_summary(trials_of(db, data.GRID))
-    rows = sql(
-        db,
-        "SELECT t.timing, t.sim_time, t.encoding, count(*) AS n, avg(e.retention) AS r "
-        "FROM snn_emulator_scores e JOIN snn_trials t ON t.id = e.trial_id "
-        "JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :name GROUP BY 1, 2, 3",
-        name=data.GRID,
-    )
+    rows = sql(db, "SELECT t.timing, t.sim_time, t.encoding, count(*) AS n, avg(e.retention) AS r "
+                   "FROM snn_emulator_scores e JOIN snn_trials t ON t.id = e.trial_id "
+                   "JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :name GROUP BY 1, 2, 3", name=data.GRID)
     got = {(r.timing, int(r.sim_time), r.encoding): (int(r.scored), r.retention_mean) for r in summary.itertuples()}
     assert len(got) == len(rows) > 0
     for r in rows:
@@ -407,7 +352,6 @@ def test_pareto_mask_hand():
 
 # --- the site -----------------------------------------------------------------------------------
 
-
 def test_render_site(db, tmp_path):
     out = tmp_path / "dash"
     pages = {s: site.render_sweep(db, s, out) for s in (data.GRID, data.TD3, data.OPTUNA)}
@@ -419,22 +363,12 @@ def test_render_site(db, tmp_path):
         html = p.read_text(encoding="utf-8")
         assert '<script src="../plotly.min.js"></script>' in html
         assert "cdn.plot.ly" not in html and "https://" not in html.split("<body>")[0]
-        n = sql(
-            db,
-            "SELECT COUNT(*) AS n FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n)",
-            n=name,
-        )[0].n
+        n = sql(db, "SELECT COUNT(*) AS n FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n)",
+                n=name)[0].n
         assert len(pd.read_csv(out / name / "trials.csv")) == n
     grid_html = pages[data.GRID].read_text(encoding="utf-8")
-    for needle in (
-        "Fig. 3",
-        "Fig. 4",
-        "Table 1",
-        "Heatmaps",
-        "Neuromorphic emulator",
-        "Failed trials",
-        'http-equiv="refresh"',
-    ):  # the grid sweep is still running: the page reloads itself
+    for needle in ("Fig. 3", "Fig. 4", "Table 1", "Heatmaps", "Neuromorphic emulator", "Failed trials",
+                   'http-equiv="refresh"'):  # the grid sweep is still running: the page reloads itself
         assert needle in grid_html
     assert 'http-equiv="refresh"' not in pages[data.TD3].read_text(encoding="utf-8")
     index = (out / "index.html").read_text(encoding="utf-8")
@@ -487,11 +421,8 @@ def test_cli_report_and_bad_name(db, tmp_path):
     assert ok.exit_code == 0, ok.output
     assert (tmp_path / data.TD3 / "index.html").exists() and str(tmp_path / data.TD3) in ok.output
     # through the console entry point: one line on stderr, exit 2, nothing written
-    bad = subprocess.run(
-        [sys.executable, "-m", "snnsweep.cli", "report", "../x", "--db", db, "--out", str(tmp_path / "bad")],
-        capture_output=True,
-        text=True,
-    )
+    bad = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", "../x", "--db", db, "--out",
+                          str(tmp_path / "bad")], capture_output=True, text=True)
     assert bad.returncode == 2
     assert len(bad.stderr.strip().splitlines()) == 1 and "invalid sweep name" in bad.stderr
     assert not (tmp_path / "bad").exists()

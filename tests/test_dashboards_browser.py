@@ -3,7 +3,6 @@ site: no console errors or failed loads, plotly.js loaded from the file beside t
 plot drawn with data (3D scenes through WebGL) and inside its card, even on a narrow window; the
 grid's failed and pending cells, a one-point training curve and the study's comparison with the
 paper as a reader sees them. One screenshot per page type is kept in test-artifacts/ (git-ignored)."""
-
 from __future__ import annotations
 
 import sys
@@ -14,6 +13,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from browser import CHROMIUM, Chromium, save_screenshot  # noqa: E402
+
 from snnsweep.dashboards import site, study  # noqa: E402
 
 pytestmark = [
@@ -27,19 +27,8 @@ PAGES = {
     "td3": (f"{data.TD3}/index.html", 4, ["Table 3", "Table 4", "t = "]),
     "optuna": (f"{data.OPTUNA}/index.html", 4, ["Optuna study", "Best configurations"]),
     "index": ("index.html", 0, [data.GRID, data.TD3, data.OPTUNA, "running", "completed", "Studies"]),
-    "study": (
-        "studies/paper/index.html",
-        4,
-        [
-            "Table 1",
-            "two-neuron: paper",
-            "Δ (points)",
-            "t = -39.63, p < 0.001",
-            "Table 4",
-            "Neuromorphic emulator",
-            "not published",
-        ],
-    ),
+    "study": ("studies/paper/index.html", 4, ["Table 1", "two-neuron: paper", "Δ (points)", "t = -39.63, p < 0.001",
+                                               "Table 4", "Neuromorphic emulator", "not published"]),
     "td3-short": (f"{data.SHORT_TD3}/index.html", 1, ["eval_every = 0", "1 pair"]),
     "optuna-pruned": (f"{data.PRUNED}/index.html", 0, ["5 of 5 finished: 3 completed, 2 pruned"]),
 }

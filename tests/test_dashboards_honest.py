@@ -2,7 +2,6 @@
 0%, the reason a TD3 figure or test is missing, pruned trials counted, wall/busy time instead of a
 per-trial sum, failed and pending grid cells marked, Fig. 3 with holes, Optuna's widths and numbering,
 the tables' and axes' labels."""
-
 from __future__ import annotations
 
 import json
@@ -17,6 +16,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
+
 from snnsweep import results  # noqa: E402
 from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, td3  # noqa: E402
 
@@ -34,12 +34,8 @@ def page_of(url: str, sweep: str) -> str:
 def frame(rows: list[dict]) -> pd.DataFrame:
     """A load_trials-shaped frame from a few hand-written rows."""
     df = pd.DataFrame(rows).reindex(columns=results.TRIAL_COLUMNS)
-    for col, default in (
-        ("network", "snn"),
-        ("variant", "snn-uniform"),
-        ("env_id", "CartPole-v0"),
-        ("timing", "reference"),
-    ):
+    for col, default in (("network", "snn"), ("variant", "snn-uniform"), ("env_id", "CartPole-v0"),
+                         ("timing", "reference")):
         df[col] = df[col].astype(object).fillna(default)
     df["beta"] = df["alpha"]
     df["trial_id"] = range(1, len(df) + 1)
@@ -49,22 +45,9 @@ def frame(rows: list[dict]) -> pd.DataFrame:
 
 # --- 2. honest empty states ------------------------------------------------------------------------
 
-
 def test_table1_is_na_with_the_reason_when_no_trial_has_a_metric():
-    rows = [
-        dict(
-            sim_time=3,
-            encoding=e,
-            alpha=a,
-            threshold=0.5,
-            status="completed",
-            metric=None,
-            solved=False,
-            returns=[20.0] * 12,
-        )
-        for e in ("one-neuron", "two-neuron")
-        for a in (0.5, 1.0)
-    ]
+    rows = [dict(sim_time=3, encoding=e, alpha=a, threshold=0.5, status="completed", metric=None, solved=False,
+                 returns=[20.0] * 12) for e in ("one-neuron", "two-neuron") for a in (0.5, 1.0)]
     table = grid.crossing_table(frame(rows), ["encoding"], threshold=195)
     assert [c.text for c in table.rows[0][1:]] == ["n/a", "n/a"]  # was 0.00%: "nothing solved"
     assert "2 completed trial(s) without a metric" in table.rows[0][1].title
@@ -96,11 +79,8 @@ def test_one_episode_training_curve_is_drawn_with_markers(db):
     for tr in means:
         assert len(tr.x) == 1 and "markers" in tr.mode  # a one-point line alone draws nothing
     rets = {r.variant: [] for r in sql(db, "SELECT variant FROM snn_trials")}
-    for r in sql(
-        db,
-        "SELECT variant, returns FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n",
-        n=data.SHORT_TD3,
-    ):
+    for r in sql(db, "SELECT variant, returns FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id "
+                     "WHERE s.name = :n", n=data.SHORT_TD3):
         rets[r.variant].append(float(r.returns.strip("[]")))
     for tr in means:
         assert tr.y[0] == pytest.approx(np.mean(rets[tr.name]))
@@ -111,7 +91,7 @@ def test_pruned_trials_are_counted_as_finished_on_the_page_and_the_index(db, tmp
     assert "5 of 5 finished: 3 completed, 2 pruned, 0 failed" in html  # was "3 of 5 finished"
     site.render_sweep(db, data.PRUNED, tmp_path)
     index = (tmp_path / "index.html").read_text(encoding="utf-8")
-    row = index[index.index(f">{data.PRUNED}<") :].split("</tr>")[0]
+    row = index[index.index(f">{data.PRUNED}<"):].split("</tr>")[0]
     assert ">5 / 5<" in row and '<td class="num">2</td>' in row  # finished, then the pruned column
 
 
@@ -151,18 +131,8 @@ def test_time_use_counts_a_population_once_and_leaves_out_pauses():
 
 def test_time_use_of_an_optuna_trial_without_a_duration_uses_its_timestamps():
     t0 = datetime(2025, 1, 1)
-    rows = [
-        dict(
-            status="pruned",
-            population="p",
-            started_at=t0 + timedelta(seconds=s),
-            finished_at=t0 + timedelta(seconds=40),
-            wall_time_s=None,
-            env_steps=500,
-            extra={"optuna_trial": 4},
-        )
-        for s in (0, 1)
-    ]
+    rows = [dict(status="pruned", population="p", started_at=t0 + timedelta(seconds=s), finished_at=t0 +
+                 timedelta(seconds=40), wall_time_s=None, env_steps=500, extra={"optuna_trial": 4}) for s in (0, 1)]
     use = stats.time_use(frame(rows))
     assert use.runs == 1 and use.busy_s == 40.0  # both seeds are one Optuna trial, timed by its first start
 
@@ -171,20 +141,13 @@ def test_grid_overview_reports_wall_busy_time_and_throughput_not_a_per_trial_sum
     html = page_of(db, data.GRID)
     assert "sum over trials" not in html
     assert "busy time (cores)" in html and "per second of wall time" in html
-    runs = sql(
-        db,
-        "SELECT population, t.started_at, MAX(wall_time_s) AS w FROM snn_trials t JOIN snn_sweeps s "
-        "ON s.id = t.sweep_id WHERE s.name = :n AND t.status IN ('completed', 'failed') "
-        "GROUP BY population, t.started_at",
-        n=data.GRID,
-    )
+    runs = sql(db, "SELECT population, t.started_at, MAX(wall_time_s) AS w FROM snn_trials t JOIN snn_sweeps s "
+                   "ON s.id = t.sweep_id WHERE s.name = :n AND t.status IN ('completed', 'failed') "
+                   "GROUP BY population, t.started_at", n=data.GRID)
     use = stats.time_use(results.load_trials(db, data.GRID))
     assert use.runs == len(runs) and use.busy_s == pytest.approx(sum(r.w for r in runs))
-    total = sql(
-        db,
-        "SELECT SUM(wall_time_s) AS w FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n",
-        n=data.GRID,
-    )[0].w
+    total = sql(db, "SELECT SUM(wall_time_s) AS w FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id "
+                    "WHERE s.name = :n", n=data.GRID)[0].w
     assert use.busy_s < total / 5  # a member's time is no longer counted once per member
 
 
@@ -199,13 +162,10 @@ def test_heatmaps_mark_failed_and_not_yet_run_cells_distinctly(db):
     by_state = {}
     for tr in fig.data:
         if tr.type == "scatter":
-            by_state.setdefault(tr.legendgroup, set()).update((tr.xaxis, x, y) for x, y in zip(tr.x, tr.y))
-    rows = sql(
-        db,
-        "SELECT sim_time, encoding, alpha, threshold, t.status FROM snn_trials t JOIN snn_sweeps s "
-        "ON s.id = t.sweep_id WHERE s.name = :n AND timing = 'reference'",
-        n=data.GRID,
-    )
+            by_state.setdefault(tr.legendgroup, set()).update(
+                (tr.xaxis, x, y) for x, y in zip(tr.x, tr.y))
+    rows = sql(db, "SELECT sim_time, encoding, alpha, threshold, t.status FROM snn_trials t JOIN snn_sweeps s "
+                   "ON s.id = t.sweep_id WHERE s.name = :n AND timing = 'reference'", n=data.GRID)
     failed = {(r.sim_time, r.encoding, r.alpha, r.threshold) for r in rows if r.status == "failed"}
     open_ = {(r.sim_time, r.encoding, r.alpha, r.threshold) for r in rows if r.status in ("pending", "running")}
     assert failed and open_  # the fixture has both
@@ -224,27 +184,14 @@ def test_heatmaps_mark_failed_and_not_yet_run_cells_distinctly(db):
 
 
 def test_a_single_threshold_gets_a_single_tick():
-    rows = [
-        dict(
-            sim_time=3,
-            encoding="one-neuron",
-            alpha=a,
-            threshold=0.5,
-            status="completed",
-            metric=m,
-            solved=False,
-            firing_rate_l1=0.1,
-            firing_rate_l2=0.2,
-        )
-        for a, m in ((0.5, 20.0), (1.0, 30.0))
-    ]
+    rows = [dict(sim_time=3, encoding="one-neuron", alpha=a, threshold=0.5, status="completed", metric=m,
+                 solved=False, firing_rate_l1=0.1, firing_rate_l2=0.2) for a, m in ((0.5, 20.0), (1.0, 30.0))]
     fig = grid.metric_heatmaps(frame(rows), "firing_rate")
     assert list(fig.layout.yaxis.tickvals) == [0.5]  # not an axis from 0 to 1
     assert list(fig.layout.xaxis.tickvals) == [0.5, 1.0]
 
 
 # --- 3. figures that survive real data ----------------------------------------------------------
-
 
 def hole_plane() -> pd.DataFrame:
     """A 3 x 3 plane whose centre failed and one corner is still pending."""
@@ -256,17 +203,8 @@ def hole_plane() -> pd.DataFrame:
                 status, metric = "failed", None
             if (a, th) == (1.0, 1.0):
                 status, metric = "pending", None
-            rows.append(
-                dict(
-                    sim_time=3,
-                    encoding="one-neuron",
-                    alpha=a,
-                    threshold=th,
-                    status=status,
-                    metric=metric,
-                    solved=bool(metric and metric >= 195),
-                )
-            )
+            rows.append(dict(sim_time=3, encoding="one-neuron", alpha=a, threshold=th, status=status, metric=metric,
+                             solved=bool(metric and metric >= 195)))
     return frame(rows)
 
 
@@ -302,14 +240,9 @@ def test_optuna_top_table_shows_optuna_numbers_beside_our_ids(db):
     reward = table.columns.index("reward")
     for row in table.rows:  # the Optuna number names the study trial with the row's value
         assert value_of[int(row[1].text)] == pytest.approx(float(row[reward].text), abs=0.006)
-    stored = {
-        r.id: json.loads(r.extra)["optuna_trial"]
-        for r in sql(
-            db,
-            "SELECT t.id, extra FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n",
-            n=data.OPTUNA,
-        )
-    }
+    stored = {r.id: json.loads(r.extra)["optuna_trial"] for r in sql(
+        db, "SELECT t.id, extra FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n",
+        n=data.OPTUNA)}
     assert all(int(r[1].text) == stored[int(r[0].text)] for r in table.rows)
     assert any(int(r[0].text) != int(r[1].text) for r in table.rows)  # two numberings, both shown
 

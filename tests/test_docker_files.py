@@ -6,7 +6,6 @@ project's, the driver runs a real `snnsweep` command on a sweep file that exists
 copied path exists, and the Ray flags the project's rules ask for (explicit CPU/memory/object
 store, token authentication) are present on every node.
 """
-
 from __future__ import annotations
 
 import re
@@ -165,9 +164,7 @@ def test_every_node_has_explicit_resources_and_token_auth(compose):
         env = services[name]["environment"]
         assert env["RAY_AUTH_MODE"] == "token"
         assert env["RAY_USAGE_STATS_ENABLED"] == "0"
-        assert re.fullmatch(r"\$\{RAY_AUTH_TOKEN:\?[^}]+\}", env["RAY_AUTH_TOKEN"]), (
-            "the token comes from the environment"
-        )
+        assert re.fullmatch(r"\$\{RAY_AUTH_TOKEN:\?[^}]+\}", env["RAY_AUTH_TOKEN"]), "the token comes from the environment"
     assert services["driver"]["environment"]["RAY_HEAD"] == f"head:{port}"
 
 

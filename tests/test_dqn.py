@@ -1,5 +1,4 @@
 """Population DQN: members are independent, finished or diverged members leave cleanly, and it learns."""
-
 from __future__ import annotations
 
 import dataclasses
@@ -63,17 +62,10 @@ def test_losses_and_weights_match_alone_and_gradients_stay_in_their_member():
     for k in range(5):
         batch = random_batch(3, seed=k)
         own = {name: t[1:2] for name, t in batch.items()}
-        loss_pop = population.loss_fn(
-            population.net,
-            population.online(),
-            {**population.target, **population.buffers},
-            batch,
-            settings.gamma,
-            settings.encoding,
-        )
-        loss_solo = solo.loss_fn(
-            solo.net, solo.online(), {**solo.target, **solo.buffers}, own, settings.gamma, settings.encoding
-        )
+        loss_pop = population.loss_fn(population.net, population.online(), {**population.target, **population.buffers},
+                                      batch, settings.gamma, settings.encoding)
+        loss_solo = solo.loss_fn(solo.net, solo.online(), {**solo.target, **solo.buffers}, own, settings.gamma,
+                                 settings.encoding)
         torch.testing.assert_close(loss_pop[1:2].detach(), loss_solo.detach(), rtol=0, atol=1e-5)
         population.update(batch)
         solo.update(own)
@@ -83,9 +75,8 @@ def test_losses_and_weights_match_alone_and_gradients_stay_in_their_member():
     # perturbing member 0 (its weights and its data) leaves member 2's gradients exactly unchanged
     def gradients(work: WorkingSet, batch: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         work.optimizer.zero_grad(set_to_none=True)
-        work.loss_fn(
-            work.net, work.online(), {**work.target, **work.buffers}, batch, settings.gamma, settings.encoding
-        ).sum().backward()
+        work.loss_fn(work.net, work.online(), {**work.target, **work.buffers}, batch, settings.gamma,
+                     settings.encoding).sum().backward()
         return [p.grad.clone() for p in work.params.values()]
 
     batch = random_batch(3, seed=99)
@@ -156,9 +147,8 @@ def test_published_configuration_learns_as_one_population():
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "snnsweep.cli", "train", "cartpole", *args], capture_output=True, text=True, timeout=120
-    )
+    return subprocess.run([sys.executable, "-m", "snnsweep.cli", "train", "cartpole", *args],
+                          capture_output=True, text=True, timeout=120)
 
 
 def test_cli_writes_a_run_folder_and_rejects_bad_options(tmp_path):
@@ -183,11 +173,8 @@ def test_cli_writes_a_run_folder_and_rejects_bad_options(tmp_path):
     again = run_cli("--episodes", "3", "--out", str(out))  # an existing run folder is never overwritten
     assert again.returncode == 2 and "already exists" in again.stderr
     bad_dir = tmp_path / "bad"
-    for args, message in (
-        (["--beta", "1.2"], "beta must lie in [0, 1]"),
-        (["--timing", "late"], "timing must be"),
-        (["--seeds", "2", "--seed-list", "1"], "either --seeds or --seed-list"),
-    ):
+    for args, message in ((["--beta", "1.2"], "beta must lie in [0, 1]"), (["--timing", "late"], "timing must be"),
+                          (["--seeds", "2", "--seed-list", "1"], "either --seeds or --seed-list")):
         bad = run_cli("--episodes", "2", "--out", str(bad_dir), *args)
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1  # one clear line
         assert bad.stderr.startswith("error: ") and message in bad.stderr

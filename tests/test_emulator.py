@@ -1,19 +1,18 @@
 """Fixed-point emulator: the spec's worked check, float-vs-integer agreement, Table 2 conversion,
 bias quantisation, checkpoint errors and closed-loop scoring."""
-
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
-from snnsweep.agents.common import state_dict_bytes
 from snnsweep.emulator import ChipEngine, ChipLayer, convert, load_checkpoint, score_checkpoint
 from snnsweep.emulator.checkpoint import sha256_of
 from snnsweep.emulator.convert import decays, power_of_two_scale, quantise_bias, quantise_weights
 from snnsweep.emulator.energy import ENERGY_TABLE, ann_macs
 from snnsweep.errors import UserError
 from snnsweep.snn import Membrane, SpikingNetwork
+from snnsweep.agents.common import state_dict_bytes
 
 
 def test_worked_check_of_the_spec():
@@ -25,9 +24,7 @@ def test_worked_check_of_the_spec():
     assert (du[0], dv[0]) == (2047, 2048)
     layer = ChipLayer(du=np.full(2, 2047), dv=np.full(2, 2048), vth=np.full(2, int(1.0 * 64)), weights=w_int.T)
     inputs = torch.tensor([[1, 0], [1, 1], [0, 0]]).unsqueeze(1)  # steps 1, 2, 3
-    _, rec = ChipEngine([layer]).run(
-        4, inputs=torch.cat([inputs, torch.zeros(1, 1, 2, dtype=torch.long)]), record="trace"
-    )
+    _, rec = ChipEngine([layer]).run(4, inputs=torch.cat([inputs, torch.zeros(1, 1, 2, dtype=torch.long)]), record="trace")
     u, v, s = (rec.trace[0][k][:, 0].tolist() for k in ("u", "v", "s"))
     assert u[1:4] == [[2048, 4864], [1792, 7552], [896, 3776]]
     assert v[1:4] == [[2048, 0], [2816, 0], [2304, 3776]]
@@ -171,16 +168,12 @@ def test_power_of_two_scale():
 
 def test_energy_table_is_the_documented_one():
     assert ENERGY_TABLE["loihi_synaptic_op"].picojoules == 23.6
-    assert (
-        ENERGY_TABLE["loihi_neuron_update_inactive"].picojoules,
-        ENERGY_TABLE["loihi_neuron_update_active"].picojoules,
-    ) == (52, 81)
+    assert (ENERGY_TABLE["loihi_neuron_update_inactive"].picojoules, ENERGY_TABLE["loihi_neuron_update_active"].picojoules) == (52, 81)
     assert ENERGY_TABLE["fp32_mac"].picojoules == pytest.approx(3.7 + 0.9)
     assert ann_macs([4, 64, 64, 2]) == 4 * 64 + 64 * 64 + 64 * 2
 
 
 # --- checkpoints ---------------------------------------------------------------------------------
-
 
 def write_checkpoint(tmp_path, state) -> tuple[str, str]:
     data = state_dict_bytes(state)
@@ -233,7 +226,6 @@ def test_wrong_shapes_are_named(tmp_path):
 
 # --- closed loop ---------------------------------------------------------------------------------
 
-
 def test_score_checkpoint_cartpole_closed_loop():
     net = SpikingNetwork([4, 32, 32, 2], [Membrane(0.5, 0.5, 0.5)], [5], sim_time=5, timing="chip")
     config = {"env_id": "CartPole-v1", "sim_time": 5, "timing": "chip", "readout": "leaky"}
@@ -245,11 +237,7 @@ def test_score_checkpoint_cartpole_closed_loop():
     assert 0.8 <= r["action_agreement"] <= 1.0
     assert r["retention"] == pytest.approx(r["emulated_return_mean"] / r["float_return_mean"])
     # energy: the documented table applied to the counted operations
-    spikes, synops, updates = (
-        r["spikes_per_inference"],
-        r["synaptic_ops_per_inference"],
-        r["neuron_updates_per_inference"],
-    )
+    spikes, synops, updates = r["spikes_per_inference"], r["synaptic_ops_per_inference"], r["neuron_updates_per_inference"]
     assert updates == 4 * (32 + 32 + 2)
     expected = synops * 23.6 + spikes * 81 + (updates - spikes) * 52 + spikes * 1.7
     assert r["energy_chip_nj"] == pytest.approx(expected / 1e3)
@@ -285,21 +273,14 @@ def test_range_checks_the_engine_skips_could_not_have_fired():
     random chains, with wrapping and saturating ones among them, skipping changes no integer."""
     g = np.random.default_rng(0)
     skipped = fired = 0
-    for _case in range(40):
+    for case in range(40):
         widths = [int(n) for n in g.integers(3, 12, size=3)]
         layers = []
         for li, n in enumerate(widths):
             w = None if li == 0 else g.integers(-256, 255, size=(widths[li - 1], n)) // 2 * 2
-            layers.append(
-                ChipLayer(
-                    du=g.integers(-1, 4096, n),
-                    dv=g.integers(0, 4097, n),
-                    vth=None if li == len(widths) - 1 else g.integers(0, 3000, n),
-                    weights=w,
-                    weight_exp=int(g.integers(-3, 8)) if li else 0,
-                    bias=g.integers(-2000, 2000, n),
-                )
-            )
+            layers.append(ChipLayer(du=g.integers(-1, 4096, n), dv=g.integers(0, 4097, n),
+                                    vth=None if li == len(widths) - 1 else g.integers(0, 3000, n), weights=w,
+                                    weight_exp=int(g.integers(-3, 8)) if li else 0, bias=g.integers(-2000, 2000, n)))
         bias = torch.as_tensor(g.integers(-(2**19), 2**19, size=(4, widths[0]))) << int(g.integers(0, 5))
         engine = ChipEngine(layers)
         checks = engine._checks(7, bias)
@@ -309,11 +290,7 @@ def test_range_checks_the_engine_skips_could_not_have_fired():
         for timing in ("chip", "reference"):
             (v, rec), (v1, rec1) = (e.run(7, bias=bias, timing=timing, record="trace") for e in (engine, every))
             assert torch.equal(v, v1) and torch.equal(rec.synaptic_ops, rec1.synaptic_ops)
-            for a, b in [
-                (rec.spike_counts, rec1.spike_counts),
-                (rec.saturations, rec1.saturations),
-                (rec.wraps, rec1.wraps),
-            ]:
+            for a, b in [(rec.spike_counts, rec1.spike_counts), (rec.saturations, rec1.saturations), (rec.wraps, rec1.wraps)]:
                 assert all(torch.equal(x, y) for x, y in zip(a, b))
             for a, b in zip(rec.trace, rec1.trace):
                 assert all(torch.equal(a[k], b[k]) for k in ("u", "v", "s"))

@@ -1,11 +1,11 @@
 """Scoring a population at once: every member's score equals its score alone, bit for bit; the
 stacked engine and the member-axis float module equal their one-network counterparts; the sweep
 worker scores a population in one batch and records its wall time; every preset scores by default."""
-
 from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -17,9 +17,7 @@ from snnsweep.snn import Membrane, SpikingNetwork
 BATCH_ONLY = ("wall_time_s", "scored_together")  # the batch's, not the member's
 
 
-def cartpole_controller(
-    gain: list[float], alpha: float, theta: float, sim_time: int, seed: int
-) -> dict[str, torch.Tensor]:
+def cartpole_controller(gain: list[float], alpha: float, theta: float, sim_time: int, seed: int) -> dict[str, torch.Tensor]:
     """A spiking CartPole policy by hand: push right when gain . obs > 0, routed through two spiking
     layers. Episodes of many lengths (an untrained net's all last ~10 steps), so a batch's live rows
     shrink unevenly."""
@@ -69,29 +67,20 @@ def test_batched_td3_scores_equal_one_at_a_time():
     (as the paper's actor: a matmul torch rounds differently at other batch sizes)."""
     states = []
     for k in range(2):
-        net = SpikingNetwork(
-            [6, 300, 1], [Membrane(0.5, 0.5, 0.5, sigma=0.1 * k)], [k], 3, "reference", "integrate", weight_scale=3.0
-        )
+        net = SpikingNetwork([6, 300, 1], [Membrane(0.5, 0.5, 0.5, sigma=0.1 * k)], [k], 3, "reference", "integrate",
+                             weight_scale=3.0)
         state = net.state_dict()
         state["obs_max"] = torch.tensor([[1.0, 1.0, 8.0]]) * (1 + k)
         states.append(state)
-    config = {
-        "env_id": "Pendulum-v1",
-        "sim_time": 3,
-        "timing": "reference",
-        "readout": "integrate",
-        "encoding": "two-neuron",
-    }
+    config = {"env_id": "Pendulum-v1", "sim_time": 3, "timing": "reference", "readout": "integrate", "encoding": "two-neuron"}
     scores = assert_batched_equals_alone(states, [config] * 2, episodes=2)
     assert scores[0]["action_error"] != scores[1]["action_error"] and all(s["action_error"] > 0 for s in scores)
 
 
 def test_members_of_different_shapes_are_batched_apart_in_order():
     short = dict(CARTPOLE, sim_time=3)
-    states = [
-        SpikingNetwork([4, 16, 16, 2], [Membrane(0.5, 0.5, 0.2)], [s], c["sim_time"], "reference").state_dict()
-        for s, c in enumerate([CARTPOLE, short, CARTPOLE, short])
-    ]
+    states = [SpikingNetwork([4, 16, 16, 2], [Membrane(0.5, 0.5, 0.2)], [s], c["sim_time"], "reference").state_dict()
+              for s, c in enumerate([CARTPOLE, short, CARTPOLE, short])]
     scores = assert_batched_equals_alone(states, [CARTPOLE, short, CARTPOLE, short], episodes=2, timing="reference")
     assert [s["sim_time"] for s in scores] == [6, 3, 6, 3] and {s["scored_together"] for s in scores} == {2}
 
@@ -110,11 +99,8 @@ def test_stacked_engine_equals_each_network_alone():
         for m, chip in enumerate(chips):
             v1, rec1 = ChipEngine(chip.layers).run(5, bias=bias[m], timing=timing, record="raster")
             assert torch.equal(v[m], v1) and torch.equal(rec.synaptic_ops[m], rec1.synaptic_ops)
-            for got, want in [
-                (rec.spike_counts, rec1.spike_counts),
-                (rec.saturations, rec1.saturations),
-                (rec.wraps, rec1.wraps),
-            ]:
+            for got, want in [(rec.spike_counts, rec1.spike_counts), (rec.saturations, rec1.saturations),
+                              (rec.wraps, rec1.wraps)]:
                 assert all(torch.equal(a[m], b) for a, b in zip(got, want))
             assert all(torch.equal(a[:, m], b) for a, b in zip(rec.raster, rec1.raster))
         assert rec.spike_counts[0].sum() > 0 and rec.synaptic_ops.sum() > 0
@@ -127,10 +113,8 @@ def test_member_networks_compute_each_member_alone_on_its_live_rows(sizes, reado
     """A [P, W] bmm would not (at 400/300 it differs in the last bits): each member must see only its rows."""
     env = "CartPole-v0" if readout == "leaky" else "Pendulum-v1"
     config = {"env_id": env, "sim_time": 5, "timing": "chip", "readout": readout, "encoding": "two-neuron"}
-    states = [
-        SpikingNetwork(sizes, [Membrane(0.4 + 0.2 * k, 0.5, 0.3)], [k], 5, "chip", readout).state_dict()
-        for k in range(4)
-    ]
+    states = [SpikingNetwork(sizes, [Membrane(0.4 + 0.2 * k, 0.5, 0.3)], [k], 5, "chip", readout).state_dict()
+              for k in range(4)]
     net = MemberNetworks([prepare_member(s, config) for s in states], torch.device("cpu"))
     x = torch.rand(4, 5, sizes[0], generator=torch.Generator().manual_seed(2)) * 3
     net.rows = [5, 1, 0, 3]
@@ -147,7 +131,6 @@ def test_member_networks_compute_each_member_alone_on_its_live_rows(sizes, reado
 
 # --- the sweep worker ----------------------------------------------------------------------------
 
-
 def smoke_population():
     from snnsweep.spec import find_spec, load_spec
     from snnsweep.sweep.grid import expand
@@ -163,10 +146,8 @@ def test_worker_scores_a_population_in_one_batch_and_records_its_wall_time():
 
     pop = dataclasses.replace(smoke_population(), emulator_episodes=3)
     sizes = [4 if pop.plans[0].encoding == "one-neuron" else 8, 64, 64, 2]
-    nets = [
-        SpikingNetwork(sizes, [Membrane(p.alpha, p.beta, p.threshold)], [i], p.sim_time, p.timing)
-        for i, p in enumerate(pop.plans)
-    ]
+    nets = [SpikingNetwork(sizes, [Membrane(p.alpha, p.beta, p.threshold)], [i], p.sim_time, p.timing)
+            for i, p in enumerate(pop.plans)]
     results = [MemberResult("completed", checkpoint=state_dict_bytes(n.state_dict())) for n in nets]
     results.append(MemberResult("completed", checkpoint=state_dict_bytes({"weights.0": torch.zeros(1, 3, 3)})))
     pop = dataclasses.replace(pop, plans=pop.plans + pop.plans[:1], trial_ids=pop.trial_ids + [99])

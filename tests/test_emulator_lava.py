@@ -1,5 +1,4 @@
 """The integer engine against vectors recorded with Lava 0.10.0 (tools/lava_vectors.py), without Lava."""
-
 from __future__ import annotations
 
 import json
@@ -20,16 +19,11 @@ def chip_layers(case: dict) -> list[ChipLayer]:
     for spec in case["layers"]:
         n = len(spec["bias_mant"])
         w = None if spec["weights"] is None else lava_weights(np.asarray(spec["weights"])).T  # Lava is [out, in]
-        layers.append(
-            ChipLayer(
-                du=np.full(n, spec["du"]),
-                dv=np.full(n, spec["dv"]),
-                vth=np.full(n, spec["vth"]),
-                weights=w,
-                weight_exp=spec["weight_exp"],
-                bias=effective_bias(np.asarray(spec["bias_mant"]), np.asarray(spec["bias_exp"])),
-            )
-        )
+        layers.append(ChipLayer(
+            du=np.full(n, spec["du"]), dv=np.full(n, spec["dv"]), vth=np.full(n, spec["vth"]),
+            weights=w, weight_exp=spec["weight_exp"],
+            bias=effective_bias(np.asarray(spec["bias_mant"]), np.asarray(spec["bias_exp"])),
+        ))
     return layers
 
 
@@ -92,14 +86,13 @@ def test_per_neuron_decays_match_one_population_per_decay():
         du=np.concatenate([np.full(n, s["du"]) for s in specs]),
         dv=np.concatenate([np.full(n, s["dv"]) for s in specs]),
         vth=np.concatenate([np.full(n, s["vth"]) for s in specs]),
-        weights=w,
-        weight_exp=specs[0]["weight_exp"],
+        weights=w, weight_exp=specs[0]["weight_exp"],
     )
     case = decay_cases[0]
     _, rec = ChipEngine([layer]).run(case["steps"], inputs=inputs_of(case), record="trace")
     for k, c in enumerate(decay_cases):
         for var in ("u", "v", "s"):
-            got = rec.trace[0][var][:, 0, k * n : (k + 1) * n].numpy()
+            got = rec.trace[0][var][:, 0, k * n:(k + 1) * n].numpy()
             np.testing.assert_array_equal(got, np.asarray(c["record"][0][var]), err_msg=f"{c['name']} {var}")
 
 

@@ -1,5 +1,4 @@
 """Exports: a sweep written to one .csv.gz reads back as the same frame load_trials gives, and bad files are one line."""
-
 from __future__ import annotations
 
 import gzip
@@ -59,27 +58,11 @@ def test_bad_export_files_are_one_line(tmp_path):
 
 def test_export_command(db, tmp_path):
     out = tmp_path / "grid.csv.gz"
-    proc = subprocess.run(
-        [sys.executable, "-m", "snnsweep.cli", "export", GRID, "--db", db, "--out", str(out)],
-        capture_output=True,
-        text=True,
-    )
+    proc = subprocess.run([sys.executable, "-m", "snnsweep.cli", "export", GRID, "--db", db, "--out", str(out)],
+                          capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert len(load_export(out)) == len(load_trials(db, GRID))
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "snnsweep.cli",
-            "export",
-            "no-such-sweep",
-            "--db",
-            db,
-            "--out",
-            str(tmp_path / "n.csv.gz"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    proc = subprocess.run([sys.executable, "-m", "snnsweep.cli", "export", "no-such-sweep", "--db", db, "--out",
+                           str(tmp_path / "n.csv.gz")], capture_output=True, text=True)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "no-such-sweep" in proc.stderr
     assert not (tmp_path / "n.csv.gz").exists()

@@ -1,5 +1,4 @@
 """GymPopulation (P real gymnasium/MuJoCo environments stepped together) and the observation normaliser."""
-
 import numpy as np
 import pytest
 import torch

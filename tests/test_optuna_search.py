@@ -1,7 +1,6 @@
 """A real Optuna search end to end: `snnsweep optuna pendulum --preset smoke` on an embedded Ray (Tune, TPE, ASHA)
 into a real SQLite file, interrupted with SIGINT, resumed, read back with the Optuna API and served by
 optuna-dashboard over loopback."""
-
 from __future__ import annotations
 
 import hashlib
@@ -19,8 +18,8 @@ import pytest
 from optuna.trial import TrialState
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
-
 from netutil import free_port
+
 from snnsweep.optuna.search import INTERRUPTED
 from snnsweep.results.schema import Trial
 
@@ -37,12 +36,8 @@ def _study(url: str) -> optuna.Study:
 
 
 def _finished(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
-    return [
-        t
-        for t in study.get_trials()
-        if t.state in (TrialState.COMPLETE, TrialState.PRUNED)
-        or (t.state == TrialState.FAIL and not t.user_attrs.get(INTERRUPTED))
-    ]
+    return [t for t in study.get_trials() if t.state in (TrialState.COMPLETE, TrialState.PRUNED)
+            or (t.state == TrialState.FAIL and not t.user_attrs.get(INTERRUPTED))]
 
 
 @pytest.mark.slow
@@ -54,13 +49,8 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "COLUMNS": "200"}
 
     # 1. start the search (5 trials) and interrupt it with SIGINT once two trials have finished
-    first = subprocess.Popen(
-        _cli("optuna", "pendulum", "--preset", "smoke", *common, "--dashboards", str(tmp_path / "d")),
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    first = subprocess.Popen(_cli("optuna", "pendulum", "--preset", "smoke", *common, "--dashboards", str(tmp_path / "d")),
+                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and first.poll() is None:
         time.sleep(0.5)
@@ -82,20 +72,13 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
     assert all(t.user_attrs.get(INTERRUPTED) for t in study.get_trials() if t.state == TrialState.FAIL)
 
     # 2. resume: only the missing trials run, the finished ones stay as they were
-    done = subprocess.run(
-        _cli("resume", STUDY, *common, "--dashboards", str(tmp_path / "d")),
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=400,
-    )
+    done = subprocess.run(_cli("resume", STUDY, *common, "--dashboards", str(tmp_path / "d")), env=env,
+                          capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stderr[-3000:]
     study = _study(url)
     finished = _finished(study)
     assert len(finished) == 5
-    assert {
-        t.number: (t.state, t.values, t.params, t.datetime_complete) for t in finished if t.number in before
-    } == before
+    assert {t.number: (t.state, t.values, t.params, t.datetime_complete) for t in finished if t.number in before} == before
     params = [tuple(sorted(t.params.items())) for t in finished]
     assert len(set(params)) == len(params)  # a resumed sampler does not replay the first run's draws
 
@@ -113,9 +96,7 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
         for t in finished:
             rows = s.scalars(select(Trial).where(Trial.index == t.number, Trial.status != "failed")).all()
             assert sorted(r.id for r in rows) == sorted(t.user_attrs["snn_trial_ids"])
-            assert all(
-                r.extra["optuna_trial"] == t.number and r.alpha == pytest.approx(t.params["alpha"]) for r in rows
-            )
+            assert all(r.extra["optuna_trial"] == t.number and r.alpha == pytest.approx(t.params["alpha"]) for r in rows)
             assert all(r.beta == r.alpha for r in rows)  # tied in the spec
             seen = [(t.number, t.state.name, r.status, r.error, r.checkpoint_path) for r in rows]
             if t.state == TrialState.COMPLETE:
@@ -128,18 +109,13 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
     engine.dispose()
 
     # 5. `results` shows the study
-    shown = subprocess.run(
-        _cli("results", STUDY, "--db", str(db)), env=env, capture_output=True, text=True, timeout=120
-    )
+    shown = subprocess.run(_cli("results", STUDY, "--db", str(db)), env=env, capture_output=True, text=True, timeout=120)
     assert shown.returncode == 0 and "best trial" in shown.stdout and " pruned, " in shown.stdout, shown.stderr
 
     # 6. optuna-dashboard lists the study (loopback only)
     port = free_port()
-    dash = subprocess.Popen(
-        [str(Path(sys.executable).parent / "optuna-dashboard"), url, "--host", "127.0.0.1", "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    dash = subprocess.Popen([str(Path(sys.executable).parent / "optuna-dashboard"), url, "--host", "127.0.0.1",
+                             "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         body = None
         for _ in range(60):

@@ -1,5 +1,4 @@
 """Optuna search specs: the shipped files validate, the space samples what the spec says, bad specs fail clearly."""
-
 from __future__ import annotations
 
 import optuna
@@ -68,12 +67,8 @@ def test_shipped_specs_validate(env: str, preset: str) -> None:
     assert spec.beta_tied and "beta" not in spec.params
     assert spec.params["sim_time"].kind == "int" and spec.params["sim_time"].low >= 3
     assert 0.0 in spec.params["sigma"].choices  # uniform membranes are one of the choices
-    settings = population_for(
-        spec,
-        {"alpha": 0.5, "beta": 0.5, "threshold": 1.0, "sim_time": 5, "sigma": 0.1, "encoding": "two-neuron"},
-        0,
-        [],
-    ).settings
+    settings = population_for(spec, {"alpha": 0.5, "beta": 0.5, "threshold": 1.0, "sim_time": 5, "sigma": 0.1,
+                                     "encoding": "two-neuron"}, 0, []).settings
     assert n_reports(settings) >= spec.pruning.grace_evals  # ASHA has something to prune on
 
 
@@ -128,16 +123,10 @@ def test_multi_objective_turns_pruning_off() -> None:
 @pytest.mark.parametrize(
     "lines, message",
     [
-        (
-            ["search.alpha = { low = 0.0, high = 1.5 }"],
-            "search.alpha = 1.5 is out of range (allowed: a number in [0, 1])",
-        ),
+        (["search.alpha = { low = 0.0, high = 1.5 }"], "search.alpha = 1.5 is out of range (allowed: a number in [0, 1])"),
         (["search.threshold = -0.5"], "search.threshold = -0.5 is out of range"),
         (["search.sim_time = { low = 1, high = 5 }"], "search.sim_time = 1 is out of range"),
-        (
-            ["search.alpha = { low = nan, high = 1.0 }"],
-            "search.alpha.low = nan is out of range (allowed: a finite number)",
-        ),
+        (["search.alpha = { low = nan, high = 1.0 }"], "search.alpha.low = nan is out of range (allowed: a finite number)"),
         (["search.threshold = [nan]"], "search.threshold = nan is out of range (allowed: a finite number >= 0)"),
         (["search.sigma = [0.0, nan]"], "search.sigma = nan is out of range"),
         (["search.threshold = { low = 0.1, high = inf, log = true }"], "search.threshold.high = inf is out of range"),
@@ -145,28 +134,22 @@ def test_multi_objective_turns_pruning_off() -> None:
         (["agent.tau = -0.1"], "agent.tau = -0.1 is out of range (allowed: a number in [0, 1])"),
         (["agent.weight_scale = inf"], "agent.weight_scale = inf is out of range"),
         (["agent.exploration_noise = -1.0"], "agent.exploration_noise = -1.0 is out of range"),
-        (
-            ["optuna.trials = 99999999999"],
-            "optuna.trials = 99999999999 is out of range (allowed: an integer from 1 to 100,000)",
-        ),
+        (["optuna.trials = 99999999999"], "optuna.trials = 99999999999 is out of range (allowed: an integer from 1 to 100,000)"),
         (["optuna.seeds = [0, -1]"], "optuna.seeds = -1 is out of range"),
-        (
-            ["optuna.startup_trials = -1"],
-            "optuna.startup_trials = -1 is out of range (allowed: an integer from 0 to 100,000)",
-        ),
-        (['search.encoding = ["three-neuron"]'], "unknown encoding 'three-neuron'"),
+        (["optuna.startup_trials = -1"], "optuna.startup_trials = -1 is out of range (allowed: an integer from 0 to 100,000)"),
+        (["search.encoding = [\"three-neuron\"]"], "unknown encoding 'three-neuron'"),
         (["search.alpah = 0.3"], "did you mean 'alpha'"),
         (["search.threshold = { low = 0.0, high = 1.0, log = true }"], "a log range needs low > 0"),
         (["search.sigma = []"], "empty list of choices"),
-        (['sweep.kind = "grid"'], 'kind "optuna"'),
+        (["sweep.kind = \"grid\""], "kind \"optuna\""),
         (["optuna.seeds = [0, 0]"], "repeated seeds"),
-        (['optuna.objectives = ["spikes"]'], 'starting with "return"'),
-        (['optuna.objectives = ["return", "watts"]'], "unknown objective 'watts'"),
+        (["optuna.objectives = [\"spikes\"]"], "starting with \"return\""),
+        (["optuna.objectives = [\"return\", \"watts\"]"], "unknown objective 'watts'"),
         (["optuna.trials = 0"], "optuna.trials = 0 is out of range"),
         (["agent.sim_time = 5"], "decided per trial"),
         (["agent.eval_every = 1000"], "pruning needs evaluations during training"),
         (["agent.stepz = 5"], "unknown setting 'stepz'"),
-        (['agent.env = "Pendulum-v9"'], "unknown environment"),
+        (["agent.env = \"Pendulum-v9\""], "unknown environment"),
     ],
 )
 def test_bad_specs_fail_with_one_clear_line(lines: list[str], message: str) -> None:
@@ -177,11 +160,11 @@ def test_bad_specs_fail_with_one_clear_line(lines: list[str], message: str) -> N
 
 def test_energy_objective_needs_the_emulator() -> None:
     """Scoring is on by default; an energy objective with scoring switched off is refused in one line."""
-    text = with_lines('optuna.objectives = ["return", "energy"]') + "\n[execution]\nemulator_episodes = 0\n"
+    text = with_lines("optuna.objectives = [\"return\", \"energy\"]") + "\n[execution]\nemulator_episodes = 0\n"
     with pytest.raises(UserError, match="needs the emulator") as err:
         parse_optuna_spec(text, "optuna-test.toml")
     assert "\n" not in str(err.value)
-    assert parse_optuna_spec(with_lines('optuna.objectives = ["return", "energy"]')).execution.emulator_episodes == 10
+    assert parse_optuna_spec(with_lines("optuna.objectives = [\"return\", \"energy\"]")).execution.emulator_episodes == 10
 
 
 def test_malformed_toml_and_unknown_study() -> None:

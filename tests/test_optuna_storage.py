@@ -1,25 +1,16 @@
 """The Optuna study in the results database: separate tables, interrupted trials, Pareto fronts (no Ray)."""
-
 from __future__ import annotations
 
 import pytest
-from optuna.distributions import FloatDistribution
 from optuna.storages._rdb import models as optuna_models
+from optuna.distributions import FloatDistribution
 from optuna.trial import TrialState, create_trial
 from sqlalchemy import inspect, select, text
 from sqlalchemy.orm import Session
 
 from snnsweep.optuna.search import (
-    INTERRUPTED,
-    InterruptGuard,
-    fail_unfinished,
-    finished_count,
-    open_study,
-    prepare,
-    reconcile_rows,
-    storage_for,
-    summarize_study,
-    trial_plans,
+    INTERRUPTED, InterruptGuard, fail_unfinished, finished_count, open_study, prepare, storage_for,
+    reconcile_rows, summarize_study, trial_plans,
 )
 from snnsweep.optuna.spec import load_optuna_spec
 from snnsweep.results import connect
@@ -28,11 +19,7 @@ from snnsweep.results.schema import SNN_TABLES, Sweep, Trial
 
 def _schema(engine) -> dict[str, str]:  # noqa: ANN001
     with engine.connect() as conn:
-        return dict(
-            conn.execute(
-                text("SELECT name, sql FROM sqlite_master WHERE type IN ('table', 'index') AND sql IS NOT NULL")
-            ).all()
-        )
+        return dict(conn.execute(text("SELECT name, sql FROM sqlite_master WHERE type IN ('table', 'index') AND sql IS NOT NULL")).all())
 
 
 def test_optuna_and_our_schema_never_touch_each_other(tmp_path) -> None:  # noqa: ANN001
@@ -66,37 +53,16 @@ def interrupted_trials_case(url: str) -> None:
     study = open_study(spec, storage_for(url), name)
     dist = {"alpha": FloatDistribution(0, 1)}
     study.add_trial(create_trial(params={"alpha": 0.1}, distributions=dist, value=-100.0))
-    study.add_trial(
-        create_trial(
-            params={"alpha": 0.2},
-            distributions=dist,
-            value=-900.0,
-            state=TrialState.PRUNED,
-            intermediate_values={100: -1000.0, 200: -900.0},
-        )
-    )
+    study.add_trial(create_trial(params={"alpha": 0.2}, distributions=dist, value=-900.0, state=TrialState.PRUNED,
+                                 intermediate_values={100: -1000.0, 200: -900.0}))
     pruned = study.trials[-1]  # a driver was killed after telling the study, before updating our rows
     running = study.ask(dist)  # a driver died while this one trained
     with Session(engine) as s, s.begin():
         for number in (pruned.number, running.number):
             for p in trial_plans(spec, {"alpha": 0.3, "beta": 0.3, "threshold": 1.0}, number):
-                s.add(
-                    Trial(
-                        sweep_id=sweep_id,
-                        index=p.index,
-                        key=f"k{number}-{p.seed}",
-                        population="x",
-                        algorithm="td3",
-                        env_id="Pendulum-v1",
-                        variant=p.variant,
-                        network="snn",
-                        seed=p.seed,
-                        budget=1,
-                        budget_unit="steps",
-                        settings={},
-                        status="running",
-                    )
-                )
+                s.add(Trial(sweep_id=sweep_id, index=p.index, key=f"k{number}-{p.seed}", population="x",
+                            algorithm="td3", env_id="Pendulum-v1", variant=p.variant, network="snn", seed=p.seed,
+                            budget=1, budget_unit="steps", settings={}, status="running"))
 
     numbers = fail_unfinished(study)
     reconcile_rows(engine, sweep_id, study, numbers)
@@ -159,26 +125,14 @@ def test_resume_seeds_asha_rungs_from_the_studys_finished_trials() -> None:
     study = optuna.create_study(direction="maximize")
     dist = {"alpha": FloatDistribution(0.0, 1.0)}
     # intermediate values keyed by env steps, deliberately added out of order
-    study.add_trial(
-        create_trial(
-            state=TrialState.COMPLETE,
-            value=-100.0,
-            params={"alpha": 0.1},
-            distributions=dist,
-            intermediate_values={300: -150.0, 100: -900.0, 200: -400.0},
-        )
-    )
-    study.add_trial(
-        create_trial(
-            state=TrialState.PRUNED, params={"alpha": 0.2}, distributions=dist, intermediate_values={100: -1200.0}
-        )
-    )
-    study.add_trial(
-        create_trial(state=TrialState.FAIL, params={"alpha": 0.3}, distributions=dist, intermediate_values={100: 5.0})
-    )  # failed trials never count
-    scheduler = ASHAScheduler(
-        time_attr="training_iteration", metric="eval_return", mode="max", max_t=4, grace_period=1, reduction_factor=3
-    )
+    study.add_trial(create_trial(state=TrialState.COMPLETE, value=-100.0, params={"alpha": 0.1}, distributions=dist,
+                                 intermediate_values={300: -150.0, 100: -900.0, 200: -400.0}))
+    study.add_trial(create_trial(state=TrialState.PRUNED, params={"alpha": 0.2}, distributions=dist,
+                                 intermediate_values={100: -1200.0}))
+    study.add_trial(create_trial(state=TrialState.FAIL, params={"alpha": 0.3}, distributions=dist,
+                                 intermediate_values={100: 5.0}))  # failed trials never count
+    scheduler = ASHAScheduler(time_attr="training_iteration", metric="eval_return", mode="max", max_t=4,
+                              grace_period=1, reduction_factor=3)
     assert seed_asha_rungs(scheduler, study) == 3
     rungs = {milestone: recorded for milestone, recorded in scheduler._brackets[0]._rungs}
     assert rungs == {3: {"optuna-0": -150.0}, 1: {"optuna-0": -900.0, "optuna-1": -1200.0}}

@@ -1,5 +1,4 @@
 """The parameter table (snnsweep.params): one row per swept parameter, read by every check; spec validation without torch."""
-
 import math
 import os
 import subprocess
@@ -25,8 +24,8 @@ def test_every_row_says_name_type_range_unit_and_meaning():
 
 
 def test_the_grid_axes_and_the_search_dimensions_are_rows_of_the_table():
-    from snnsweep.optuna.spec import PARAMETERS as SEARCHED
     from snnsweep.spec import AXES
+    from snnsweep.sweep.optuna_spec import PARAMETERS as SEARCHED
 
     assert set(AXES) - {"variant"} == set(PARAMETERS)  # a spec defines its variants itself
     assert set(SEARCHED) <= set(PARAMETERS)
@@ -70,9 +69,7 @@ def test_the_code_checks_read_the_table_and_keep_their_wording():
         DQNSettings(sim_time=1).validate()
     with pytest.raises(ValueError, match=r"^gamma must lie in \[0, 1\], got 1.5$"):
         DQNSettings(gamma=1.5).validate()
-    with pytest.raises(
-        ValueError, match=r"^hidden layer widths must lie in \[1, 65,536\] \(one or more layers\), got \(64, 0\)$"
-    ):
+    with pytest.raises(ValueError, match=r"^hidden layer widths must lie in \[1, 65,536\] \(one or more layers\), got \(64, 0\)$"):
         DQNSettings(hidden=(64, 0)).validate()
     with pytest.raises(UserError, match=r"^sim-time must be >= 2 \(T steps give T-1 updates\), got 1$"):
         TD3Settings(sim_time=1)
@@ -87,7 +84,7 @@ def test_spec_validation_does_not_import_torch():
     code = """if True:
         import sys
         from snnsweep.spec import available_specs, load_spec, read_spec_file, read_toml, sweeps_dir
-        from snnsweep.optuna.spec import load_optuna_spec
+        from snnsweep.sweep.optuna_spec import load_optuna_spec
 
         checked = 0
         for stem in available_specs():
@@ -116,15 +113,11 @@ def test_the_optuna_spec_parser_uses_only_public_helpers_of_the_grid_spec_parser
     import ast
     import inspect
 
-    from snnsweep.optuna import spec as optuna_spec
+    from snnsweep.sweep import optuna_spec
 
     tree = ast.parse(inspect.getsource(optuna_spec))
-    imported = [
-        a.name
-        for node in ast.walk(tree)
-        if isinstance(node, ast.ImportFrom) and node.module == "snnsweep.spec"
-        for a in node.names
-    ]
+    imported = [a.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module == "snnsweep.spec"
+                for a in node.names]
     assert imported and not [n for n in imported if n.startswith("_")]
 
 
@@ -139,10 +132,7 @@ def test_the_command_line_describes_the_swept_parameters_from_the_table():
         for name in set(options) & set(PARAMETERS):
             text = options[name].default.help  # 'Firing threshold (...), >= 0 (published notebook: 0.2).'
             assert text.startswith(params.option_help(name).rstrip(".")), (command, name, text)
-    assert (
-        params.option_help("sim_time", "paper: 5")
-        == "Simulation steps per inference, >= 2; T steps give T-1 updates (paper: 5)."
-    )
+    assert params.option_help("sim_time", "paper: 5") == "Simulation steps per inference, >= 2; T steps give T-1 updates (paper: 5)."
 
 
 def test_the_architecture_doc_shows_the_table_as_it_is():
@@ -150,13 +140,10 @@ def test_the_architecture_doc_shows_the_table_as_it_is():
 
     def cell(p):
         allowed = p.bound.condition(stored=False) if p.bound is not None else " \\| ".join(p.choices)
-        return (
-            f"| `{p.name}` | {p.type.__name__} | {allowed} | {p.unit or '-'} | "
-            f"{p.meaning}{f'; {p.why}' if p.why else ''} |"
-        )
+        return (f"| `{p.name}` | {p.type.__name__} | {allowed} | {p.unit or '-'} | "
+                f"{p.meaning}{f'; {p.why}' if p.why else ''} |")
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "ARCHITECTURE.md").read_text()
-    rows = "\n".join(
-        ["| name | type | range | unit | meaning |", "|---|---|---|---|---|", *(cell(p) for p in PARAMETERS.values())]
-    )
+    rows = "\n".join(["| name | type | range | unit | meaning |", "|---|---|---|---|---|",
+                      *(cell(p) for p in PARAMETERS.values())])
     assert rows in doc

@@ -3,7 +3,6 @@
 What SQLite-based tests prove about storing, resuming, querying read-only, rendering and the Optuna
 study is checked here again on PostgreSQL, against the same run stored in SQLite where values matter.
 """
-
 from __future__ import annotations
 
 import json
@@ -15,14 +14,13 @@ import pandas as pd
 import pytest
 
 import postgres
-from snnsweep.results import connect, load_trials
 from test_optuna_storage import interrupted_trials_case
 
+from snnsweep.results import connect, load_trials
+
 pytestmark = [
-    pytest.mark.skipif(
-        not postgres.AVAILABLE,
-        reason="PostgreSQL's server programs are not installed (.ci/run installs Debian's postgresql)",
-    ),
+    pytest.mark.skipif(not postgres.AVAILABLE,
+                       reason="PostgreSQL's server programs are not installed (.ci/run installs Debian's postgresql)"),
     pytest.mark.timeout(300),
 ]
 SMOKE = "cartpole-grid-smoke"
@@ -53,20 +51,8 @@ def _trials(url: str):  # noqa: ANN202
 def test_a_grid_on_postgresql_stores_what_sqlite_stores_resumes_queries_and_renders(server, tmp_path: Path) -> None:
     pg, lite = server.fresh_url(), f"sqlite:///{tmp_path / 'r.db'}"
     for url, folder in ((pg, tmp_path / "pg"), (lite, tmp_path / "lite")):
-        run = _cli(
-            "grid",
-            "cartpole",
-            "--preset",
-            "smoke",
-            "--executor",
-            "inline",
-            "--db",
-            url,
-            "--storage",
-            str(folder),
-            "--dashboards",
-            str(folder / "dash"),
-        )
+        run = _cli("grid", "cartpole", "--preset", "smoke", "--executor", "inline", "--db", url,
+                   "--storage", str(folder), "--dashboards", str(folder / "dash"))
         assert run.returncode == 0, run.stderr[-3000:]
 
     on_pg, on_lite = _trials(pg), _trials(lite)
@@ -79,20 +65,8 @@ def test_a_grid_on_postgresql_stores_what_sqlite_stores_resumes_queries_and_rend
         assert a.checkpoint_sha256 == b.checkpoint_sha256
         assert (pd.isna(a.metric) and pd.isna(b.metric)) or a.metric == b.metric
 
-    again = _cli(
-        "grid",
-        "cartpole",
-        "--preset",
-        "smoke",
-        "--executor",
-        "inline",
-        "--db",
-        pg,
-        "--storage",
-        str(tmp_path / "pg"),
-        "--dashboards",
-        str(tmp_path / "pg" / "dash"),
-    )
+    again = _cli("grid", "cartpole", "--preset", "smoke", "--executor", "inline", "--db", pg,
+                 "--storage", str(tmp_path / "pg"), "--dashboards", str(tmp_path / "pg" / "dash"))
     assert again.returncode == 0 and "(0 trained now)" in again.stdout, again.stdout[-2000:]
 
     count = "SELECT count(*) AS n FROM snn_trials WHERE status = 'completed'"
@@ -151,12 +125,8 @@ def test_a_driver_sigkilled_mid_sweep_on_postgresql_resumes_without_loss(server,
     spec = tmp_path / "kill.toml"
     spec.write_text(_grid_spec("kill-pg", [0.4, 0.6, 0.8, 1.0], episodes=40))
     common = ["--db", url, "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "dash")]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "snnsweep.cli", "grid", str(spec), "--workers", "2", *common],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "grid", str(spec), "--workers", "2", *common],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 150
         while _statuses(url).get("completed", 0) < 1:

@@ -7,7 +7,6 @@ a SIGKILL inside a results write, SIGKILLs at seeded times, a full disk, then a 
 readers and a second driver hit the database; each test also works alone (the sweep resumes from
 whatever state it is in), and each checks that nothing recorded before it was lost or changed.
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -31,12 +30,13 @@ import pytest
 import torch
 
 from reliability_data import BIG, big_grid_db
+from test_sweep_e2e import _alive, _children, _cli, _statuses, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
+
 from snnsweep.errors import UserError
 from snnsweep.results import connect, load_trials, run_query
 from snnsweep.results.store import FAULT_PAUSE_ENV
 from snnsweep.spec import find_spec, load_spec, parse_spec
 from snnsweep.sweep.driver import run_sweep
-from test_sweep_e2e import _alive, _children, _cli, _statuses, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
 
 pytestmark = pytest.mark.timeout(300)  # a hung subprocess fails its test instead of the whole run
 
@@ -45,16 +45,8 @@ LIFE = "life"
 LIFE_TRIALS = 6
 
 
-def _grid_spec(
-    name: str,
-    alpha: list[float],
-    *,
-    episodes: int,
-    threshold: tuple = (0.5,),
-    encoding: str = "one-neuron",
-    agent: str = "",
-    population_size: int = 1,
-) -> str:
+def _grid_spec(name: str, alpha: list[float], *, episodes: int, threshold: tuple = (0.5,), encoding: str = "one-neuron",
+               agent: str = "", population_size: int = 1) -> str:
     return f"""
 [sweep]
 name = "{name}"
@@ -142,10 +134,8 @@ def _completed(db: Path) -> dict[str, tuple]:
         return {}
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=30)
     try:
-        rows = con.execute(
-            "SELECT key, finished_at, metric, returns, checkpoint_sha256, checkpoint_path "
-            "FROM snn_trials WHERE status = 'completed'"
-        ).fetchall()
+        rows = con.execute("SELECT key, finished_at, metric, returns, checkpoint_sha256, checkpoint_path "
+                           "FROM snn_trials WHERE status = 'completed'").fetchall()
     except sqlite3.OperationalError:
         return {}
     finally:
@@ -186,15 +176,8 @@ def _check_nothing_lost(life: dict) -> dict[str, tuple]:
 def _start(life: dict, *args: str, env: dict | None = None, preexec=None) -> subprocess.Popen:  # noqa: ANN001
     d = life["dir"]
     argv = args or ("grid", str(d / "life.toml"))
-    return subprocess.Popen(
-        _cli(d, *argv, "--executor", "inline"),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=d,
-        env={**os.environ, **(env or {})},
-        preexec_fn=preexec,
-    )
+    return subprocess.Popen(_cli(d, *argv, "--executor", "inline"), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=d, env={**os.environ, **(env or {})}, preexec_fn=preexec)
 
 
 def _wait_for(proc: subprocess.Popen, cond, what: str, timeout: float = 120) -> None:  # noqa: ANN001
@@ -227,9 +210,7 @@ def test_driver_sigkilled_inside_a_results_write_loses_only_that_write(life):
             proc.kill()
     assert len(in_write) == 1
     con = sqlite3.connect(d / "r.db")
-    status, tid, ckpt = con.execute(
-        "SELECT status, id, checkpoint_path FROM snn_trials WHERE key = ?", in_write
-    ).fetchone()
+    status, tid, ckpt = con.execute("SELECT status, id, checkpoint_path FROM snn_trials WHERE key = ?", in_write).fetchone()
     con.close()
     # its checkpoint file was written (before the transaction) but no committed row names it
     assert status == "running" and ckpt is None
@@ -345,10 +326,8 @@ def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tm
         t1 = time.monotonic()
         stdout, stderr = proc.communicate(timeout=300)
         reader.join(timeout=120)
-        print(
-            f"second driver {t1 - t0:.1f} s, the rest {time.monotonic() - t1:.1f} s, {rounds[0]} reader rounds, "
-            f"{len(marker.read_text().splitlines())} held writes"
-        )
+        print(f"second driver {t1 - t0:.1f} s, the rest {time.monotonic() - t1:.1f} s, {rounds[0]} reader rounds, "
+              f"{len(marker.read_text().splitlines())} held writes")
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -361,10 +340,7 @@ def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tm
     kept = _check_nothing_lost(life)
     assert len(kept) == LIFE_TRIALS
     con = sqlite3.connect(db)
-    assert con.execute("SELECT status, driver_pid FROM snn_sweeps WHERE name = ?", (LIFE,)).fetchone() == (
-        "completed",
-        None,
-    )
+    assert con.execute("SELECT status, driver_pid FROM snn_sweeps WHERE name = ?", (LIFE,)).fetchone() == ("completed", None)
     assert all(json.loads(r) and len(json.loads(r)) == 10 for (r,) in con.execute("SELECT returns FROM snn_trials"))
     con.close()
 
@@ -400,14 +376,8 @@ class WorkerKiller:
 def test_ray_worker_sigkilled_mid_population_is_retried_with_one_result_per_trial(tmp_path, ray_tmp, reference):
     engine = connect(str(tmp_path / "ray.db"))
     killer = WorkerKiller()
-    out = run_sweep(
-        engine,
-        load_spec(find_spec("cartpole", "grid"), "smoke"),
-        tmp_path / "st",
-        executor="ray",
-        workers=2,
-        reporter=killer,
-    )
+    out = run_sweep(engine, load_spec(find_spec("cartpole", "grid"), "smoke"), tmp_path / "st", executor="ray",
+                    workers=2, reporter=killer)
     df = load_trials(engine, SMOKE)
     engine.dispose()
     assert len(killer.killed) == 1 and killer.killed[0][1] < 4, killer.killed
@@ -429,9 +399,7 @@ def _read_only_copy(src: Path, tmp: Path):  # noqa: ANN202
     folder.mkdir()
     mounted = False
     if os.getuid() == 0:
-        if subprocess.run(
-            ["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(folder)], capture_output=True
-        ).returncode:
+        if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=16m", "tmpfs", str(folder)], capture_output=True).returncode:
             pytest.skip("running as root without permission to mount a tmpfs: cannot make a folder read-only")
         mounted = True
     db = folder / "ro.db"
@@ -458,28 +426,9 @@ def test_a_read_only_database_is_one_clear_error_and_stays_untouched(reference, 
     """`resume` on a database in a folder that cannot be written: one line, exit 2, nothing changed."""
     with _read_only_copy(reference["db"], tmp_path) as db:
         before = db.read_bytes()
-        proc = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "snnsweep.cli",
-                "resume",
-                SMOKE,
-                "--retry-failed",
-                "--db",
-                str(db),
-                "--storage",
-                str(tmp_path / "st"),
-                "--dashboards",
-                str(tmp_path / "dash"),
-                "--executor",
-                "inline",
-            ],
-            capture_output=True,
-            text=True,
-            cwd=tmp_path,
-            timeout=120,
-        )
+        proc = subprocess.run([sys.executable, "-m", "snnsweep.cli", "resume", SMOKE, "--retry-failed", "--db", str(db),
+                               "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "dash"),
+                               "--executor", "inline"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
         after, names = db.read_bytes(), sorted(p.name for p in db.parent.iterdir())
     assert proc.returncode == 2, proc.stderr
     line = _one_error_line(proc.stderr)
@@ -506,13 +455,9 @@ def test_sigint_while_report_renders_leaves_a_whole_page_and_can_be_rerun(tmp_pa
     db_bytes = db.read_bytes()
     for seed in (0, 1):
         delay = random.Random(seed).uniform(0.0, 1.0)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "snnsweep.cli", "report", BIG, "--db", str(db), "--out", str(out)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            preexec_fn=default_sigint,
-        )
+        proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "report", BIG, "--db", str(db), "--out", str(out)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                preexec_fn=default_sigint)
         try:
             _wait_for(proc, lambda: _holds_open(proc.pid, db), "the report to open the database")
             time.sleep(delay)
@@ -561,31 +506,14 @@ def test_a_trial_alone_equals_the_same_trial_inside_the_smoke_sweep(tmp_path, re
 # --- bad input: one line, exit 2, nothing written ----------------------------------------------------
 @pytest.mark.parametrize("name", ["../escape", "a/b", "x'; DROP TABLE snn_trials; --", "..", "a\\b"])
 def test_bad_sweep_names_on_the_command_line_write_nothing(name, tmp_path, capsys):
-    code, err = _run_cli_main(
-        [
-            "grid",
-            "cartpole",
-            "--preset",
-            "smoke",
-            "--name",
-            name,
-            "--db",
-            str(tmp_path / "r.db"),
-            "--storage",
-            str(tmp_path / "st"),
-            "--dashboards",
-            str(tmp_path / "dash"),
-        ],
-        capsys,
-    )
+    code, err = _run_cli_main(["grid", "cartpole", "--preset", "smoke", "--name", name, "--db", str(tmp_path / "r.db"),
+                               "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "dash")], capsys)
     assert code == 2 and _one_error_line(err).startswith(f"error: invalid sweep name {name!r}")
     assert list(tmp_path.iterdir()) == [] and not (tmp_path.parent / "escape").exists()
 
 
-@pytest.mark.parametrize(
-    "command",
-    [["results", "s"], ["sweeps"], ["report", "s"], ["resume", "s"], ["grid", "cartpole", "--preset", "smoke"]],
-)
+@pytest.mark.parametrize("command", [["results", "s"], ["sweeps"], ["report", "s"], ["resume", "s"],
+                                     ["grid", "cartpole", "--preset", "smoke"]])
 def test_a_file_that_is_not_a_database_or_is_newer_is_refused_untouched(command, tmp_path, capsys):
     from snnsweep.results import SCHEMA_VERSION
 
@@ -593,18 +521,13 @@ def test_a_file_that_is_not_a_database_or_is_newer_is_refused_untouched(command,
     junk.write_bytes(b"not sqlite at all " * 64)
     newer = tmp_path / "newer.db"
     con = sqlite3.connect(newer)
-    con.executescript(
-        f"CREATE TABLE snn_meta (key TEXT PRIMARY KEY, value TEXT);"
-        f"INSERT INTO snn_meta VALUES ('schema_version', '{SCHEMA_VERSION + 1}');"
-    )
+    con.executescript(f"CREATE TABLE snn_meta (key TEXT PRIMARY KEY, value TEXT);"
+                      f"INSERT INTO snn_meta VALUES ('schema_version', '{SCHEMA_VERSION + 1}');")
     con.close()
     for db, message in ((junk, "is not a valid SQLite database"), (newer, "newer than this snnsweep")):
         before = db.read_bytes()
-        extra = (
-            ["--out" if command[0] == "report" else "--dashboards", str(tmp_path / "dash")]
-            if command[0] in ("report", "grid", "resume")
-            else []
-        )
+        extra = ["--out" if command[0] == "report" else "--dashboards", str(tmp_path / "dash")] if command[0] in (
+            "report", "grid", "resume") else []
         code, err = _run_cli_main([*command, "--db", str(db), *extra], capsys)
         assert code == 2 and message in _one_error_line(err), err
         assert db.read_bytes() == before
@@ -618,9 +541,7 @@ def test_emulate_a_trial_whose_checkpoint_is_missing(reference, capsys):
     hidden = path.with_name(path.name + ".hidden")
     path.rename(hidden)
     try:
-        code, err = _run_cli_main(
-            ["emulate", str(trial.trial_id), "--db", str(reference["db"]), "--episodes", "1"], capsys
-        )
+        code, err = _run_cli_main(["emulate", str(trial.trial_id), "--db", str(reference["db"]), "--episodes", "1"], capsys)
     finally:
         hidden.rename(path)
     assert code == 2 and _one_error_line(err) == f"error: checkpoint not found: {path}"
@@ -630,9 +551,7 @@ def test_a_ray_client_address_is_one_clear_line(monkeypatch):
     from snnsweep.sweep.executors import make_executor
 
     monkeypatch.setenv("RAY_USAGE_STATS_ENABLED", "0")
-    with pytest.raises(
-        UserError, match=r"cannot join the Ray cluster at 'ray://127\.0\.0\.1:1': Ray Client requires"
-    ) as err:
+    with pytest.raises(UserError, match=r"cannot join the Ray cluster at 'ray://127\.0\.0\.1:1': Ray Client requires") as err:
         make_executor("ray", "ray://127.0.0.1:1", 1)
     assert "\n" not in str(err.value)
 
@@ -659,9 +578,8 @@ def test_a_checkpoint_carrying_a_pickle_payload_is_refused_not_run(tmp_path, cap
         load_checkpoint(evil)
     with pytest.raises(Exception, match="Weights only load failed"):
         load_state_dict_bytes(evil.read_bytes())  # what the dashboards and workers use
-    code, err = _run_cli_main(
-        ["emulate-checkpoint", str(evil), "--config", '{"env_id": "CartPole-v1", "sim_time": 3}'], capsys
-    )
+    code, err = _run_cli_main(["emulate-checkpoint", str(evil), "--config", '{"env_id": "CartPole-v1", "sim_time": 3}'],
+                              capsys)
     assert code == 2 and "not a checkpoint torch can load safely" in _one_error_line(err)
     assert not marker.exists()
     torch.load(evil, weights_only=False)  # the payload is real: an unsafe load runs it
@@ -673,21 +591,14 @@ def test_serve_binds_loopback_by_default(reference, tmp_path):
     from snnsweep.dashboards import render_sweep
 
     render_sweep(str(reference["db"]), SMOKE, tmp_path / "dash")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "snnsweep.cli", "serve", "--out", str(tmp_path / "dash"), "--port", "0"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
+    proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "serve", "--out", str(tmp_path / "dash"), "--port", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         line = proc.stdout.readline()
         port = int(re.search(r"at http://127\.0\.0\.1:(\d+)/", line).group(1))
-        listening = [
-            ln.split()[3]
-            for ln in subprocess.run(["ss", "-tlnpH"], capture_output=True, text=True).stdout.splitlines()
-            if f"pid={proc.pid}," in ln
-        ]
+        listening = [ln.split()[3] for ln in subprocess.run(["ss", "-tlnpH"], capture_output=True, text=True).stdout
+                     .splitlines() if f"pid={proc.pid}," in ln]
         proc.send_signal(signal.SIGINT)
         proc.communicate(timeout=30)
     finally:

@@ -6,7 +6,6 @@ file barrier, each opening the database (creating the schema), recording the swe
 the same moment. Exactly one claims each round; the others are refused with one line naming the
 winner. Then once through the real CLI: drivers started together train the sweep once.
 """
-
 from __future__ import annotations
 
 import json
@@ -69,12 +68,8 @@ def _race(urls: list[str], folder: Path) -> list[dict]:
     """Run DRIVERS racers over `urls` (one round each); their reports."""
     cfg = folder / "race.json"
     cfg.write_text(json.dumps({"dir": str(folder), "urls": urls}))
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", RACER, str(cfg), str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        for i in range(DRIVERS)
-    ]
+    procs = [subprocess.Popen([sys.executable, "-c", RACER, str(cfg), str(i)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(DRIVERS)]
     try:
         for name in [f"go{r}" for r in range(len(urls))] + ["exit"]:
             deadline = time.monotonic() + 120
@@ -104,11 +99,8 @@ def _check_one_winner_per_round(reports: list[dict], rounds: int) -> list[int]:
         assert len(claimed) == 1, (r, outcomes)
         for pid, o in outcomes.items():
             if pid != claimed[0]:
-                assert re.fullmatch(
-                    rf"refused: sweep 'race' is already being run by process {claimed[0]} on \S+; "
-                    r"wait for it to finish \(or stop it\) before starting another driver",
-                    o,
-                ), (r, o)
+                assert re.fullmatch(rf"refused: sweep 'race' is already being run by process {claimed[0]} on \S+; "
+                                    r"wait for it to finish \(or stop it\) before starting another driver", o), (r, o)
         winners.append(claimed[0])
     return winners
 
@@ -148,26 +140,10 @@ def test_drivers_started_together_through_the_cli_train_the_sweep_once(tmp_path)
     trial twice (attempts = 2) in 2 of 8 tries. Now one driver trains; the others are refused in one line
     (or, started after it finished, find nothing to train)."""
     n = 4
-    cmd = [
-        sys.executable,
-        "-m",
-        "snnsweep.cli",
-        "grid",
-        "cartpole",
-        "--preset",
-        "smoke",
-        "--executor",
-        "inline",
-        "--db",
-        str(tmp_path / "r.db"),
-        "--storage",
-        str(tmp_path / "st"),
-        "--dashboards",
-        str(tmp_path / "dash"),
-    ]
-    procs = [
-        subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path) for _ in range(n)
-    ]
+    cmd = [sys.executable, "-m", "snnsweep.cli", "grid", "cartpole", "--preset", "smoke", "--executor", "inline",
+           "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "dash")]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+             for _ in range(n)]
     runs = [(p.pid, *p.communicate(timeout=240), p.returncode) for p in procs]
     trained = [r for r in runs if r[3] == 0 and "(4 trained now)" in r[1]]
     assert len(trained) == 1, runs
@@ -180,10 +156,8 @@ def test_drivers_started_together_through_the_cli_train_the_sweep_once(tmp_path)
         else:
             assert code == 2 and err.strip().splitlines() == [
                 f"error: sweep 'cartpole-grid-smoke' is already being run by process {winner} on {os.uname().nodename}; "
-                "wait for it to finish (or stop it) before starting another driver"
-            ], err
+                "wait for it to finish (or stop it) before starting another driver"], err
     con = sqlite3.connect(tmp_path / "r.db")
     assert con.execute("SELECT status, attempts, count(*) FROM snn_trials GROUP BY status, attempts").fetchall() == [
-        ("completed", 1, 4)
-    ]
+        ("completed", 1, 4)]
     con.close()

@@ -9,7 +9,6 @@
 
 Real CLI in subprocesses, real Ray (loopback), real SQLite.
 """
-
 from __future__ import annotations
 
 import os
@@ -49,14 +48,9 @@ def test_sigint_as_report_exits_is_exit_0_or_130_never_a_kill(tmp_path):
     db = big_grid_db(str(tmp_path / "big.db"), episodes=20)
     codes = []
     for _ in range(4):
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "snnsweep.cli", "report", BIG, "--db", db, "--out", str(tmp_path / "dash")],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-            preexec_fn=default_sigint,
-        )
+        proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "report", BIG, "--db", db, "--out",
+                                 str(tmp_path / "dash")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=default_sigint)
         try:
             line = proc.stdout.readline()
             proc.send_signal(signal.SIGINT)
@@ -124,31 +118,10 @@ def test_a_double_ctrl_c_while_ray_starts_exits_130_and_leaves_no_ray_process(se
     """Two SIGINTs 0.15 s apart to the driver's process group (what a terminal's Ctrl-C, twice, does), at a
     seeded moment after the raylet appeared: exit 130, no traceback, and 5 s later no process Ray started."""
     delay = random.Random(seed).uniform(0.0, 1.0)
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "snnsweep.cli",
-            "grid",
-            "cartpole",
-            "--preset",
-            "smoke",
-            "--workers",
-            "1",
-            "--db",
-            str(tmp_path / "r.db"),
-            "--storage",
-            str(tmp_path / "st"),
-            "--dashboards",
-            str(tmp_path / "dash"),
-        ],
-        cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        start_new_session=True,
-        preexec_fn=default_sigint,
-    )
+    proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "grid", "cartpole", "--preset", "smoke", "--workers",
+                             "1", "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards",
+                             str(tmp_path / "dash")], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True, preexec_fn=default_sigint)
     try:
         deadline = time.monotonic() + 120
         while not _raylet_started(proc.pid):

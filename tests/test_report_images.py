@@ -1,7 +1,6 @@
 """Static images: every figure of a page as PNG and SVG, drawn by plotly.js in the system's headless
 Chromium (`snnsweep report --images`, `snnsweep.dashboards.write_figure`); a missing browser is one
 error line and nothing written."""
-
 from __future__ import annotations
 
 import os
@@ -16,6 +15,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from browser import CHROMIUM  # noqa: E402
+
 from snnsweep import results  # noqa: E402
 from snnsweep.dashboards import grid, images, site  # noqa: E402
 from snnsweep.dashboards.images import write_figure  # noqa: E402
@@ -56,7 +56,7 @@ def test_slider_figure_becomes_one_image_per_step(db):
     fig = grid.reward_surfaces(t[t["timing"] == "reference"])
     views = images.static_views(fig)
     assert [title.split("T = ")[1] for title, _ in views] == [str(x) for x in data.GRID_TIMES]
-    for (_title, view), step in zip(views, fig.layout.sliders[0].steps):
+    for (title, view), step in zip(views, fig.layout.sliders[0].steps):
         assert not view.layout.sliders
         assert [bool(tr.visible) for tr in view.data] == list(step.args[0]["visible"])
     names = [n for n, _ in images.figure_files([fig, go.Figure(layout={"title": "Fig. 4 · α and θ"})])]
@@ -67,25 +67,8 @@ def test_missing_browser_is_one_line_and_nothing_is_written(db, tmp_path):
     env = {**os.environ, "PATH": str(tmp_path), images.BROWSER_ENV: ""}  # no chromium on this PATH
     for extra in ([], ["--browser", str(tmp_path / "no-chrome")]):
         out = tmp_path / ("dash" + "".join(extra[:1]))
-        run = subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "snnsweep.cli",
-                "report",
-                data.TD3,
-                "--images",
-                "--db",
-                db,
-                "--out",
-                str(out),
-                *extra,
-            ],
-            capture_output=True,
-            text=True,
-            env=env,
-            timeout=120,
-        )
+        run = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", data.TD3, "--images", "--db", db,
+                              "--out", str(out), *extra], capture_output=True, text=True, env=env, timeout=120)
         assert run.returncode == 2
         (line,) = run.stderr.strip().splitlines()
         assert ("no Chromium or Chrome found" in line) if not extra else ("not found or not executable" in line)
@@ -96,12 +79,8 @@ def test_missing_browser_is_one_line_and_nothing_is_written(db, tmp_path):
 @pytest.mark.slow
 def test_report_images_writes_every_figure_of_the_page(db, tmp_path):
     out = tmp_path / "dash"
-    run = subprocess.run(
-        [sys.executable, "-m", "snnsweep.cli", "report", data.GRID, "--images", "--db", db, "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    run = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", data.GRID, "--images", "--db", db,
+                          "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     folder = out / data.GRID / "images"
     d = site._load_sweep_data(db, data.GRID)
@@ -114,26 +93,8 @@ def test_report_images_writes_every_figure_of_the_page(db, tmp_path):
         assert (w, h) == (2 * images.WIDTH, 2 * 660)
         assert (folder / f"{n}.png").stat().st_size > 50_000  # a drawn WebGL scene, not a blank frame
     # a study's figures too
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "snnsweep.cli",
-            "report",
-            "--study",
-            "s",
-            data.TD3,
-            data.SHORT_TD3,
-            "--images",
-            "--db",
-            db,
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+    run = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", "--study", "s", data.TD3, data.SHORT_TD3,
+                          "--images", "--db", db, "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr
     shots = sorted(p.name for p in (out / "studies" / "s" / "images").glob("*.png"))
     assert any("fig-5" in s for s in shots)

@@ -1,7 +1,6 @@
 """A study report: several sweeps on one page, each number beside the paper's published value (Table 1,
 Tables 3 and 4 with a row per environment, Fig. 5 with a panel per environment, the emulator per
 sweep), through `snnsweep report --study`."""
-
 from __future__ import annotations
 
 import json
@@ -16,6 +15,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
+
 from snnsweep import results  # noqa: E402
 from snnsweep.dashboards import paper_values, stats, study  # noqa: E402
 from snnsweep.errors import UserError  # noqa: E402
@@ -56,14 +56,10 @@ def test_table1_beside_the_paper_with_the_difference(db, members):
     rows = {int(r[0].text): r for r in table.rows}
     assert sorted(rows) == list(range(3, 11))  # the paper's simulation times, also where we ran none
     col = {c: i for i, c in enumerate(table.columns)}
-    counts = sql(
-        db,
-        "SELECT sim_time, encoding, timing, SUM(CASE WHEN t.status = 'completed' AND solved THEN 1 "
-        "ELSE 0 END) AS solved, SUM(CASE WHEN t.status = 'failed' OR metric IS NOT NULL THEN 1 ELSE 0 "
-        "END) AS total FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n "
-        "GROUP BY sim_time, encoding, timing",
-        n=data.GRID,
-    )
+    counts = sql(db, "SELECT sim_time, encoding, timing, SUM(CASE WHEN t.status = 'completed' AND solved THEN 1 "
+                     "ELSE 0 END) AS solved, SUM(CASE WHEN t.status = 'failed' OR metric IS NOT NULL THEN 1 ELSE 0 "
+                     "END) AS total FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n "
+                     "GROUP BY sim_time, encoding, timing", n=data.GRID)
     for r in counts:
         if not r.total:
             continue
@@ -101,12 +97,9 @@ def test_table4_beside_the_paper_per_variant(db, members):
     table = study.table4_vs_paper(t)
     col = {c: i for i, c in enumerate(table.columns)}
     pend = next(r for r in table.rows if r[1].text == "Pendulum-v0")
-    rows = sql(
-        db,
-        "SELECT variant, AVG(firing_rate_l1) AS l1, AVG(firing_rate_l2) AS l2 FROM snn_trials t JOIN "
-        "snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n AND network = 'snn' GROUP BY variant",
-        n=data.TD3,
-    )
+    rows = sql(db, "SELECT variant, AVG(firing_rate_l1) AS l1, AVG(firing_rate_l2) AS l2 FROM snn_trials t JOIN "
+                   "snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n AND network = 'snn' GROUP BY variant",
+               n=data.TD3)
     for r in rows:
         for layer, value, paper in (("hidden layer 1", r.l1, 3.12), ("hidden layer 2", r.l2, 12.86)):
             assert pend[col[f"{layer}: {r.variant}"]].text == f"{100 * value:.2f}% ({100 * value - paper:+.2f})"
@@ -120,11 +113,8 @@ def test_fig5_has_a_panel_per_environment_with_the_right_curves(db, members):
     titles = [a.text for a in fig.layout.annotations]
     assert titles == [data.SHORT_TD3_ENV, data.TD3_ENV]  # the paper's order: Hopper before Pendulum
     # the Pendulum panel: evaluation curves, mean across seeds equal to the stored curves' mean
-    rows = sql(
-        db,
-        "SELECT variant, extra FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n",
-        n=data.TD3,
-    )
+    rows = sql(db, "SELECT variant, extra FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE "
+                   "s.name = :n", n=data.TD3)
     curves = np.array([[p[1] for p in json.loads(r.extra)["eval_curve"]] for r in rows if r.variant == "snn-random"])
     mean = next(tr for tr in fig.data if tr.name == "snn-random" and tr.xaxis == "x2")
     assert list(mean.y) == pytest.approx(list(curves.mean(axis=0)))
@@ -144,99 +134,34 @@ def test_emulator_table_per_sweep_equals_the_results_summary(db, members):
 
 def test_report_study_cli_writes_the_study_and_member_pages(db, tmp_path):
     out = tmp_path / "dash"
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "snnsweep.cli",
-            "report",
-            "--study",
-            "paper",
-            data.GRID,
-            "td3-*",
-            "--db",
-            db,
-            "--out",
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    run = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", "--study", "paper", data.GRID, "td3-*",
+                          "--db", db, "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     page = out / "studies" / "paper" / "index.html"
     assert str(page) in run.stdout
     html = page.read_text(encoding="utf-8")
-    for needle in (
-        "Table 1",
-        "Table 3",
-        "Table 4",
-        "Fig. 5",
-        "t = -39.63, p &lt; 0.001",
-        "52.07%",
-        "Toward robust and scalable deep spiking reinforcement learning",
-        '<script src="../../plotly.min.js">',
-    ):
+    for needle in ("Table 1", "Table 3", "Table 4", "Fig. 5", "t = -39.63, p &lt; 0.001", "52.07%",
+                   "Toward robust and scalable deep spiking reinforcement learning", '<script src="../../plotly.min.js">'):
         assert needle in html, needle
     for member in (data.GRID, data.TD3, data.SHORT_TD3):
         assert (out / member / "index.html").exists() and f'href="../../{member}/index.html"' in html
     assert 'href="studies/paper/index.html"' in (out / "index.html").read_text(encoding="utf-8")
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "snnsweep.cli",
-            "report",
-            "--study",
-            "x",
-            "no-such-*",
-            "--db",
-            db,
-            "--out",
-            str(tmp_path / "bad"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    bad = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", "--study", "x", "no-such-*", "--db", db,
+                          "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "no-such-*" in bad.stderr
     assert not (tmp_path / "bad").exists()
-    bad_name = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "snnsweep.cli",
-            "report",
-            "--study",
-            "../x",
-            data.GRID,
-            "--db",
-            db,
-            "--out",
-            str(tmp_path / "bad"),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    bad_name = subprocess.run([sys.executable, "-m", "snnsweep.cli", "report", "--study", "../x", data.GRID, "--db",
+                               db, "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
     assert bad_name.returncode == 2 and "invalid sweep name" in bad_name.stderr
     assert not (tmp_path / "bad").exists()
 
 
 def test_builders_take_plain_frames():
     """What docs/REPRODUCTION.md relies on: a hand-made frame is enough for the study's tables."""
-    df = pd.DataFrame(
-        {
-            "env_id": ["Ant-v5"] * 4,
-            "status": ["completed"] * 4,
-            "network": ["snn"] * 4,
-            "variant": ["snn-uniform", "snn-uniform", "snn-random", "snn-random"],
-            "returns": [[1, 2, 3], [2, 3, 4], [3, 5, 6], [4, 4, 8]],
-            "trial_id": [1, 2, 3, 4],
-            "firing_rate_l1": [0.06, 0.07, 0.05, 0.05],
-            "firing_rate_l2": [0.02, 0.02, 0.01, 0.01],
-        }
-    )
+    df = pd.DataFrame({"env_id": ["Ant-v5"] * 4, "status": ["completed"] * 4, "network": ["snn"] * 4,
+                       "variant": ["snn-uniform", "snn-uniform", "snn-random", "snn-random"],
+                       "returns": [[1, 2, 3], [2, 3, 4], [3, 5, 6], [4, 4, 8]], "trial_id": [1, 2, 3, 4],
+                       "firing_rate_l1": [0.06, 0.07, 0.05, 0.05], "firing_rate_l2": [0.02, 0.02, 0.01, 0.01]})
     t3 = study.table3_vs_paper(df)
     ant = next(r for r in t3.rows if r[1].text == "Ant-v3")
     assert ant[2].text.startswith("t = ") and ant[4].text == "t = -36.39, p < 0.001"

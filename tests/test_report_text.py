@@ -1,6 +1,5 @@
 """`snnsweep results` read by a script: full-width plain columns when stdout is not a terminal, and
 --format csv / json with the same numbers as the results frames."""
-
 from __future__ import annotations
 
 import io
@@ -14,6 +13,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
+
 from snnsweep import results  # noqa: E402
 from snnsweep.dashboards import text  # noqa: E402
 
@@ -25,12 +25,8 @@ def db(tmp_path_factory) -> str:
 
 def run_results(db: str, sweep: str, *args: str) -> subprocess.CompletedProcess:
     """The console entry point with stdout a pipe, as a script or `> file` sees it."""
-    return subprocess.run(
-        [sys.executable, "-m", "snnsweep.cli", "results", sweep, "--db", db, *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    return subprocess.run([sys.executable, "-m", "snnsweep.cli", "results", sweep, "--db", db, *args],
+                          capture_output=True, text=True, timeout=120)
 
 
 def test_piped_table_keeps_every_column_name_and_value_whole(db):
@@ -41,7 +37,7 @@ def test_piped_table_keeps_every_column_name_and_value_whole(db):
     lines = out.stdout.splitlines()
     head = next(i for i, line in enumerate(lines) if line.startswith("trial_id"))
     assert lines[head].split() == list(best.columns)
-    for line, (_, row) in zip(lines[head + 2 : head + 7], best.iterrows()):
+    for line, (_, row) in zip(lines[head + 2:head + 7], best.iterrows()):
         cells = line.split()
         assert int(cells[0]) == row["trial_id"]
         assert float(cells[list(best.columns).index("metric")]) == pytest.approx(row["metric"], rel=1e-3)
@@ -86,17 +82,11 @@ def test_terminal_gets_the_boxed_table():
 
     frame = pd.DataFrame({"trial_id": [1, 2], "metric": [199.5, 12.25]})
     stream = Tty()
-    text.write(
-        "sweep x: 2 trials", [text.ResultTable("best", "best configurations", frame)], "table", stream, terminal=True
-    )
+    text.write("sweep x: 2 trials", [text.ResultTable("best", "best configurations", frame)], "table", stream,
+               terminal=True)
     assert "┃" in stream.getvalue() or "│" in stream.getvalue()
     plain = io.StringIO()
-    text.write(
-        "sweep x: 2 trials", [text.ResultTable("best", "best configurations", frame)], "table", plain, terminal=False
-    )
-    assert plain.getvalue().splitlines()[3:] == [
-        "trial_id  metric",
-        "--------  ------",
-        "       1   199.5",
-        "       2   12.25",
-    ]
+    text.write("sweep x: 2 trials", [text.ResultTable("best", "best configurations", frame)], "table", plain,
+               terminal=False)
+    assert plain.getvalue().splitlines()[3:] == ["trial_id  metric", "--------  ------", "       1   199.5",
+                                                 "       2   12.25"]

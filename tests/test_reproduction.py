@@ -1,5 +1,4 @@
 """docs/REPRODUCTION.md's numbers are the exports' numbers: regenerating its tables changes nothing."""
-
 from __future__ import annotations
 
 import numpy as np
@@ -8,6 +7,7 @@ import pytest
 
 from snnsweep import reproduction
 from snnsweep.dashboards import paper_values, stats
+
 
 NONE = reproduction.Exports(pd.DataFrame(), pd.DataFrame())
 
@@ -21,30 +21,16 @@ def test_document_matches_the_exports():
 
 
 def _trial(t: int, encoding: str, solved: bool | None, metric: float | None, status: str = "completed") -> dict:
-    return {
-        "network": "snn",
-        "status": status,
-        "sim_time": t,
-        "encoding": encoding,
-        "timing": "reference",
-        "solved": solved,
-        "metric": metric,
-        "env_steps": 1000,
-        "emulator": None,
-        "emulator_retention": None,
-    }
+    return {"network": "snn", "status": status, "sim_time": t, "encoding": encoding, "timing": "reference",
+            "solved": solved, "metric": metric, "env_steps": 1000, "emulator": None, "emulator_retention": None}
 
 
 def test_table1_counts_the_plane_against_the_paper():
-    trials = pd.DataFrame(
-        [
-            _trial(3, "one-neuron", True, 196.0),
-            _trial(3, "one-neuron", False, 40.0),
-            _trial(3, "one-neuron", False, 20.0),
-            _trial(3, "one-neuron", None, None, status="failed"),
-            _trial(3, "two-neuron", True, 199.0),
-        ]
-    )
+    trials = pd.DataFrame([
+        _trial(3, "one-neuron", True, 196.0), _trial(3, "one-neuron", False, 40.0),
+        _trial(3, "one-neuron", False, 20.0), _trial(3, "one-neuron", None, None, status="failed"),
+        _trial(3, "two-neuron", True, 199.0),
+    ])
     trials["solved"] = trials["solved"].astype("boolean")
     t1 = reproduction.table1(trials).set_index("encoding")
     one = t1.loc["one-neuron"]
@@ -76,8 +62,7 @@ def test_claims_say_yes_no_or_not_measured_from_the_data():
     block = reproduction.claims_block(trials)
     lines = {line.split(" | ")[0].lstrip("| "): line for line in block.splitlines()[2:]}
     assert lines["one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)"].endswith(
-        "| T = 3: 25.00%, T = 5: 50.00% | yes |"
-    )
+        "| T = 3: 25.00%, T = 5: 50.00% | yes |")
     assert lines["two-neuron above one-neuron at every T"].endswith("| no |")
     assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | no: +44.3 points |")
     assert lines["one-neuron 20.22% at T = 5"].endswith("| 50.00% | no: +29.8 points |")
@@ -85,22 +70,11 @@ def test_claims_say_yes_no_or_not_measured_from_the_data():
 
 
 def _td3(variant: str, seed: int, metric: float, curve: list[float], l1: float = 0.05, l2: float = 0.1) -> dict:
-    return {
-        "env_id": "Pendulum-v1",
-        "variant": variant,
-        "network": "ann" if variant == "ann" else "snn",
-        "seed": seed,
-        "status": "completed",
-        "metric": metric,
-        "budget": 1000 * len(curve),
-        "extra": {"eval_curve": [[1000 * (k + 1), v] for k, v in enumerate(curve)]},
-        "returns": [metric - 10.0 * k + (k % 2) * len(variant) for k in range(4)],
-        "firing_rate_l1": l1,
-        "firing_rate_l2": l2,
-        "trial_id": seed,
-        "emulator": None,
-        "emulator_retention": None,
-    }
+    return {"env_id": "Pendulum-v1", "variant": variant, "network": "ann" if variant == "ann" else "snn",
+            "seed": seed, "status": "completed", "metric": metric, "budget": 1000 * len(curve),
+            "extra": {"eval_curve": [[1000 * (k + 1), v] for k, v in enumerate(curve)]},
+            "returns": [metric - 10.0 * k + (k % 2) * len(variant) for k in range(4)], "firing_rate_l1": l1, "firing_rate_l2": l2,
+            "trial_id": seed, "emulator": None, "emulator_retention": None}
 
 
 def test_plateau_is_where_the_mean_curve_stays_near_its_final_level():
@@ -132,9 +106,8 @@ def test_seed_paired_test_pairs_final_evaluations_by_seed():
 
 def test_td3_blocks_come_from_the_trials():
     rows = [_td3("ann", k, -150.0 - k, [-1200.0, -400.0, -160.0, -150.0, -150.0 - k]) for k in range(2)]
-    rows += [
-        _td3("snn-uniform", k, -300.0 - 10 * k, [-1200.0, -800.0, -500.0, -300.0], l1=0.02, l2=0.2) for k in range(2)
-    ]
+    rows += [_td3("snn-uniform", k, -300.0 - 10 * k, [-1200.0, -800.0, -500.0, -300.0], l1=0.02, l2=0.2)
+             for k in range(2)]
     rows += [_td3("snn-random", k, -250.0 - 20 * k, [-1200.0, -700.0, -400.0, -250.0]) for k in range(2)]
     exports = reproduction.Exports(pd.DataFrame(), pd.DataFrame(rows))
     runs = reproduction.td3_runs(exports.td3).set_index("variant")

@@ -1,5 +1,4 @@
 """The spiking network against hand-computed values: LIF arithmetic in both timings, surrogate, encodings, membranes."""
-
 from __future__ import annotations
 
 import pytest
@@ -105,7 +104,5 @@ def test_randomised_membranes_per_member_and_readout_fixed():
     assert not torch.equal(a0[0], a0[1])  # each member draws from its own seed
     assert net.readout_alpha.flatten().tolist() == [0.5, 0.5]  # the readout keeps the fixed values
     again = SpikingNetwork([4, 64, 64, 2], [mem], [11], sim_time=3)
-    torch.testing.assert_close(
-        again.alpha_0[0], a0[1], rtol=0, atol=0
-    )  # a member's draw does not depend on the population
+    torch.testing.assert_close(again.alpha_0[0], a0[1], rtol=0, atol=0)  # a member's draw does not depend on the population
     torch.testing.assert_close(again.weights[1][0], net.weights[1][1], rtol=0, atol=0)

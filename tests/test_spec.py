@@ -1,5 +1,4 @@
 """Sweep specs: the shipped studies expand to the paper's grids; bad specs fail with one clear line."""
-
 from __future__ import annotations
 
 import subprocess
@@ -62,15 +61,9 @@ def test_quick_and_smoke_presets():
     assert len({load_spec(find_spec("cartpole", "grid"), p).spec_hash for p in ("paper", "quick", "smoke")}) == 3
 
 
-@pytest.mark.parametrize(
-    "env,table2",
-    [
-        ("pendulum", (0.5, 0.5, 1.0)),
-        ("hopper", (0.5, 0.5, 2.0)),
-        ("halfcheetah", (0.3, 0.3, 0.8)),
-        ("ant", (0.5, 0.5, 2.5)),
-    ],
-)
+@pytest.mark.parametrize("env,table2", [
+    ("pendulum", (0.5, 0.5, 1.0)), ("hopper", (0.5, 0.5, 2.0)), ("halfcheetah", (0.3, 0.3, 0.8)), ("ant", (0.5, 0.5, 2.5)),
+])
 def test_td3_specs_follow_table2(env, table2):
     spec = load_spec(find_spec(env, "td3"))
     assert spec.agent["steps"] == 1_000_000
@@ -81,17 +74,14 @@ def test_td3_specs_follow_table2(env, table2):
     assert all(p.alpha is None and p.sim_time is None for p in by_variant["ann"])
     for v, sigma in (("snn-uniform", 0.0), ("snn-random", 0.1)):
         assert {(p.alpha, p.beta, p.threshold, p.sigma, p.sim_time, p.encoding) for p in by_variant[v]} == {
-            (*table2, sigma, 5, "two-neuron")
-        }
+            (*table2, sigma, 5, "two-neuron")}
 
 
 def test_every_shipped_spec_and_preset_validates():
     import itertools
 
     assert set(available_specs()) >= {"cartpole-grid", "td3-pendulum", "td3-hopper", "td3-halfcheetah", "td3-ant"}
-    for stem in [
-        s for s in available_specs() if s.endswith("-grid") or s.startswith("td3-")
-    ]:  # optuna-* have their own
+    for stem in [s for s in available_specs() if s.endswith("-grid") or s.startswith("td3-")]:  # optuna-* have their own
         text = (sweeps_dir() / f"{stem}.toml").read_text()
         for preset in ("paper", "quick", "smoke"):
             plans = expand(parse_spec(text, stem, preset))
@@ -112,12 +102,8 @@ def test_every_shipped_spec_and_preset_validates():
                 variants = ["ann", "snn-uniform", "snn-random"]
                 assert len(plans) == 3 * len(seeds)
                 assert sorted((p.variant, p.seed) for p in plans) == sorted(itertools.product(variants, seeds))
-                table2 = {
-                    "td3-pendulum": (0.5, 0.5, 1.0),
-                    "td3-hopper": (0.5, 0.5, 2.0),  # the paper's Table 2
-                    "td3-halfcheetah": (0.3, 0.3, 0.8),
-                    "td3-ant": (0.5, 0.5, 2.5),
-                }[stem]
+                table2 = {"td3-pendulum": (0.5, 0.5, 1.0), "td3-hopper": (0.5, 0.5, 2.0),  # the paper's Table 2
+                          "td3-halfcheetah": (0.3, 0.3, 0.8), "td3-ant": (0.5, 0.5, 2.5)}[stem]
                 for p in plans:
                     membrane = (p.alpha, p.beta, p.threshold, p.sim_time, p.encoding)
                     assert membrane == ((None,) * 5 if p.variant == "ann" else (*table2, 5, "two-neuron"))
@@ -129,101 +115,47 @@ def test_one_copy_of_the_specs_inside_the_package():
     assert (REPO / "sweeps").resolve() == sweeps_dir().resolve() == (REPO / "snnsweep" / "sweeps").resolve()
 
 
-@pytest.mark.parametrize(
-    "text,message",
-    [
-        (
-            _bad('env_id = "CartPole-v0"', 'env_id = "Cartpole-v0"'),
-            "unknown environment 'Cartpole-v0' (did you mean 'CartPole-v0'?)",
-        ),
-        (_bad("alpha = [0.5]", "alpha = [0.5, 1.1]"), "grid.alpha = 1.1 is out of range (allowed: a number in [0, 1])"),
-        (
-            _bad("threshold = [0.5]", "threshold = [-0.1]"),
-            "grid.threshold = -0.1 is out of range (allowed: a finite number >= 0)",
-        ),
-        (_bad("sim_time = [3]", "sim_time = [1]"), "grid.sim_time = 1 is out of range (allowed: an integer from 2 to"),
-        (_bad("seed = [0]", "seed = []"), "grid.seed: empty axis"),
-        (_bad("alpha = [0.5]", "alpha = { start = 0.5, stop = 0.1, step = 0.1 }"), "empty range"),
-        (_bad("[grid]", "[grid"), "malformed TOML"),
-        (_bad("threshold = [0.5]", "treshold = [0.5]"), "unknown key 'treshold' (did you mean 'threshold'?)"),
-        (_bad("episodes = 5", "episodse = 5"), "unknown setting 'episodse' (did you mean 'episodes'?)"),
-        (_bad("episodes = 5", 'episodes = "many"'), "agent.episodes: expected int"),
-        (_bad("episodes = 5", "episodes = 0"), "agent.episodes = 0 is out of range (allowed: an integer from 1 to"),
-        (_bad("sim_time = [3]", "sim_time = [3.5]"), "expected an integer"),
-        (_bad('encoding = ["one-neuron"]', 'encoding = ["three-neuron"]'), "unknown encoding 'three-neuron'"),
-        (_bad('name = "t"', 'name = "../etc"'), "invalid sweep name"),
-        (_bad('name = "t"', 'name = "t\'; DROP TABLE snn_trials; --"'), "invalid sweep name"),
-        (_bad('kind = "grid"', 'kind = "gird"'), "did you mean 'grid'"),
-        (_bad("episodes = 5", "episodes = 5\nsim_time = 4"), "set it in [grid], not [agent]"),
-        # NaN and inf in a range were a traceback (math.floor of nan), in a list accepted and stored as NULL
-        (
-            _bad("alpha = [0.5]", "alpha = { start = nan, stop = 1.0, step = 0.1 }"),
-            "grid.alpha.start = nan is out of range (allowed: a finite number)",
-        ),
-        (
-            _bad("alpha = [0.5]", "alpha = { start = 0.0, stop = inf, step = 0.1 }"),
-            "grid.alpha.stop = inf is out of range (allowed: a finite number)",
-        ),
-        (
-            _bad("alpha = [0.5]", "alpha = { start = 0.0, stop = 1.0, step = nan }"),
-            "grid.alpha.step = nan is out of range (allowed: a finite number > 0)",
-        ),
-        (
-            _bad("alpha = [0.5]", "alpha = { start = 0.0, stop = 1e300, step = 1e-300 }"),
-            "grid.alpha: the range has too many values",
-        ),
-        (
-            _bad("threshold = [0.5]", "threshold = [nan]"),
-            "grid.threshold = nan is out of range (allowed: a finite number >= 0)",
-        ),
-        (_bad("threshold = [0.5]", "threshold = [inf]"), "grid.threshold = inf is out of range"),
-        (_bad("[grid]", "[grid]\nsigma = [nan]"), "grid.sigma = nan is out of range (allowed: a finite number >= 0)"),
-        (
-            _bad("seed = [0]", "seed = [99999999999]"),
-            "grid.seed = 99999999999 is out of range (allowed: an integer from 0 to 2,147,483,647)",
-        ),
-        # agent settings: NaN, inf, negative and zero where the meaning needs > 0
-        (
-            _bad("episodes = 5", "episodes = 5\nlr = nan"),
-            "agent.lr = nan is out of range (allowed: a finite number > 0)",
-        ),
-        (
-            _bad("episodes = 5", "episodes = 5\nlr = -0.001"),
-            "agent.lr = -0.001 is out of range (allowed: a finite number > 0)",
-        ),
-        (_bad("episodes = 5", "episodes = 5\nweight_scale = inf"), "agent.weight_scale = inf is out of range"),
-        (
-            _bad("episodes = 5", "episodes = 5\nweight_scale = 0"),
-            "agent.weight_scale = 0 is out of range (allowed: a finite number > 0)",
-        ),
-        (
-            _bad("episodes = 5", "episodes = 5\ngamma = 1.5"),
-            "agent.gamma = 1.5 is out of range (allowed: a number in [0, 1])",
-        ),
-        (_bad("episodes = 5", "episodes = 5\neps_decay = -inf"), "agent.eps_decay = -inf is out of range"),
-        (
-            _bad("episodes = 5", "episodes = 5\nhidden = [64, -1]"),
-            "agent.hidden = -1 is out of range (allowed: an integer from 1 to 65,536)",
-        ),
-        (
-            _bad("episodes = 5", "episodes = 99999999999"),
-            "agent.episodes = 99999999999 is out of range (allowed: an integer from 1 to 2,147,483,647)",
-        ),
-        # execution: max_trials has a ceiling (a 1e10 cap let a 2e9-point grid expand for minutes)
-        (
-            _bad("seed = [0]", "seed = [0]\n[execution]\nmax_trials = 10000000000"),
-            "execution.max_trials = 10000000000 is out of range (allowed: an integer from 1 to 100,000)",
-        ),
-        (
-            _bad("seed = [0]", "seed = [0]\n[execution]\npopulation_size = 0"),
-            "execution.population_size = 0 is out of range",
-        ),
-        (
-            _bad("[grid]", '[variants.snn]\nnetwork = "snn"\nsigma = nan\n[grid]'),
-            "variants.snn.sigma = nan is out of range",
-        ),
-    ],
-)
+@pytest.mark.parametrize("text,message", [
+    (_bad('env_id = "CartPole-v0"', 'env_id = "Cartpole-v0"'), "unknown environment 'Cartpole-v0' (did you mean 'CartPole-v0'?)"),
+    (_bad("alpha = [0.5]", "alpha = [0.5, 1.1]"), "grid.alpha = 1.1 is out of range (allowed: a number in [0, 1])"),
+    (_bad("threshold = [0.5]", "threshold = [-0.1]"), "grid.threshold = -0.1 is out of range (allowed: a finite number >= 0)"),
+    (_bad("sim_time = [3]", "sim_time = [1]"), "grid.sim_time = 1 is out of range (allowed: an integer from 2 to"),
+    (_bad("seed = [0]", "seed = []"), "grid.seed: empty axis"),
+    (_bad("alpha = [0.5]", "alpha = { start = 0.5, stop = 0.1, step = 0.1 }"), "empty range"),
+    (_bad("[grid]", "[grid"), "malformed TOML"),
+    (_bad("threshold = [0.5]", "treshold = [0.5]"), "unknown key 'treshold' (did you mean 'threshold'?)"),
+    (_bad("episodes = 5", "episodse = 5"), "unknown setting 'episodse' (did you mean 'episodes'?)"),
+    (_bad("episodes = 5", 'episodes = "many"'), "agent.episodes: expected int"),
+    (_bad("episodes = 5", "episodes = 0"), "agent.episodes = 0 is out of range (allowed: an integer from 1 to"),
+    (_bad("sim_time = [3]", "sim_time = [3.5]"), "expected an integer"),
+    (_bad('encoding = ["one-neuron"]', 'encoding = ["three-neuron"]'), "unknown encoding 'three-neuron'"),
+    (_bad('name = "t"', 'name = "../etc"'), "invalid sweep name"),
+    (_bad('name = "t"', 'name = "t\'; DROP TABLE snn_trials; --"'), "invalid sweep name"),
+    (_bad('kind = "grid"', 'kind = "gird"'), "did you mean 'grid'"),
+    (_bad("episodes = 5", "episodes = 5\nsim_time = 4"), "set it in [grid], not [agent]"),
+    # NaN and inf in a range were a traceback (math.floor of nan), in a list accepted and stored as NULL
+    (_bad("alpha = [0.5]", "alpha = { start = nan, stop = 1.0, step = 0.1 }"), "grid.alpha.start = nan is out of range (allowed: a finite number)"),
+    (_bad("alpha = [0.5]", "alpha = { start = 0.0, stop = inf, step = 0.1 }"), "grid.alpha.stop = inf is out of range (allowed: a finite number)"),
+    (_bad("alpha = [0.5]", "alpha = { start = 0.0, stop = 1.0, step = nan }"), "grid.alpha.step = nan is out of range (allowed: a finite number > 0)"),
+    (_bad("alpha = [0.5]", "alpha = { start = 0.0, stop = 1e300, step = 1e-300 }"), "grid.alpha: the range has too many values"),
+    (_bad("threshold = [0.5]", "threshold = [nan]"), "grid.threshold = nan is out of range (allowed: a finite number >= 0)"),
+    (_bad("threshold = [0.5]", "threshold = [inf]"), "grid.threshold = inf is out of range"),
+    (_bad("[grid]", "[grid]\nsigma = [nan]"), "grid.sigma = nan is out of range (allowed: a finite number >= 0)"),
+    (_bad("seed = [0]", "seed = [99999999999]"), "grid.seed = 99999999999 is out of range (allowed: an integer from 0 to 2,147,483,647)"),
+    # agent settings: NaN, inf, negative and zero where the meaning needs > 0
+    (_bad("episodes = 5", "episodes = 5\nlr = nan"), "agent.lr = nan is out of range (allowed: a finite number > 0)"),
+    (_bad("episodes = 5", "episodes = 5\nlr = -0.001"), "agent.lr = -0.001 is out of range (allowed: a finite number > 0)"),
+    (_bad("episodes = 5", "episodes = 5\nweight_scale = inf"), "agent.weight_scale = inf is out of range"),
+    (_bad("episodes = 5", "episodes = 5\nweight_scale = 0"), "agent.weight_scale = 0 is out of range (allowed: a finite number > 0)"),
+    (_bad("episodes = 5", "episodes = 5\ngamma = 1.5"), "agent.gamma = 1.5 is out of range (allowed: a number in [0, 1])"),
+    (_bad("episodes = 5", "episodes = 5\neps_decay = -inf"), "agent.eps_decay = -inf is out of range"),
+    (_bad("episodes = 5", "episodes = 5\nhidden = [64, -1]"), "agent.hidden = -1 is out of range (allowed: an integer from 1 to 65,536)"),
+    (_bad("episodes = 5", "episodes = 99999999999"), "agent.episodes = 99999999999 is out of range (allowed: an integer from 1 to 2,147,483,647)"),
+    # execution: max_trials has a ceiling (a 1e10 cap let a 2e9-point grid expand for minutes)
+    (_bad("seed = [0]", "seed = [0]\n[execution]\nmax_trials = 10000000000"), "execution.max_trials = 10000000000 is out of range (allowed: an integer from 1 to 100,000)"),
+    (_bad("seed = [0]", "seed = [0]\n[execution]\npopulation_size = 0"), "execution.population_size = 0 is out of range"),
+    (_bad("[grid]", "[variants.snn]\nnetwork = \"snn\"\nsigma = nan\n[grid]"), "variants.snn.sigma = nan is out of range"),
+])
 def test_bad_specs_fail_with_a_clear_message(text, message):
     with pytest.raises(UserError) as err:
         parse_spec(text, "bad.toml")
@@ -239,11 +171,8 @@ def test_the_range_table_covers_every_number_of_the_agents_settings():
     from snnsweep.sweep.algorithms import ALGORITHMS
 
     for name, algo in ALGORITHMS.items():
-        numeric = {
-            f.name
-            for f in dataclasses.fields(algo.settings_type())
-            if isinstance(f.default, (int, float, tuple)) and not isinstance(f.default, bool)
-        }
+        numeric = {f.name for f in dataclasses.fields(algo.settings_type())
+                   if isinstance(f.default, (int, float, tuple)) and not isinstance(f.default, bool)}
         assert numeric == set(params.AGENT[name]), (name, numeric ^ set(params.AGENT[name]))
         for key in numeric:  # every paper default lies inside its own range
             default = getattr(algo.default_settings(), key)
@@ -272,8 +201,7 @@ def test_a_huge_grid_is_refused_before_allocating():
     with pytest.raises(UserError, match="more than max_trials"):
         parse_spec(text, "huge.toml")
     product = _bad("seed = [0]", "seed = { start = 0, stop = 999, step = 1 }").replace(
-        "alpha = [0.5]", "alpha = { start = 0, stop = 0.999, step = 0.001 }"
-    )
+        "alpha = [0.5]", "alpha = { start = 0, stop = 0.999, step = 0.001 }")
     with pytest.raises(UserError, match="1,000,000 trials, more than execution.max_trials"):
         parse_spec(product, "product.toml")
     assert time.perf_counter() - t < 1.0
@@ -292,13 +220,8 @@ def test_cli_bad_spec_is_one_line_exit_2_and_writes_nothing(tmp_path):
     db = tmp_path / "x.db"
     proc = subprocess.run(
         [sys.executable, "-m", "snnsweep.cli", "grid", str(spec), "--db", str(db), "--storage", str(tmp_path / "st")],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=tmp_path,
+        capture_output=True, text=True, timeout=120, cwd=tmp_path,
     )
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == [
-        "error: bad.toml: grid.alpha = 2.0 is out of range (allowed: a number in [0, 1])"
-    ]
+    assert proc.stderr.strip().splitlines() == ["error: bad.toml: grid.alpha = 2.0 is out of range (allowed: a number in [0, 1])"]
     assert not db.exists() and not (tmp_path / "st").exists()

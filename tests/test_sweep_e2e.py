@@ -1,6 +1,5 @@
 """End to end on real parts: the smoke grid on an embedded local Ray into a real SQLite file, determinism,
 and resume after the driver is interrupted (SIGINT) or killed (SIGKILL)."""
-
 from __future__ import annotations
 
 import hashlib
@@ -114,10 +113,8 @@ class LoopbackProbe:
 
 
 def _rows(df):
-    return {
-        (r.alpha, r.beta, r.threshold, int(r.sim_time), r.encoding, r.timing, int(r.seed), r.sigma)
-        for r in df.itertuples()
-    }
+    return {(r.alpha, r.beta, r.threshold, int(r.sim_time), r.encoding, r.timing, int(r.seed), r.sigma)
+            for r in df.itertuples()}
 
 
 def test_smoke_grid_on_local_ray_then_inline_is_identical(tmp_path, ray_tmp):
@@ -128,9 +125,7 @@ def test_smoke_grid_on_local_ray_then_inline_is_identical(tmp_path, ray_tmp):
     assert (out.sweep, out.total, out.completed, out.failed) == ("cartpole-grid-smoke", 4, 4, 0)
     assert probe.checked >= 1 and probe.bad == [], probe.bad
     # the sweep's workers run at the driver's priority, not at Ray's default nice 15
-    assert probe.worker_nice and set(probe.worker_nice.values()) == {os.getpriority(os.PRIO_PROCESS, 0)}, (
-        probe.worker_nice
-    )
+    assert probe.worker_nice and set(probe.worker_nice.values()) == {os.getpriority(os.PRIO_PROCESS, 0)}, probe.worker_nice
     df = load_trials(engine, "cartpole-grid-smoke")
     assert _rows(df) == SMOKE_ROWS and len(df) == 4
     episodes = spec.agent["episodes"]
@@ -143,17 +138,12 @@ def test_smoke_grid_on_local_ray_then_inline_is_identical(tmp_path, ray_tmp):
         assert 0 < r.firing_rate_l1 < 1 and 0 < r.firing_rate_l2 < 1
         data = Path(r.checkpoint_path).read_bytes()
         assert hashlib.sha256(data).hexdigest() == r.checkpoint_sha256
-        assert (
-            Path(r.checkpoint_path)
-            == tmp_path.resolve() / "storage" / "checkpoints" / "cartpole-grid-smoke" / f"{r.trial_id}.pt"
-        )
+        assert Path(r.checkpoint_path) == tmp_path.resolve() / "storage" / "checkpoints" / "cartpole-grid-smoke" / f"{r.trial_id}.pt"
         state = load_state_dict_bytes(data)
         assert all(v.shape[0] == 1 for v in state.values())  # one member's slice
         assert r.host and r.env_steps >= sum(r.returns)
     sweeps = load_sweeps(engine)
-    assert sweeps[["sweep", "status", "completed", "pending"]].values.tolist() == [
-        ["cartpole-grid-smoke", "completed", 4, 0]
-    ]
+    assert sweeps[["sweep", "status", "completed", "pending"]].values.tolist() == [["cartpole-grid-smoke", "completed", 4, 0]]
     # the same sweep again in a fresh database, in-process and with other population splits: identical results
     engine2 = connect(str(tmp_path / "inline.db"))
     run_sweep(engine2, spec, tmp_path / "storage2", executor="inline")
@@ -188,18 +178,8 @@ population_size = 1
 
 
 def _cli(tmp_path: Path, *args: str) -> list[str]:
-    return [
-        sys.executable,
-        "-m",
-        "snnsweep.cli",
-        *args,
-        "--db",
-        str(tmp_path / "r.db"),
-        "--storage",
-        str(tmp_path / "st"),
-        "--dashboards",
-        str(tmp_path / "dash"),
-    ]
+    return [sys.executable, "-m", "snnsweep.cli", *args, "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"),
+            "--dashboards", str(tmp_path / "dash")]
 
 
 def _statuses(db: Path) -> dict[str, int]:
@@ -220,14 +200,9 @@ def _interrupt_then_resume(tmp_path: Path, sig: int, resume_executor: str) -> No
     db = tmp_path / "r.db"
     # the driver starts with SIGINT's default action: a background job (`pytest &`, a CI step) runs with
     # SIGINT ignored, and a Python child inheriting that would ignore the test's Ctrl-C
-    proc = subprocess.Popen(
-        _cli(tmp_path, "grid", str(spec), "--workers", "2"),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        cwd=tmp_path,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )
+    proc = subprocess.Popen(_cli(tmp_path, "grid", str(spec), "--workers", "2"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 150
         while _statuses(db).get("completed", 0) < 1:
@@ -260,13 +235,8 @@ def _interrupt_then_resume(tmp_path: Path, sig: int, resume_executor: str) -> No
     assert con.execute("PRAGMA integrity_check").fetchone() == ("ok",)
     done_before = dict(con.execute("SELECT key, finished_at FROM snn_trials WHERE status = 'completed'").fetchall())
     con.close()
-    res = subprocess.run(
-        _cli(tmp_path, "resume", "resume-test", "--workers", "2", "--executor", resume_executor),
-        capture_output=True,
-        text=True,
-        timeout=300,
-        cwd=tmp_path,
-    )
+    res = subprocess.run(_cli(tmp_path, "resume", "resume-test", "--workers", "2", "--executor", resume_executor), capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path)
     assert res.returncode == 0, res.stderr
     assert "4 completed, 0 failed of 4" in res.stdout
     con = sqlite3.connect(db)

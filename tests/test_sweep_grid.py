@@ -1,5 +1,4 @@
 """Grid expansion and populations: stable keys, ANN axes collapse, grouping by shape, caps, spreading over workers."""
-
 from __future__ import annotations
 
 from snnsweep.spec import find_spec, load_spec, parse_spec
@@ -30,10 +29,7 @@ def test_keys_are_stable_and_identify_parameters():
     a, b = expand(parse_spec(SPEC, "g.toml")), expand(parse_spec(SPEC.replace("[0.5, 1.0]", "[1.0, 0.5]"), "g.toml"))
     assert len(a) == 3 * 2 * 2 * 2 * 2
     assert {p.key for p in a} == {p.key for p in b}  # the key is the parameters, not the position
-    assert (
-        a[0].key
-        == "variant=snn,network=snn,seed=0,alpha=0.2,beta=0.2,threshold=0.5,sigma=0.0,sim_time=3,encoding=one-neuron,timing=reference"
-    )
+    assert a[0].key == "variant=snn,network=snn,seed=0,alpha=0.2,beta=0.2,threshold=0.5,sigma=0.0,sim_time=3,encoding=one-neuron,timing=reference"
 
 
 def test_populations_group_by_shape_cap_and_spread():
@@ -64,12 +60,7 @@ def test_td3_ann_collapses_and_members_carry_the_variant():
     assert [m.membrane.sigma for m in members] == [0.0, 0.1] and members[0].membrane.threshold == 2.0
     assert pops[1].settings.steps == 300 and pops[1].settings.env == "Hopper-v5"
     cfg = emulator_config(pops[1], 1)
-    assert (cfg["env_id"], cfg["sim_time"], cfg["encoding"], cfg["readout"]) == (
-        "Hopper-v5",
-        5,
-        "two-neuron",
-        "integrate",
-    )
+    assert (cfg["env_id"], cfg["sim_time"], cfg["encoding"], cfg["readout"]) == ("Hopper-v5", 5, "two-neuron", "integrate")
 
 
 def test_failures_become_failed_records_with_their_reason():
@@ -83,13 +74,10 @@ def test_failures_become_failed_records_with_their_reason():
     ok = MemberResult(status="completed", episode_returns=[10.0], metric=None, firing_rates=[0.1, 0.2])
     recs = _records(pop, [WorkerOutcome(diverged, "h"), WorkerOutcome(ok, "h")])
     assert [(r.trial_id, r.status, r.error) for r in recs] == [
-        (7, "failed", "loss or weights became NaN/inf at update 12"),
-        (8, "completed", None),
-    ]
+        (7, "failed", "loss or weights became NaN/inf at update 12"), (8, "completed", None)]
     try:
         raise RuntimeError("CUDA out of memory")
     except RuntimeError as exc:
         crashed = _records(pop, exc)
     assert [(r.trial_id, r.status, r.error) for r in crashed] == [
-        (t, "failed", "population failed: RuntimeError: CUDA out of memory") for t in (7, 8)
-    ]
+        (t, "failed", "population failed: RuntimeError: CUDA out of memory") for t in (7, 8)]

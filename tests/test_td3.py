@@ -1,5 +1,4 @@
 """TD3: target arithmetic on constructed transitions, delayed updates, truncation, member independence, learning."""
-
 import numpy as np
 import pytest
 import torch
@@ -20,15 +19,8 @@ from snnsweep.agents.td3 import (
 from snnsweep.errors import UserError
 from snnsweep.snn import encode
 
-SMALL = dict(
-    env="pendulum",
-    hidden=(32, 24),
-    batch_size=16,
-    eval_every=0,
-    eval_episodes=2,
-    final_eval_episodes=2,
-    eval_parallel=2,
-)
+SMALL = dict(env="pendulum", hidden=(32, 24), batch_size=16, eval_every=0, eval_episodes=2,
+             final_eval_episodes=2, eval_parallel=2)
 
 
 def small(**kw) -> TD3Settings:
@@ -37,21 +29,8 @@ def small(**kw) -> TD3Settings:
 
 def test_defaults_are_the_papers():
     s = TD3Settings()
-    assert (s.batch_size, s.gamma, s.tau, s.policy_delay, s.policy_noise, s.noise_clip) == (
-        100,
-        0.99,
-        0.005,
-        2,
-        0.2,
-        0.5,
-    )
-    assert (s.hidden, s.warmup_steps, s.exploration_noise, s.sim_time, s.final_eval_episodes) == (
-        (400, 300),
-        1000,
-        0.1,
-        5,
-        100,
-    )
+    assert (s.batch_size, s.gamma, s.tau, s.policy_delay, s.policy_noise, s.noise_clip) == (100, 0.99, 0.005, 2, 0.2, 0.5)
+    assert (s.hidden, s.warmup_steps, s.exploration_noise, s.sim_time, s.final_eval_episodes) == ((400, 300), 1000, 0.1, 5, 100)
     assert TABLE2_MEMBRANES["Hopper-v5"] == (0.5, 0.5, 2.0)
     m = default_membrane("ant", "snn-random")
     assert (m.alpha, m.beta, m.threshold, m.sigma) == (0.5, 0.5, 2.5, 0.1)
@@ -96,9 +75,7 @@ def params(module):
 
 
 def test_actor_and_targets_update_every_second_critic_update():
-    pop = TD3Population(
-        small(steps=200, warmup_steps=100), [TD3Member("ann", None, 0), TD3Member("snn-random", None, 1)]
-    )
+    pop = TD3Population(small(steps=200, warmup_steps=100), [TD3Member("ann", None, 0), TD3Member("snn-random", None, 1)])
     for _ in range(100):
         pop.step()
     actor0, critic0 = params(pop.actor), params(pop.critics)
@@ -111,9 +88,8 @@ def test_actor_and_targets_update_every_second_critic_update():
     pop.step()  # critic update 2: actor moves, targets <- tau * online + (1 - tau) * target
     assert all(not torch.equal(a, b) for a, b in zip(actor0, params(pop.actor)))
     tau = pop.settings.tau
-    for old, online, new in zip(
-        ta0 + tc0, params(pop.actor) + params(pop.critics), params(pop.actor_target) + params(pop.critics_target)
-    ):
+    for old, online, new in zip(ta0 + tc0, params(pop.actor) + params(pop.critics),
+                                params(pop.actor_target) + params(pop.critics_target)):
         torch.testing.assert_close(new, (1 - tau) * old + tau * online, rtol=1e-6, atol=1e-7)
     pop.close()
 
@@ -146,9 +122,7 @@ def test_member_alone_equals_member_in_population(variant):
 
 def test_perturbing_one_member_leaves_others_gradients_unchanged():
     s = small(steps=200, warmup_steps=50)
-    pop = TD3Population(
-        s, [TD3Member("snn-uniform", None, 0), TD3Member("snn-random", None, 1), TD3Member("ann", None, 2)]
-    )
+    pop = TD3Population(s, [TD3Member("snn-uniform", None, 0), TD3Member("snn-random", None, 1), TD3Member("ann", None, 2)])
     for _ in range(50):
         pop.step()
     batch = pop.replay.sample(s.batch_size)
@@ -176,9 +150,7 @@ def test_perturbing_one_member_leaves_others_gradients_unchanged():
 
 
 def test_diverged_member_fails_others_continue():
-    pop = TD3Population(
-        small(steps=200, warmup_steps=40), [TD3Member("snn-uniform", None, 0), TD3Member("ann", None, 1)]
-    )
+    pop = TD3Population(small(steps=200, warmup_steps=40), [TD3Member("snn-uniform", None, 0), TD3Member("ann", None, 1)])
     for _ in range(40):
         pop.step()
     with torch.no_grad():
@@ -270,9 +242,7 @@ def test_raster_artifact_is_the_first_final_evaluation_episode():
 
 def test_train_population_results_and_firing_rates():
     s = small(steps=120, warmup_steps=100, eval_every=60, final_eval_episodes=3, eval_parallel=2)
-    res = train_population(
-        s, [TD3Member("ann", None, 0), TD3Member("snn-uniform", None, 0)], progress=lambda d, t: None
-    )
+    res = train_population(s, [TD3Member("ann", None, 0), TD3Member("snn-uniform", None, 0)], progress=lambda d, t: None)
     ann, snn = res
     assert ann.status == snn.status == "completed"
     assert ann.firing_rates == [] and len(snn.firing_rates) == 2 and all(0 < r < 1 for r in snn.firing_rates)
@@ -325,14 +295,8 @@ def snnsweep_cli(*args, cwd):
     import sys
 
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # small matmuls on 2 shared cores
-    return subprocess.run(
-        [sys.executable, "-c", "from snnsweep.cli import main; main()", *args],
-        capture_output=True,
-        text=True,
-        cwd=cwd,
-        timeout=300,
-        env=env,
-    )
+    return subprocess.run([sys.executable, "-c", "from snnsweep.cli import main; main()", *args],
+                          capture_output=True, text=True, cwd=cwd, timeout=300, env=env)
 
 
 def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
@@ -340,28 +304,12 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
     assert r.returncode == 2 and "unknown variant" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     from snnsweep.agents.td3_run import run_training
 
-    common = dict(
-        env="hopper",
-        variants="ann,snn-uniform",
-        seeds=5,
-        steps=1000,
-        timing="reference",
-        sim_time=5,
-        alpha=None,
-        beta=None,
-        threshold=None,
-        replay_size=1000,
-        eval_every=0,
-        bf16=False,
-        out=tmp_path / "run",
-        command="test",
-    )
-    for change, message in (
-        ({"steps": 10**11, "replay_size": 10**11}, "--replay-size"),
-        ({"threshold": -1.0}, "threshold"),
-        ({"timing": "loihi"}, "--timing"),
-        ({"seeds": 0}, "--seeds"),
-    ):
+    common = dict(env="hopper", variants="ann,snn-uniform", seeds=5, steps=1000, timing="reference", sim_time=5,
+                  alpha=None, beta=None, threshold=None, replay_size=1000, eval_every=0, bf16=False,
+                  out=tmp_path / "run", command="test")
+    for change, message in (({"steps": 10**11, "replay_size": 10**11}, "--replay-size"),
+                            ({"threshold": -1.0}, "threshold"), ({"timing": "loihi"}, "--timing"),
+                            ({"seeds": 0}, "--seeds")):
         with pytest.raises(UserError, match=message):
             run_training(**{**common, **change})
     assert not (tmp_path / "run").exists()
@@ -371,23 +319,8 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
 def test_cli_train_pendulum_writes_run_folder(tmp_path):
     import json
 
-    r = snnsweep_cli(
-        "train",
-        "pendulum",
-        "--variants",
-        "ann,snn-random",
-        "--seeds",
-        "1",
-        "--steps",
-        "120",
-        "--eval-every",
-        "0",
-        "--final-eval-episodes",
-        "4",
-        "--out",
-        str(tmp_path / "run"),
-        cwd=tmp_path,
-    )
+    r = snnsweep_cli("train", "pendulum", "--variants", "ann,snn-random", "--seeds", "1", "--steps", "120",
+                     "--eval-every", "0", "--final-eval-episodes", "4", "--out", str(tmp_path / "run"), cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "completed" in r.stdout and "run written to" in r.stdout
     doc = json.loads((tmp_path / "run" / "results.json").read_text())

@@ -14,7 +14,6 @@ handed to Lava (floats, Lava's (out, in) layout), so the project's engine must r
 weight preparation too. The project's tests (tests/test_emulator_lava.py) replay these cases
 without Lava.
 """
-
 from __future__ import annotations
 
 import json
@@ -44,81 +43,62 @@ def cases() -> list[dict]:
     out: list[dict] = []
 
     # The worked check of docs/EMULATOR.md: S = 64, alpha = beta = 0.5, theta = 1.
-    out.append(
-        {
-            "name": "worked_check",
-            "steps": 5,
-            "input": np.array([[1, 0], [1, 1], [0, 0], [0, 0], [0, 0]]).T.tolist(),
-            "layers": [layer(2, 2047, 2048, 64, weights=[[32, -20], [76, 4]])],
-        }
-    )
+    out.append({
+        "name": "worked_check",
+        "steps": 5,
+        "input": np.array([[1, 0], [1, 1], [0, 0], [0, 0], [0, 0]]).T.tolist(),
+        "layers": [layer(2, 2047, 2048, 64, weights=[[32, -20], [76, 4]])],
+    })
 
     # Bias-driven first layer (how the emulator injects the weighted observation), then a mixed
     # Dense (non-integer and odd weights: Lava truncates toward zero, then floors to even), then an
     # excitatory Dense (odd weights stay) with a positive weight exponent.
     w1 = rng.uniform(-120, 255, size=(5, 6)).round(1)
     w2 = rng.integers(0, 256, size=(3, 5))
-    out.append(
-        {
-            "name": "bias_chain_mixed_excitatory_posexp",
-            "steps": 12,
-            "input": None,
-            "layers": [
-                layer(6, 4095, 410, 90, bias_mant=[4095, -4096, 1000, 37, -5, 2500], bias_exp=[0, 1, 3, 7, 2, 1]),
-                layer(5, 2047, 2867, 300, weights=w1, weight_exp=0),
-                layer(3, 0, 1, 131071, weights=w2, weight_exp=2),
-            ],
-        }
-    )
+    out.append({
+        "name": "bias_chain_mixed_excitatory_posexp",
+        "steps": 12,
+        "input": None,
+        "layers": [
+            layer(6, 4095, 410, 90, bias_mant=[4095, -4096, 1000, 37, -5, 2500], bias_exp=[0, 1, 3, 7, 2, 1]),
+            layer(5, 2047, 2867, 300, weights=w1, weight_exp=0),
+            layer(3, 0, 1, 131071, weights=w2, weight_exp=2),
+        ],
+    })
 
     # Current wrap-around both ways: 20 always-on inputs, +-254 weights << 3, no current decay.
-    out.append(
-        {
-            "name": "current_wrap",
-            "steps": 9,
-            "input": np.ones((20, 9), dtype=int).tolist(),
-            "layers": [layer(2, 0, 4095, 131071, weights=[[254] * 20, [-254] * 20], weight_exp=3)],
-        }
-    )
+    out.append({
+        "name": "current_wrap",
+        "steps": 9,
+        "input": np.ones((20, 9), dtype=int).tolist(),
+        "layers": [layer(2, 0, 4095, 131071, weights=[[254] * 20, [-254] * 20], weight_exp=3)],
+    })
 
     # Voltage saturation both ways (max bias, no voltage decay; at +max v exceeds even the largest
     # threshold and spikes), then an inhibitory Dense with a negative exponent (floor shift of sums).
-    out.append(
-        {
-            "name": "voltage_saturation_inhibitory_negexp",
-            "steps": 20,
-            "input": None,
-            "layers": [
-                layer(3, 0, 0, 131071, bias_mant=[4095, -4096, -3000], bias_exp=7),
-                layer(
-                    2,
-                    1000,
-                    300,
-                    100,
-                    weights=[[-200, -3.7, -1], [-7, 0, -255]],
-                    weight_exp=-3,
-                    bias_mant=40,
-                    bias_exp=6,
-                ),
-            ],
-        }
-    )
+    out.append({
+        "name": "voltage_saturation_inhibitory_negexp",
+        "steps": 20,
+        "input": None,
+        "layers": [
+            layer(3, 0, 0, 131071, bias_mant=[4095, -4096, -3000], bias_exp=7),
+            layer(2, 1000, 300, 100, weights=[[-200, -3.7, -1], [-7, 0, -255]], weight_exp=-3, bias_mant=40, bias_exp=6),
+        ],
+    })
 
     # Random spike trains through mixed weights with negative exponents, two layers, with bias.
     spikes = (rng.random((10, 14)) < 0.5).astype(int)
     w1 = rng.integers(-256, 256, size=(8, 10))
     w2 = -rng.integers(0, 256, size=(4, 8))
-    out.append(
-        {
-            "name": "random_mixed_negexp_inhibitory",
-            "steps": 14,
-            "input": spikes.tolist(),
-            "layers": [
-                layer(8, 1000, 100, 20, weights=w1, weight_exp=-2),
-                layer(4, 3000, 2000, 60, weights=w2, weight_exp=-1, bias_mant=200, bias_exp=4),
-            ],
-        }
-    )
+    out.append({
+        "name": "random_mixed_negexp_inhibitory",
+        "steps": 14,
+        "input": spikes.tolist(),
+        "layers": [
+            layer(8, 1000, 100, 20, weights=w1, weight_exp=-2),
+            layer(4, 3000, 2000, 60, weights=w2, weight_exp=-1, bias_mant=200, bias_exp=4),
+        ],
+    })
 
     # Several decays, same input and weights: the test stacks these into one population with
     # per-neuron du/dv. du = -1 (no current decay) and dv = 4096 (full voltage decay) are the
@@ -126,14 +106,12 @@ def cases() -> list[dict]:
     spikes = (rng.random((6, 10)) < 0.6).astype(int)
     w = rng.integers(-100, 256, size=(4, 6))
     for du, dv in [(-1, 0), (0, 4096), (409, 410), (2047, 2048), (2866, 2867), (4095, 4095), (1228, 1), (-1, 4096)]:
-        out.append(
-            {
-                "name": f"decay_du{du}_dv{dv}",
-                "steps": 10,
-                "input": spikes.tolist(),
-                "layers": [layer(4, du, dv, 60, weights=w, weight_exp=1)],
-            }
-        )
+        out.append({
+            "name": f"decay_du{du}_dv{dv}",
+            "steps": 10,
+            "input": spikes.tolist(),
+            "layers": [layer(4, du, dv, 60, weights=w, weight_exp=1)],
+        })
     return out
 
 
@@ -152,14 +130,8 @@ def run_case(case: dict) -> list[dict]:
     lifs, monitors = [], []
     for spec in case["layers"]:
         n = len(spec["bias_mant"])
-        lif = LIF(
-            shape=(n,),
-            du=spec["du"],
-            dv=spec["dv"],
-            vth=spec["vth"],
-            bias_mant=np.asarray(spec["bias_mant"]),
-            bias_exp=np.asarray(spec["bias_exp"]),
-        )
+        lif = LIF(shape=(n,), du=spec["du"], dv=spec["dv"], vth=spec["vth"],
+                  bias_mant=np.asarray(spec["bias_mant"]), bias_exp=np.asarray(spec["bias_exp"]))
         if spec["weights"] is not None:
             dense = Dense(weights=np.asarray(spec["weights"], dtype=float), weight_exp=spec["weight_exp"])
             prev_out.connect(dense.s_in)
@@ -174,7 +146,7 @@ def run_case(case: dict) -> list[dict]:
         prev_out = lif.s_out
     lifs[0].run(condition=RunSteps(num_steps=steps), run_cfg=Loihi2SimCfg(select_tag="fixed_pt"))
     records = []
-    for _lif, mons in zip(lifs, monitors):
+    for lif, mons in zip(lifs, monitors):
         rec = {}
         for name, m in mons.items():
             data = next(iter(m.get_data().values()))

@@ -1,8 +1,7 @@
 """A population of P ReLU multilayer perceptrons (ANN Q-networks, ANN actors, TD3 critics)."""
-
 from __future__ import annotations
 
-from collections.abc import Sequence
+from typing import Sequence
 
 import torch
 from torch import nn

@@ -1,11 +1,9 @@
 """What every agent shares: the per-member result record and the paper's metrics."""
-
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch

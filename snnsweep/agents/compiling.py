@@ -7,16 +7,14 @@ to a cache folder that outlives the process (`use_cache_under`: the storage fold
 where compilation cannot run (no C++ compiler, a device inductor does not support) trains eagerly
 after one notice line instead of failing.
 """
-
 from __future__ import annotations
 
 import functools
 import os
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable
 
 if TYPE_CHECKING:
     import torch
@@ -31,7 +29,7 @@ def is_mode(mode: Any) -> bool:
 
 def check_mode(mode: Any) -> None:
     if not is_mode(mode):
-        raise ValueError(f'compile must be true, false or "auto", got {mode!r}')
+        raise ValueError(f"compile must be true, false or \"auto\", got {mode!r}")
 
 
 def use_cache_under(folder: str | Path) -> Path | None:
@@ -52,7 +50,7 @@ def use_cache_under(folder: str | Path) -> Path | None:
     return path
 
 
-@functools.cache
+@functools.lru_cache(maxsize=None)
 def compile_unavailable(device: str) -> str | None:
     """Why torch.compile cannot run on `device` here (None: it can), found by compiling a tiny function."""
     import torch
@@ -93,9 +91,7 @@ class CompiledOrEager:
 
         self.fn = fn
         self.compiled: Callable[..., Any] | None = torch.compile(fn) if enabled else None
-        self.first_call_s: float | None = (
-            None  # wall time of the first call: compiling (or loading the cache) + one run
-        )
+        self.first_call_s: float | None = None  # wall time of the first call: compiling (or loading the cache) + one run
 
     @property
     def active(self) -> bool:

@@ -17,12 +17,11 @@ and, unlike a zero-gradient mask, Adam's momentum can no longer move their weigh
 The deviations from the published code (github mahmoudakl/dsrl, src/dqn_agent.py) are listed
 in docs/DQN.md.
 """
-
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -56,27 +55,16 @@ def build_q_network(settings: DQNSettings, members: Sequence[DQNMember]) -> nn.M
 
     With one member this is also the network a member's checkpoint loads into.
     """
-    sizes = [
-        encoded_size(BatchedCartPole.observation_size, settings.encoding),
-        *settings.hidden,
-        BatchedCartPole.num_actions,
-    ]
+    sizes = [encoded_size(BatchedCartPole.observation_size, settings.encoding), *settings.hidden,
+             BatchedCartPole.num_actions]
     seeds = [m.seed for m in members]
     dtype = MATMUL_DTYPES[settings.matmul_dtype]
     if settings.network == "ann":
         return PopulationMLP(sizes, seeds, matmul_dtype=dtype)
     if any(m.membrane is None for m in members):
         raise ValueError("every member of a spiking population needs a membrane")
-    return SpikingNetwork(
-        sizes,
-        [m.membrane for m in members],
-        seeds,
-        settings.sim_time,
-        settings.timing,
-        readout="leaky",
-        weight_scale=settings.weight_scale,
-        matmul_dtype=dtype,
-    )
+    return SpikingNetwork(sizes, [m.membrane for m in members], seeds, settings.sim_time, settings.timing,
+                          readout="leaky", weight_scale=settings.weight_scale, matmul_dtype=dtype)
 
 
 def q_forward(net: nn.Module, tensors: dict[str, torch.Tensor], x: torch.Tensor, record: str | None = None):
@@ -220,9 +208,7 @@ class WorkingSet:
             buffers = {n: b.index_select(0, rows) for n, b in self.buffers.items()}
             target = {n: t.index_select(0, rows) for n, t in self.target.items()}
             part = {k: v.index_select(0, rows) for k, v in batch.items()}
-            chunk_losses = self.loss_fn(
-                self.net, {**leaves, **buffers}, {**target, **buffers}, part, s.gamma, s.encoding
-            )
+            chunk_losses = self.loss_fn(self.net, {**leaves, **buffers}, {**target, **buffers}, part, s.gamma, s.encoding)
             (chunk_losses * weight).sum().backward()
             for n, leaf in leaves.items():
                 grads[n].index_add_(0, rows, leaf.grad)
@@ -277,14 +263,8 @@ class DQNPopulation:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         P = len(members)
         self.env = make_cartpole(s.env_id, [m.seed for m in members])
-        self.replay = PopulationReplay(
-            member_seeds(members, REPLAY_STREAM),
-            s.replay_size,
-            self.env.observation_size,
-            0,
-            action_dtype=torch.long,
-            device=self.device,
-        )
+        self.replay = PopulationReplay(member_seeds(members, REPLAY_STREAM), s.replay_size,
+                                       self.env.observation_size, 0, action_dtype=torch.long, device=self.device)
         self.streams = ExplorationStreams([m.seed for m in members])
         pays = P * s.episodes >= AUTO_COMPILE_MEMBER_EPISODES
         compile_, self.compile_notice = compiling.decide(s.compile, pays, self.device)
@@ -322,14 +302,8 @@ class DQNPopulation:
         actions = np.where(u > self.epsilon[rows], greedy.cpu().numpy(), explore)
         out = self.env.step(actions, rows)
         done_flag = out.terminated | out.truncated if s.truncation_as_terminal else out.terminated
-        self.replay.add(
-            torch.from_numpy(self.obs[rows]),
-            torch.from_numpy(actions),
-            torch.from_numpy(out.reward),
-            torch.from_numpy(out.next_obs),
-            torch.from_numpy(done_flag),
-            members=rows,
-        )
+        self.replay.add(torch.from_numpy(self.obs[rows]), torch.from_numpy(actions), torch.from_numpy(out.reward),
+                        torch.from_numpy(out.next_obs), torch.from_numpy(done_flag), members=rows)
         self.obs[rows] = out.obs
         self.episode_return[rows] += out.reward
         self.epsilon[rows] = np.maximum(s.eps_end, self.epsilon[rows] * s.eps_decay)
@@ -340,9 +314,7 @@ class DQNPopulation:
             healthy = work.update(self.replay.sample(s.batch_size, rows))
             self.updates[rows] += 1
             for pos in np.flatnonzero(~healthy):
-                leaving[int(pos)] = (
-                    f"loss or weights became NaN/inf at update {self.updates[rows[pos]]} (env step {step})"
-                )
+                leaving[int(pos)] = f"loss or weights became NaN/inf at update {self.updates[rows[pos]]} (env step {step})"
             if step % s.target_every == 0:
                 work.copy_target()
 
@@ -377,21 +349,10 @@ class DQNPopulation:
             self.done_episodes += self.settings.episodes - len(self.returns[m])
         best = self.best[m]
         self.results[m] = _result(
-            self.settings,
-            self.members[m],
-            len(self.members),
-            self.returns[m],
-            error,
-            self.env.reward_threshold,
-            None if error else self.work.member_state(pos),
-            None if error or best is None else best,
-            self.spike_totals[m],
-            self.step_count,
-            int(self.updates[m]),
-            float(self.epsilon[m]),
-            time.perf_counter() - self.start,
-            compiled=self.work.compiled,
-            compile_s=self.work.compile_s,
+            self.settings, self.members[m], len(self.members), self.returns[m], error, self.env.reward_threshold,
+            None if error else self.work.member_state(pos), None if error or best is None else best,
+            self.spike_totals[m], self.step_count, int(self.updates[m]), float(self.epsilon[m]),
+            time.perf_counter() - self.start, compiled=self.work.compiled, compile_s=self.work.compile_s,
         )
 
 
@@ -446,20 +407,11 @@ def _result(
         wall_time_s=wall_time,
         env_steps=env_steps,
         extra={
-            "network": s.network,
-            "env_id": s.env_id,
-            "seed": member.seed,
+            "network": s.network, "env_id": s.env_id, "seed": member.seed,
             "membrane": asdict(member.membrane) if member.membrane is not None else None,
-            "sim_time": s.sim_time,
-            "encoding": s.encoding,
-            "timing": s.timing,
-            "matmul_dtype": s.matmul_dtype,
-            "compile": s.compile,
-            "compiled": compiled,
-            "compile_s": compile_s,
-            "population_size": population,
-            "updates": updates,
-            "final_epsilon": epsilon,
+            "sim_time": s.sim_time, "encoding": s.encoding, "timing": s.timing,
+            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": compiled, "compile_s": compile_s, "population_size": population,
+            "updates": updates, "final_epsilon": epsilon,
             "best_checkpoint_episode": best[1] if best is not None else None,
         },
         checkpoint=state_dict_bytes(state) if state is not None else None,  # the final weights

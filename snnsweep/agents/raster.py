@@ -10,7 +10,6 @@ construction (see docs/ARCHITECTURE.md), so only the T-1 updates are stored.
 
 Numpy only: the dashboards import it without torch.
 """
-
 from __future__ import annotations
 
 import io

@@ -3,10 +3,9 @@
 Each member writes only its own slot and samples with its own random stream, so a member's
 minibatches do not depend on which other members share the population.
 """
-
 from __future__ import annotations
 
-from collections.abc import Sequence
+from typing import Sequence
 
 import numpy as np
 import torch

@@ -6,7 +6,6 @@ any artifacts, and results.json (settings, per-member parameters, metrics and le
 It is written to a temporary sibling first and renamed into place, so a failed or interrupted
 run leaves nothing half-written.
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -16,10 +15,9 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator, Sequence
-from datetime import UTC, datetime
+from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterator, Sequence
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -32,7 +30,7 @@ from snnsweep.params import PARAMETERS
 
 def default_run_dir(root: str | Path = "runs") -> Path:
     """runs/<UTC timestamp>, e.g. runs/20261214-190312."""
-    return Path(root) / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return Path(root) / datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
 
 
 def check_run_dir(out: Path) -> Path:
@@ -45,14 +43,8 @@ def check_run_dir(out: Path) -> Path:
 @contextlib.contextmanager
 def training_progress(description: str, console: Console | None = None) -> Iterator[Callable[[int, int], None]]:
     """A rich progress bar; yields the `progress(done, total)` callback the agents call."""
-    columns = (
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-    )
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("ETA"), TimeRemainingColumn())
     with Progress(*columns, console=console, transient=False) as bar:
         task = bar.add_task(description, total=None)
 
@@ -65,15 +57,8 @@ def training_progress(description: str, console: Console | None = None) -> Itera
 def summary_table(title: str, labels: Sequence[str], results: Sequence[MemberResult]) -> Table:
     """One row per member: metric, solved, episodes to solve, firing rates, wall time (and the error if failed)."""
     table = Table(title=title)
-    for name, justify in (
-        ("member", "left"),
-        ("status", "left"),
-        ("metric", "right"),
-        ("solved", "center"),
-        ("episodes to solve", "right"),
-        ("firing rates", "right"),
-        ("wall time", "right"),
-    ):
+    for name, justify in (("member", "left"), ("status", "left"), ("metric", "right"), ("solved", "center"),
+                          ("episodes to solve", "right"), ("firing rates", "right"), ("wall time", "right")):
         table.add_column(name, justify=justify)  # type: ignore[arg-type]
     for label, r in zip(labels, results, strict=True):
         table.add_row(
@@ -103,10 +88,8 @@ def write_run(
         entries = []
         for i, (info, r) in enumerate(zip(members, results, strict=True)):
             stem = f"member-{i:03d}-seed-{info.get('seed', i)}"
-            entry: dict[str, Any] = {
-                **info,
-                **{k: v for k, v in dataclasses.asdict(r).items() if k not in ("checkpoint", "artifacts")},
-            }
+            entry: dict[str, Any] = {**info, **{k: v for k, v in dataclasses.asdict(r).items()
+                                                 if k not in ("checkpoint", "artifacts")}}
             entry["checkpoint"] = entry["checkpoint_sha256"] = None
             if r.checkpoint is not None:
                 entry["checkpoint"] = f"{stem}.pt"
@@ -119,7 +102,7 @@ def write_run(
             entries.append(entry)
         document = {
             "command": command,
-            "created": datetime.now(UTC).isoformat(timespec="seconds"),
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "settings": dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else settings,
             "members": entries,
         }

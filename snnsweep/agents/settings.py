@@ -2,7 +2,6 @@
 (snnsweep.spec) before anything is trained, and the agents (snnsweep.agents.dqn, snnsweep.agents.td3)
 import them from here. Every number is checked against snnsweep.params.AGENT, the one range table.
 """
-
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -51,11 +50,8 @@ class DQNSettings:
         checks = [
             (self.env_id in CARTPOLE_SPECS, f"env_id must be one of {', '.join(CARTPOLE_SPECS)}, got {self.env_id!r}"),
             (self.network in NETWORKS, f"network must be one of {', '.join(NETWORKS)}, got {self.network!r}"),
-            (
-                self.matmul_dtype in MATMUL_DTYPE_NAMES,
-                f"matmul_dtype must be one of {', '.join(MATMUL_DTYPE_NAMES)}, got {self.matmul_dtype!r}",
-            ),
-            (compiling.is_mode(self.compile), f'compile must be true, false or "auto", got {self.compile!r}'),
+            (self.matmul_dtype in MATMUL_DTYPE_NAMES, f"matmul_dtype must be one of {', '.join(MATMUL_DTYPE_NAMES)}, got {self.matmul_dtype!r}"),
+            (compiling.is_mode(self.compile), f"compile must be true, false or \"auto\", got {self.compile!r}"),
         ]
         for ok, message in checks:
             if not ok:

@@ -16,7 +16,6 @@ trajectory does not depend on which other members share its population (a test c
 Differences from the published code (github mahmoudakl/dsrl) are listed in docs/TD3.md; we
 follow Fujimoto et al. wherever they differ.
 """
-
 from __future__ import annotations
 
 import copy
@@ -91,9 +90,7 @@ def available_memory_bytes() -> int:
     return 1 << 62
 
 
-def check_replay_memory(
-    settings: TD3Settings, num_members: int, obs_dim: int | None = None, act_dim: int | None = None
-) -> int:
+def check_replay_memory(settings: TD3Settings, num_members: int, obs_dim: int | None = None, act_dim: int | None = None) -> int:
     """Replay capacity per member; UserError (naming --replay-size) when the buffers would not fit in memory."""
     if obs_dim is None or act_dim is None:
         import gymnasium as gym
@@ -145,8 +142,7 @@ class PopulationActor(nn.Module):
         hidden = list(settings.hidden)
         self.ann = (
             PopulationMLP([obs_dim, *hidden, act_dim], [seeds[i] for i in self.ann_rows], "tanh", dtype)
-            if self.ann_rows
-            else None
+            if self.ann_rows else None
         )
         self.snn = (
             SpikingNetwork(
@@ -159,8 +155,7 @@ class PopulationActor(nn.Module):
                 weight_scale=settings.weight_scale,
                 matmul_dtype=dtype,
             )
-            if self.snn_rows
-            else None
+            if self.snn_rows else None
         )
         # rows of cat([ann out, snn out]) back in member order
         order = self.ann_rows + self.snn_rows
@@ -248,9 +243,7 @@ class TD3Population:
         # fused Adam: one kernel per parameter instead of a dozen elementwise passes (same arithmetic)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=s.actor_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=s.critic_lr, fused=True)
-        self.replay = PopulationReplay(
-            [stream_seed(x, STREAM_REPLAY) for x in seeds], capacity, obs_dim, act_dim, device=dev
-        )
+        self.replay = PopulationReplay([stream_seed(x, STREAM_REPLAY) for x in seeds], capacity, obs_dim, act_dim, device=dev)
         self.normaliser = ObsNormaliser(P, self.env.obs_high, device=dev)
         self.explore_rngs = [np.random.default_rng(stream_seed(x, STREAM_EXPLORE)) for x in seeds]
         self.smooth_gens = [torch.Generator().manual_seed(stream_seed(x, STREAM_SMOOTH)) for x in seeds]
@@ -296,14 +289,7 @@ class TD3Population:
         dev = self.device
         t = lambda a: torch.as_tensor(a, device=dev)  # noqa: E731
         # raw observations in the buffer; the TRUE next observation, and terminated only (not truncated)
-        self.replay.add(
-            t(obs[rows]),
-            t(actions[rows]),
-            t(out.reward),
-            t(out.next_obs),
-            t(out.terminated.astype(np.float32)),
-            members=rows,
-        )
+        self.replay.add(t(obs[rows]), t(actions[rows]), t(out.reward), t(out.next_obs), t(out.terminated.astype(np.float32)), members=rows)
         r = t(rows)
         self.normaliser.update(t(out.next_obs), r)
         self.normaliser.update(t(out.obs), r)
@@ -375,9 +361,7 @@ class TD3Population:
 
     def _check_finite(self, losses: torch.Tensor, what: str) -> None:
         for m in np.flatnonzero(self.active & ~np.isfinite(losses.numpy())):
-            self.fail(
-                int(m), f"{what} became non-finite at env step {self.env_steps} (critic update {self.critic_updates})"
-            )
+            self.fail(int(m), f"{what} became non-finite at env step {self.env_steps} (critic update {self.critic_updates})")
 
     # -- evaluation -----------------------------------------------------------------------
 
@@ -420,11 +404,8 @@ class TD3Population:
             record_raster = raster and start == 0
             while alive.any():
                 with torch.no_grad():
-                    a, rec = self.actor(
-                        torch.as_tensor(obs, device=self.device),
-                        obs_max,
-                        record=("raster" if record_raster else "counts") if snn_rows else None,
-                    )
+                    a, rec = self.actor(torch.as_tensor(obs, device=self.device), obs_max,
+                                        record=("raster" if record_raster else "counts") if snn_rows else None)
                 a = a.float().cpu().numpy()
                 if rec is not None:
                     counts = torch.stack(rec.counts, dim=-1).cpu().numpy()  # [P_snn, n, layers]
@@ -492,16 +473,9 @@ def load_actor(
         net: nn.Module = PopulationMLP([obs_dim, *settings.hidden, act_dim], [0], "tanh", dtype)
     else:
         membrane = membrane or default_membrane(settings.env, variant)
-        net = SpikingNetwork(
-            [encoded_size(obs_dim, settings.encoding), *settings.hidden, act_dim],
-            [membrane],
-            [0],
-            settings.sim_time,
-            timing=settings.timing,
-            readout="integrate",
-            weight_scale=settings.weight_scale,
-            matmul_dtype=dtype,
-        )
+        net = SpikingNetwork([encoded_size(obs_dim, settings.encoding), *settings.hidden, act_dim], [membrane], [0],
+                             settings.sim_time, timing=settings.timing, readout="integrate",
+                             weight_scale=settings.weight_scale, matmul_dtype=dtype)
     net.load_state_dict(state)
     return net, obs_max
 
@@ -532,10 +506,7 @@ def train_population(
             if s.eval_every and pop.env_steps % s.eval_every == 0 and pop.env_steps < s.steps:
                 pop.periodic_eval()
                 if on_eval is not None:
-                    on_eval(
-                        pop.env_steps,
-                        [c[-1][1] if pop.active[p] and c else float("nan") for p, c in enumerate(pop.eval_curve)],
-                    )
+                    on_eval(pop.env_steps, [c[-1][1] if pop.active[p] and c else float("nan") for p, c in enumerate(pop.eval_curve)])
             if progress is not None and (pop.env_steps % s.progress_every == 0 or pop.env_steps == s.steps):
                 progress(pop.env_steps, s.steps)
             if not pop.active.any():
@@ -548,15 +519,8 @@ def train_population(
             returns = pop.episode_returns[p]
             train_metric, _, to_solve = paper_metrics(returns, threshold)
             if not pop.active[p]:
-                results.append(
-                    MemberResult(
-                        status="failed",
-                        error=pop.errors[p],
-                        episode_returns=returns,
-                        wall_time_s=wall,
-                        env_steps=pop.env_steps,
-                    )
-                )
+                results.append(MemberResult(status="failed", error=pop.errors[p], episode_returns=returns,
+                                            wall_time_s=wall, env_steps=pop.env_steps))
                 continue
             ev = final["returns"][p]
             mean = float(ev.mean())
@@ -565,33 +529,29 @@ def train_population(
             if p in final["rasters"]:
                 artifacts["raster.npz"] = raster_npz(final["rasters"][p], s.sim_time)
             membrane = pop.membranes[p]
-            results.append(
-                MemberResult(
-                    status="completed",
-                    episode_returns=returns,
-                    metric=mean,
-                    solved=bool(threshold is not None and mean >= threshold),
-                    episodes_to_solve=to_solve,
-                    firing_rates=[] if m.variant == "ann" else [float(r) for r in rates],
-                    wall_time_s=wall,
-                    env_steps=pop.env_steps,
-                    extra={
-                        "variant": m.variant,
-                        "env": s.env,
-                        "membrane": None
-                        if membrane is None
-                        else [membrane.alpha, membrane.beta, membrane.threshold, membrane.sigma],
-                        "eval_curve": pop.eval_curve[p],
-                        "final_eval_mean": mean,
-                        "final_eval_std": float(ev.std()),
-                        "final_eval_returns": [float(r) for r in ev],
-                        "train_metric": train_metric,
-                        "critic_updates": pop.critic_updates,
-                    },
-                    checkpoint=state_dict_bytes(pop.actor_checkpoint(p)),
-                    artifacts=artifacts,
-                )
-            )
+            results.append(MemberResult(
+                status="completed",
+                episode_returns=returns,
+                metric=mean,
+                solved=bool(threshold is not None and mean >= threshold),
+                episodes_to_solve=to_solve,
+                firing_rates=[] if m.variant == "ann" else [float(r) for r in rates],
+                wall_time_s=wall,
+                env_steps=pop.env_steps,
+                extra={
+                    "variant": m.variant,
+                    "env": s.env,
+                    "membrane": None if membrane is None else [membrane.alpha, membrane.beta, membrane.threshold, membrane.sigma],
+                    "eval_curve": pop.eval_curve[p],
+                    "final_eval_mean": mean,
+                    "final_eval_std": float(ev.std()),
+                    "final_eval_returns": [float(r) for r in ev],
+                    "train_metric": train_metric,
+                    "critic_updates": pop.critic_updates,
+                },
+                checkpoint=state_dict_bytes(pop.actor_checkpoint(p)),
+                artifacts=artifacts,
+            ))
         return results
     finally:
         pop.close()

@@ -4,24 +4,18 @@ Builds the members (variants x seeds), checks the options before anything is tra
 `train_population` with a progress bar and writes the run folder (checkpoints, rasters,
 results.json) through `snnsweep.agents.run_folder`.
 """
-
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from pathlib import Path
+from typing import Sequence
 
 import torch
 from rich.console import Console
 
 from snnsweep.agents.run_folder import check_run_dir, default_run_dir, summary_table, training_progress, write_run
 from snnsweep.agents.td3 import (
-    VARIANTS,
-    TD3Member,
-    TD3Settings,
-    check_replay_memory,
-    default_membrane,
-    train_population,
+    VARIANTS, TD3Member, TD3Settings, check_replay_memory, default_membrane, train_population,
 )
 from snnsweep.errors import UserError
 from snnsweep.params import AGENT, PARAMETERS, require
@@ -37,12 +31,8 @@ def parse_variants(text: str) -> list[str]:
 
 
 def build_members(
-    env: str,
-    variants: Sequence[str],
-    seeds: int,
-    alpha: float | None = None,
-    beta: float | None = None,
-    threshold: float | None = None,
+    env: str, variants: Sequence[str], seeds: int,
+    alpha: float | None = None, beta: float | None = None, threshold: float | None = None,
 ) -> list[TD3Member]:
     """variants x seeds 0..seeds-1; spiking members get Table 2's membrane with the given overrides."""
     if seeds < 1:
@@ -88,16 +78,9 @@ def run_training(
     console = console or Console()
     PARAMETERS["timing"].require(timing, "--timing", UserError)
     require("--eval-every", eval_every, AGENT["td3"]["eval_every"], error=UserError)  # >= 0 (0: none)
-    settings = TD3Settings(
-        env=env,
-        steps=steps,
-        timing=timing,
-        sim_time=sim_time,
-        replay_size=replay_size,
-        eval_every=eval_every,
-        final_eval_episodes=final_eval_episodes,
-        matmul_dtype="bfloat16" if bf16 else "float32",
-    )
+    settings = TD3Settings(env=env, steps=steps, timing=timing, sim_time=sim_time, replay_size=replay_size,
+                           eval_every=eval_every, final_eval_episodes=final_eval_episodes,
+                           matmul_dtype="bfloat16" if bf16 else "float32")
     members = build_members(settings.env, parse_variants(variants), seeds, alpha, beta, threshold)
     check_replay_memory(settings, len(members))
     out = check_run_dir(out or default_run_dir())
@@ -108,21 +91,10 @@ def run_training(
     with training_progress(f"TD3 {settings.env}: {len(members)} members", console) as progress:
         results = train_population(settings, members, progress=progress, device=dev)
     labels = [f"{m.variant} seed {m.seed}" for m in members]
-    console.print(
-        summary_table(
-            f"TD3 {settings.env} (metric: mean return over {settings.final_eval_episodes} evaluation episodes)",
-            labels,
-            results,
-        )
-    )
-    info = [
-        {
-            "variant": m.variant,
-            "seed": m.seed,
-            "membrane": None if m.membrane is None else dataclasses.asdict(m.membrane),
-        }
-        for m in members
-    ]
+    console.print(summary_table(f"TD3 {settings.env} (metric: mean return over {settings.final_eval_episodes} "
+                                f"evaluation episodes)", labels, results))
+    info = [{"variant": m.variant, "seed": m.seed,
+             "membrane": None if m.membrane is None else dataclasses.asdict(m.membrane)} for m in members]
     write_run(out, command, settings, info, results)
     console.print(f"run written to {out}")
     return out

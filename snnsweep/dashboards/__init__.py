@@ -8,7 +8,6 @@ functions of the trials frame of `snnsweep.results.load_trials`: grid.py (Sectio
 (Section 4), study.py, optuna_figs.py, emulator.py; the numbers behind the tables live in stats.py;
 text.py prints `snnsweep results`.
 """
-
 from snnsweep.dashboards.images import write_figure
 from snnsweep.dashboards.serve import serve
 from snnsweep.dashboards.site import render_index, render_sweep

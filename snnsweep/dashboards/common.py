@@ -1,5 +1,4 @@
 """Figures every kind of sweep uses: per-trial hover text and the Pareto-front scatter."""
-
 from __future__ import annotations
 
 import numpy as np
@@ -8,19 +7,10 @@ import plotly.graph_objects as go
 
 from snnsweep.dashboards import stats, style
 
-PARAM_FIELDS = [
-    ("trial", "trial_id", "{}"),
-    ("env", "env_id", "{}"),
-    ("variant", "variant", "{}"),
-    ("T", "sim_time", "{:g}"),
-    ("encoding", "encoding", "{}"),
-    ("α", "alpha", "{:g}"),
-    ("β", "beta", "{:g}"),
-    ("θ", "threshold", "{:g}"),
-    ("σ", "sigma", "{:g}"),
-    ("timing", "timing", "{}"),
-    ("seed", "seed", "{}"),
-]
+PARAM_FIELDS = [("trial", "trial_id", "{}"), ("env", "env_id", "{}"), ("variant", "variant", "{}"),
+                ("T", "sim_time", "{:g}"), ("encoding", "encoding", "{}"), ("α", "alpha", "{:g}"),
+                ("β", "beta", "{:g}"), ("θ", "threshold", "{:g}"), ("σ", "sigma", "{:g}"),
+                ("timing", "timing", "{}"), ("seed", "seed", "{}")]
 
 
 def param_hover(df: pd.DataFrame) -> list[str]:
@@ -33,17 +23,8 @@ def param_hover(df: pd.DataFrame) -> list[str]:
     return out
 
 
-def pareto_figure(
-    df: pd.DataFrame,
-    maximise: str,
-    minimise: str,
-    *,
-    x_title: str,
-    y_title: str,
-    title: str,
-    y_scale: float = 1.0,
-    log_y: bool = False,
-) -> go.Figure | None:
+def pareto_figure(df: pd.DataFrame, maximise: str, minimise: str, *, x_title: str, y_title: str, title: str,
+                  y_scale: float = 1.0, log_y: bool = False) -> go.Figure | None:
     """Every trial as a point (x: `maximise`, y: `minimise`), the non-dominated ones joined as the front."""
     d = df[df[maximise].notna() & df[minimise].notna()].copy()
     if d.empty:
@@ -52,30 +33,14 @@ def pareto_figure(
     front = stats.pareto_mask(d[maximise], d["_y"])
     hover = np.array(param_hover(d), dtype=object)
     fig = go.Figure()
-    fig.add_trace(
-        go.Scatter(
-            x=d.loc[~front, maximise],
-            y=d.loc[~front, "_y"],
-            mode="markers",
-            name="dominated",
-            marker={"color": "#9aa3b5", "size": 7},
-            text=hover[~front],
-            hovertemplate="%{text}<br>x: %{x:.4g}<br>y: %{y:.4g}<extra>dominated</extra>",
-        )
-    )
+    fig.add_trace(go.Scatter(x=d.loc[~front, maximise], y=d.loc[~front, "_y"], mode="markers", name="dominated",
+                             marker={"color": "#9aa3b5", "size": 7}, text=hover[~front],
+                             hovertemplate="%{text}<br>x: %{x:.4g}<br>y: %{y:.4g}<extra>dominated</extra>"))
     f = d[front].sort_values(maximise)
-    fig.add_trace(
-        go.Scatter(
-            x=f[maximise],
-            y=f["_y"],
-            mode="lines+markers",
-            name="Pareto front",
-            marker={"color": "#ef553b", "size": 10},
-            line={"dash": "dot"},
-            text=np.array(param_hover(f), dtype=object),
-            hovertemplate="%{text}<br>x: %{x:.4g}<br>y: %{y:.4g}<extra>Pareto front</extra>",
-        )
-    )
+    fig.add_trace(go.Scatter(x=f[maximise], y=f["_y"], mode="lines+markers", name="Pareto front",
+                             marker={"color": "#ef553b", "size": 10}, line={"dash": "dot"},
+                             text=np.array(param_hover(f), dtype=object),
+                             hovertemplate="%{text}<br>x: %{x:.4g}<br>y: %{y:.4g}<extra>Pareto front</extra>"))
     fig.update_xaxes(title_text=x_title)
     fig.update_yaxes(title_text=y_title, type="log" if log_y else "linear")
     return style.finish(fig, title)

@@ -6,11 +6,10 @@ parameter combinations against simulation time. Table 1: percentage of combinati
 solve the task. Plus heatmaps of the metric, learning speed and firing rate, and the best
 configurations. Each builder is a pure function of a trials frame; None means nothing to show.
 """
-
 from __future__ import annotations
 
 from collections import namedtuple
-from collections.abc import Sequence
+from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -32,10 +31,8 @@ def encodings_of(trials: pd.DataFrame) -> list[str]:
 
 def series_order(labels) -> list[str]:
     """Series labels with the one-neuron encoding first, as in the paper's tables."""
-
     def key(s: str):
         return next((i for i, e in enumerate(ENCODINGS) if s.startswith(e)), len(ENCODINGS)), s
-
     return sorted(labels, key=key)
 
 
@@ -46,21 +43,8 @@ def _fmt(v, digits: int = 3) -> str:
 
 
 # what a cell's hover needs of a trial (also the columns read from the frame)
-_Row = namedtuple(
-    "_Row",
-    [
-        "threshold",
-        "alpha",
-        "sim_time",
-        "encoding",
-        "status",
-        "metric",
-        "solved",
-        "episodes_to_solve",
-        "firing_rate_l1",
-        "firing_rate_l2",
-    ],
-)
+_Row = namedtuple("_Row", ["threshold", "alpha", "sim_time", "encoding", "status", "metric", "solved",
+                           "episodes_to_solve", "firing_rate_l1", "firing_rate_l2"])
 
 
 def cell_hover(trials: pd.DataFrame, decays, thresholds) -> np.ndarray:
@@ -77,12 +61,9 @@ def cell_hover(trials: pd.DataFrame, decays, thresholds) -> np.ndarray:
         done = [r for r in rows if pd.notna(r.metric)]
         solved = sum(1 for r in done if r.solved is True)
         ets = [int(r.episodes_to_solve) for r in done if pd.notna(r.episodes_to_solve)]
-        lines = [
-            f"α = β = {a:g}, θ = {th:g}",
-            f"T = {int(rows[0].sim_time)}, {rows[0].encoding}",
-            f"reward (max 100-ep. avg): {_fmt(_mean(r.metric for r in done), 4)}",
-            f"solved: {solved}/{len(done)} seed(s)" + (f", first at episode {min(ets)}" if ets else ""),
-        ]
+        lines = [f"α = β = {a:g}, θ = {th:g}", f"T = {int(rows[0].sim_time)}, {rows[0].encoding}",
+                 f"reward (max 100-ep. avg): {_fmt(_mean(r.metric for r in done), 4)}",
+                 f"solved: {solved}/{len(done)} seed(s)" + (f", first at episode {min(ets)}" if ets else "")]
         f1, f2 = _mean(r.firing_rate_l1 for r in done), _mean(r.firing_rate_l2 for r in done)
         if f1 is not None or f2 is not None:
             lines.append(f"firing rate L1/L2: {_fmt(_pct(f1), 3)}% / {_fmt(_pct(f2), 3)}%")
@@ -117,9 +98,7 @@ def _spans_a_plane(x: np.ndarray, y: np.ndarray) -> bool:
     return np.linalg.matrix_rank(np.stack([x - x[0], y - y[0]])) == 2
 
 
-def reward_surfaces(
-    trials: pd.DataFrame, title_suffix: str = "", solved_level: float | None = None
-) -> go.Figure | None:
+def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "", solved_level: float | None = None) -> go.Figure | None:
     """Fig. 3: per simulation time a surface z = metric(decay, threshold), one scene per encoding.
 
     All simulation times are traces of one figure and a slider shows one at a time: a browser
@@ -139,13 +118,8 @@ def reward_surfaces(
         zmin, zmax = min(zmin, solved_level), max(zmax, solved_level)
     if zmax == zmin:
         zmax = zmin + 1.0
-    fig = make_subplots(
-        rows=1,
-        cols=len(encs),
-        specs=[[{"type": "scene"}] * len(encs)],
-        subplot_titles=[ENCODING_TITLES.get(e, e) for e in encs],
-        horizontal_spacing=0.02,
-    )
+    fig = make_subplots(rows=1, cols=len(encs), specs=[[{"type": "scene"}] * len(encs)],
+                        subplot_titles=[ENCODING_TITLES.get(e, e) for e in encs], horizontal_spacing=0.02)
     owner = []  # sim time of each trace, for the slider
 
     def add(trace, t: int, col: int) -> None:
@@ -173,126 +147,56 @@ def reward_surfaces(
             x, y, zz = xx.ravel()[has], yy.ravel()[has], z.ravel()[has]
             common = dict(visible=(j == 0), hovertemplate="%{text}<extra></extra>")
             if has.all() and decays.size >= 2 and thresholds.size >= 2:
-                add(
-                    go.Surface(x=decays, y=thresholds, z=z, text=text, name=name, coloraxis="coloraxis", **common),
-                    t,
-                    i + 1,
-                )
+                add(go.Surface(x=decays, y=thresholds, z=z, text=text, name=name, coloraxis="coloraxis", **common),
+                    t, i + 1)
             elif _spans_a_plane(x, y):
-                add(
-                    go.Mesh3d(
-                        x=x,
-                        y=y,
-                        z=zz,
-                        intensity=zz,
-                        text=text.ravel()[has],
-                        name=name,
-                        delaunayaxis="z",
-                        coloraxis="coloraxis",
-                        flatshading=False,
-                        **common,
-                    ),
-                    t,
-                    i + 1,
-                )
+                add(go.Mesh3d(x=x, y=y, z=zz, intensity=zz, text=text.ravel()[has], name=name, delaunayaxis="z",
+                              coloraxis="coloraxis", flatshading=False, **common), t, i + 1)
             # the measured points on top: they carry the hover of a one-dimensional slice
-            add(
-                go.Scatter3d(
-                    x=x,
-                    y=y,
-                    z=zz,
-                    text=text.ravel()[has],
-                    mode="markers",
-                    name=f"{name} points",
-                    showlegend=False,
-                    marker={
-                        "size": 3.5,
-                        "color": zz,
-                        "coloraxis": "coloraxis",
-                        "line": {"width": 0.5, "color": "#1d2433"},
-                    },
-                    **common,
-                ),
-                t,
-                i + 1,
-            )
+            add(go.Scatter3d(x=x, y=y, z=zz, text=text.ravel()[has], mode="markers", name=f"{name} points",
+                             showlegend=False, marker={"size": 3.5, "color": zz, "coloraxis": "coloraxis",
+                                                       "line": {"width": 0.5, "color": "#1d2433"}}, **common),
+                t, i + 1)
             state = stats.cell_states(sl, decays, thresholds).ravel()
             for kind, (symbol, colour, label) in STATE_MARKERS.items():
                 at = state == kind
                 if at.any():
-                    add(
-                        go.Scatter3d(
-                            x=xx.ravel()[at],
-                            y=yy.ravel()[at],
-                            z=np.full(int(at.sum()), zmin),
-                            text=text.ravel()[at],
-                            mode="markers",
-                            name=label,
-                            legendgroup=kind,
-                            showlegend=first(kind),
-                            marker={"size": 7, "symbol": symbol, "color": colour},
-                            **common,
-                        ),
-                        t,
-                        i + 1,
-                    )
+                    add(go.Scatter3d(x=xx.ravel()[at], y=yy.ravel()[at], z=np.full(int(at.sum()), zmin),
+                                     text=text.ravel()[at], mode="markers", name=label, legendgroup=kind,
+                                     showlegend=first(kind), marker={"size": 7, "symbol": symbol, "color": colour},
+                                     **common), t, i + 1)
             if solved_level is not None and decays.size >= 2 and thresholds.size >= 2:
-                add(
-                    go.Surface(
-                        x=[decays[0], decays[-1]],
-                        y=[thresholds[0], thresholds[-1]],
-                        z=[[solved_level] * 2] * 2,
-                        name=f"solved level (reward {solved_level:g})",
-                        colorscale=[[0, "#ef553b"], [1, "#ef553b"]],
-                        showscale=False,
-                        opacity=0.25,
-                        hoverinfo="skip",
-                        legendgroup="solved",
-                        showlegend=first("solved"),
-                        visible=(j == 0),
-                    ),
-                    t,
-                    i + 1,
-                )
+                add(go.Surface(x=[decays[0], decays[-1]], y=[thresholds[0], thresholds[-1]],
+                               z=[[solved_level] * 2] * 2, name=f"solved level (reward {solved_level:g})",
+                               colorscale=[[0, "#ef553b"], [1, "#ef553b"]], showscale=False, opacity=0.25,
+                               hoverinfo="skip", legendgroup="solved", showlegend=first("solved"),
+                               visible=(j == 0)), t, i + 1)
     steps = [
-        {
-            "label": f"T={t}",
-            "method": "update",
-            "args": [{"visible": [o == t for o in owner]}, {"title.text": _surface_title(t, title_suffix)}],
-        }
+        {"label": f"T={t}", "method": "update",
+         "args": [{"visible": [o == t for o in owner]}, {"title.text": _surface_title(t, title_suffix)}]}
         for t in times
     ]
-    axis = {
-        "xaxis_title": style.DECAY,
-        "yaxis_title": style.THRESHOLD,
-        "zaxis_title": "reward",
-        "zaxis_range": [zmin, zmax],
-        "camera": {"eye": {"x": -1.6, "y": -1.6, "z": 1.0}},
-    }
+    axis = {"xaxis_title": style.DECAY, "yaxis_title": style.THRESHOLD, "zaxis_title": "reward",
+            "zaxis_range": [zmin, zmax], "camera": {"eye": {"x": -1.6, "y": -1.6, "z": 1.0}}}
     for i in range(len(encs)):
         fig.update_layout({f"scene{i + 1 if i else ''}": axis})
     fig.update_layout(
-        coloraxis={
-            "colorscale": style.COLOURSCALE,
-            "cmin": zmin,
-            "cmax": zmax,
-            "colorbar": {"title": {"text": "reward"}, "len": 0.75},
-        },
-        sliders=[{"active": 0, "steps": steps, "currentvalue": {"prefix": "simulation time: "}, "pad": {"t": 10}}],
+        coloraxis={"colorscale": style.COLOURSCALE, "cmin": zmin, "cmax": zmax,
+                   "colorbar": {"title": {"text": "reward"}, "len": 0.75}},
+        sliders=[{"active": 0, "steps": steps, "currentvalue": {"prefix": "simulation time: "},
+                  "pad": {"t": 10}}],
         legend={"orientation": "h", "x": 0, "y": -0.02, "yanchor": "top"},
     )
-    return style.finish(
-        fig, _surface_title(times[0], title_suffix), height=660, margin={"l": 10, "r": 10, "t": 80, "b": 40}
-    )
+    return style.finish(fig, _surface_title(times[0], title_suffix), height=660,
+                        margin={"l": 10, "r": 10, "t": 80, "b": 40})
 
 
 def _surface_title(t: int, suffix: str) -> str:
     return f"Fig. 3 · reward over decay and threshold, T = {t}{suffix}"
 
 
-def mean_reward_vs_sim_time(
-    trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",), title_suffix: str = ""
-) -> go.Figure | None:
+def mean_reward_vs_sim_time(trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",),
+                            title_suffix: str = "") -> go.Figure | None:
     """Fig. 4: mean metric over all parameter combinations per simulation time, a line per series."""
     m = stats.mean_metric_by_sim_time(trials, series_cols)
     if m.empty:
@@ -300,26 +204,18 @@ def mean_reward_vs_sim_time(
     fig = go.Figure()
     for i, name in enumerate(series_order(m["series"].unique())):
         g = m[m["series"] == name]
-        fig.add_trace(
-            go.Scatter(
-                x=g["sim_time"],
-                y=g["mean"],
-                name=name,
-                mode="lines+markers",
-                line={"color": style.colour(i)},
-                error_y={"type": "data", "array": g["std"].fillna(0), "visible": True, "thickness": 1},
-                customdata=np.stack([g["std"].fillna(0), g["n"]], axis=1),
-                hovertemplate=f"{name}<br>T = %{{x}}<br>mean reward %{{y:.2f}} ± %{{customdata[0]:.2f}} (std)"
-                "<br>over %{customdata[1]} combinations<extra></extra>",
-            )
-        )
+        fig.add_trace(go.Scatter(
+            x=g["sim_time"], y=g["mean"], name=name, mode="lines+markers",
+            line={"color": style.colour(i)},
+            error_y={"type": "data", "array": g["std"].fillna(0), "visible": True, "thickness": 1},
+            customdata=np.stack([g["std"].fillna(0), g["n"]], axis=1),
+            hovertemplate=f"{name}<br>T = %{{x}}<br>mean reward %{{y:.2f}} ± %{{customdata[0]:.2f}} (std)"
+                          "<br>over %{customdata[1]} combinations<extra></extra>",
+        ))
     fig.update_xaxes(title_text=style.SIM_TIME, dtick=1)
     fig.update_yaxes(title_text="mean " + style.METRIC)
-    return style.finish(
-        fig,
-        "Fig. 4 · mean reward over all parameter combinations vs simulation time" + title_suffix,
-        legend={"title": {"text": "encoding"}},
-    )
+    return style.finish(fig, "Fig. 4 · mean reward over all parameter combinations vs simulation time" + title_suffix,
+                        legend={"title": {"text": "encoding"}})
 
 
 def longest_run(trials: pd.DataFrame) -> int:
@@ -328,32 +224,22 @@ def longest_run(trials: pd.DataFrame) -> int:
 
 
 def no_metric_reason(trials: pd.DataFrame) -> str:
-    return (
-        f"no finished trial here has a metric: it is the best 100-episode average, and the longest run "
-        f"recorded {longest_run(trials)} episodes"
-    )
+    return (f"no finished trial here has a metric: it is the best 100-episode average, and the longest run "
+            f"recorded {longest_run(trials)} episodes")
 
 
 def crossing_cell(h: pd.Series, best: bool = False) -> Cell:
     """One Table 1 percentage, "n/a" (with the reason) where no trial of the cell could be judged."""
     if pd.isna(h["percent"]):
-        return Cell(
-            "n/a",
-            numeric=True,
-            title=f"{int(h['unmeasured'])} completed trial(s) without a metric (fewer than 100 episodes)",
-        )
+        return Cell("n/a", numeric=True, title=f"{int(h['unmeasured'])} completed trial(s) without a metric "
+                                                "(fewer than 100 episodes)")
     extra = f"; {int(h['unmeasured'])} without a metric left out" if h["unmeasured"] else ""
-    return Cell(
-        f"{h['percent']:.2f}%",
-        best=best,
-        numeric=True,
-        title=f"{int(h['solved'])} of {int(h['total'])} finished combinations solved{extra}",
-    )
+    return Cell(f"{h['percent']:.2f}%", best=best, numeric=True,
+                title=f"{int(h['solved'])} of {int(h['total'])} finished combinations solved{extra}")
 
 
-def crossing_table(
-    trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",), threshold: float | None = None
-) -> Table | None:
+def crossing_table(trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",),
+                   threshold: float | None = None) -> Table | None:
     """Table 1: % of finished combinations that solved the task, per simulation time; best per column bold."""
     c = stats.crossing_counts(trials, series_cols)
     if c.empty:
@@ -371,11 +257,10 @@ def crossing_table(
     na = f" n/a: {no_metric_reason(trials)}." if c["percent"].isna().any() else ""
     thr = f" (reward ≥ {threshold:g})" if threshold is not None else ""
     return Table(
-        ["simulation time"] + [f"{s} encoding" if s in ENCODINGS else s for s in series],
-        rows,
+        ["simulation time"] + [f"{s} encoding" if s in ENCODINGS else s for s in series], rows,
         caption=f"Table 1 · reward-threshold crossings{thr}: % of parameter combinations that solve the task",
         note="Bold: highest percentage per column. Failed trials count as not solved; pending and running ones "
-        f"are left out. Hover a cell for counts. {counts}.{na}",
+             f"are left out. Hover a cell for counts. {counts}.{na}",
     )
 
 
@@ -406,15 +291,9 @@ def metric_heatmaps(trials: pd.DataFrame, value: str = "metric", title_suffix: s
         return None
     encs = encodings_of(trials)
     times = sorted(int(t) for t in trials["sim_time"].dropna().unique())
-    fig = make_subplots(
-        rows=len(encs),
-        cols=len(times),
-        shared_xaxes=True,
-        shared_yaxes=True,
-        subplot_titles=[f"T={t} · {e}" for e in encs for t in times],
-        horizontal_spacing=0.012,
-        vertical_spacing=0.09,
-    )
+    fig = make_subplots(rows=len(encs), cols=len(times), shared_xaxes=True, shared_yaxes=True,
+                        subplot_titles=[f"T={t} · {e}" for e in encs for t in times],
+                        horizontal_spacing=0.012, vertical_spacing=0.09)
     in_legend: set[str] = set()
     for r, enc in enumerate(encs):
         for c, t in enumerate(times):
@@ -423,44 +302,20 @@ def metric_heatmaps(trials: pd.DataFrame, value: str = "metric", title_suffix: s
                 continue
             decays, thresholds, z = stats.grid_matrix(sl, value)
             text = cell_hover(sl, decays, thresholds)
-            fig.add_trace(
-                go.Heatmap(
-                    x=decays,
-                    y=thresholds,
-                    z=z,
-                    text=text,
-                    coloraxis="coloraxis",
-                    name=f"T={t} · {enc}",
-                    hovertemplate=f"%{{text}}<br>{unit}: %{{z:.4g}}<extra></extra>",
-                ),
-                row=r + 1,
-                col=c + 1,
-            )
+            fig.add_trace(go.Heatmap(x=decays, y=thresholds, z=z, text=text, coloraxis="coloraxis", name=f"T={t} · {enc}",
+                                     hovertemplate=f"%{{text}}<br>{unit}: %{{z:.4g}}<extra></extra>"),
+                          row=r + 1, col=c + 1)
             state = stats.cell_states(sl, decays, thresholds)
             xx, yy = np.meshgrid(decays, thresholds)
             for kind, (symbol, colour, label) in STATE_MARKERS.items():
                 at = state == kind
                 if at.any():
-                    fig.add_trace(
-                        go.Scatter(
-                            x=xx[at],
-                            y=yy[at],
-                            text=text[at],
-                            mode="markers",
-                            name=label,
-                            legendgroup=kind,
-                            showlegend=kind not in in_legend,
-                            marker={
-                                "symbol": symbol,
-                                "color": colour,
-                                "size": 11,
-                                "line": {"width": 2, "color": colour},
-                            },
-                            hovertemplate="%{text}<extra>" + label + "</extra>",
-                        ),
-                        row=r + 1,
-                        col=c + 1,
-                    )
+                    fig.add_trace(go.Scatter(x=xx[at], y=yy[at], text=text[at], mode="markers", name=label,
+                                             legendgroup=kind, showlegend=kind not in in_legend,
+                                             marker={"symbol": symbol, "color": colour, "size": 11,
+                                                     "line": {"width": 2, "color": colour}},
+                                             hovertemplate="%{text}<extra>" + label + "</extra>"),
+                                  row=r + 1, col=c + 1)
                     in_legend.add(kind)
     values = {"x": np.sort(trials["alpha"].unique()), "y": np.sort(trials["threshold"].unique())}
     for c in range(len(times)):
@@ -471,36 +326,18 @@ def metric_heatmaps(trials: pd.DataFrame, value: str = "metric", title_suffix: s
         v = values[axis]
         if v.size <= MAX_TICKS:
             update(tickmode="array", tickvals=list(v), ticktext=[f"{x:g}" for x in v])
-    fig.update_layout(
-        coloraxis={"colorscale": scale_name, "colorbar": {"title": {"text": unit}}},
-        legend={"orientation": "h", "x": 1, "y": 1.09, "yanchor": "bottom", "xanchor": "right"},
-    )
+    fig.update_layout(coloraxis={"colorscale": scale_name, "colorbar": {"title": {"text": unit}}},
+                      legend={"orientation": "h", "x": 1, "y": 1.09, "yanchor": "bottom", "xanchor": "right"})
     fig.update_annotations(font_size=11)
-    return style.finish(
-        fig,
-        f"Heatmaps · {title}{title_suffix}",
-        height=260 + 230 * len(encs),
-        margin={"l": 60, "r": 30, "t": 110, "b": 55},
-    )
+    return style.finish(fig, f"Heatmaps · {title}{title_suffix}", height=260 + 230 * len(encs),
+                        margin={"l": 60, "r": 30, "t": 110, "b": 55})
 
 
 TOP_COLUMNS = [
-    ("trial id", "trial_id"),
-    ("Optuna trial", "optuna_trial"),
-    ("variant", "variant"),
-    ("T", "sim_time"),
-    ("encoding", "encoding"),
-    ("α", "alpha"),
-    ("β", "beta"),
-    ("θ", "threshold"),
-    ("σ", "sigma"),
-    ("timing", "timing"),
-    ("seed", "seed"),
-    ("reward", "metric"),
-    ("solved", "solved"),
-    ("episodes to solve", "episodes_to_solve"),
-    ("firing L1 %", "firing_rate_l1"),
-    ("firing L2 %", "firing_rate_l2"),
+    ("trial id", "trial_id"), ("Optuna trial", "optuna_trial"), ("variant", "variant"), ("T", "sim_time"),
+    ("encoding", "encoding"), ("α", "alpha"), ("β", "beta"), ("θ", "threshold"), ("σ", "sigma"), ("timing", "timing"),
+    ("seed", "seed"), ("reward", "metric"), ("solved", "solved"), ("episodes to solve", "episodes_to_solve"),
+    ("firing L1 %", "firing_rate_l1"), ("firing L2 %", "firing_rate_l2"),
 ]
 
 

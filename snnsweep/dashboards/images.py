@@ -12,7 +12,6 @@ like the dashboards, 3D scenes included (WebGL through SwiftShader, no GPU neede
 The browser is found as $SNNSWEEP_BROWSER, else `chromium`, `chromium-browser`, `google-chrome` or
 `google-chrome-stable` on PATH; `browser=` names one. None found: one UserError line saying so.
 """
-
 from __future__ import annotations
 
 import base64
@@ -24,8 +23,8 @@ import shutil
 import subprocess
 import tempfile
 import urllib.parse
-from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Iterable, Mapping, Sequence
 
 import plotly.graph_objects as go
 import plotly.offline
@@ -40,21 +39,9 @@ WIDTH = 1200  # pixels of a figure whose layout leaves the width to the page
 BATCH = 12  # figures per browser process: 3D scenes hold WebGL contexts, a browser gives a page ~16
 TIMEOUT_S = 300
 
-FLAGS = [
-    "--headless",
-    "--disable-gpu",
-    "--enable-unsafe-swiftshader",
-    "--use-angle=swiftshader",
-    "--no-first-run",
-    "--no-default-browser-check",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--disable-extensions",
-    "--mute-audio",
-    "--virtual-time-budget=600000",
-    "--dump-dom",
-]
+FLAGS = ["--headless", "--disable-gpu", "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-first-run",
+         "--no-default-browser-check", "--disable-background-networking", "--disable-component-update",
+         "--disable-sync", "--disable-extensions", "--mute-audio", "--virtual-time-budget=600000", "--dump-dom"]
 
 
 def find_browser(browser: str | None = None) -> str:
@@ -69,10 +56,8 @@ def find_browser(browser: str | None = None) -> str:
         path = shutil.which(name)
         if path:
             return path
-    raise UserError(
-        f"no Chromium or Chrome found for images (looked for {', '.join(BROWSER_NAMES)} on PATH): "
-        f"install one (Debian: apt-get install chromium) or name it with --browser PATH or ${BROWSER_ENV}"
-    )
+    raise UserError(f"no Chromium or Chrome found for images (looked for {', '.join(BROWSER_NAMES)} on PATH): "
+                    f"install one (Debian: apt-get install chromium) or name it with --browser PATH or ${BROWSER_ENV}")
 
 
 def title_of(fig: go.Figure) -> str:
@@ -141,9 +126,8 @@ def _decode(data_url: str) -> bytes:
     return urllib.parse.unquote(body).encode("utf-8")
 
 
-def render_images(
-    figures: Sequence[go.Figure], formats: Sequence[str] = FORMATS, *, browser: str | None = None, scale: float = 2.0
-) -> list[dict[str, bytes]]:
+def render_images(figures: Sequence[go.Figure], formats: Sequence[str] = FORMATS, *, browser: str | None = None,
+                  scale: float = 2.0) -> list[dict[str, bytes]]:
     """Each figure drawn as `formats` (png: `scale` x its pixel size; svg: vector), in the figures' order."""
     bad = [f for f in formats if f not in FORMATS]
     if bad:
@@ -151,13 +135,11 @@ def render_images(
     exe = find_browser(browser)
     out: list[dict[str, bytes]] = []
     for i in range(0, len(figures), BATCH):
-        out += _render_batch(exe, figures[i : i + BATCH], formats, scale)
+        out += _render_batch(exe, figures[i:i + BATCH], formats, scale)
     return out
 
 
-def _render_batch(
-    exe: str, figures: Sequence[go.Figure], formats: Sequence[str], scale: float
-) -> list[dict[str, bytes]]:
+def _render_batch(exe: str, figures: Sequence[go.Figure], formats: Sequence[str], scale: float) -> list[dict[str, bytes]]:
     jobs = []
     for fig in figures:
         spec = json.loads(fig.to_json())
@@ -193,14 +175,8 @@ def _render_batch(
     return images
 
 
-def write_figures(
-    figures: Mapping[str, go.Figure] | Iterable[tuple[str, go.Figure]],
-    folder: str | Path,
-    formats: Sequence[str] = FORMATS,
-    *,
-    browser: str | None = None,
-    scale: float = 2.0,
-) -> list[Path]:
+def write_figures(figures: Mapping[str, go.Figure] | Iterable[tuple[str, go.Figure]], folder: str | Path,
+                  formats: Sequence[str] = FORMATS, *, browser: str | None = None, scale: float = 2.0) -> list[Path]:
     """Write `<folder>/<name>.<format>` for every (name, figure); all are drawn before any file is written."""
     items = list(figures.items() if isinstance(figures, Mapping) else figures)
     drawn = render_images([f for _, f in items], formats, browser=browser, scale=scale)
@@ -233,9 +209,8 @@ def figure_files(figures: Iterable[go.Figure]) -> list[tuple[str, go.Figure]]:
     return out
 
 
-def write_page_images(
-    figures: Iterable[go.Figure], folder: str | Path, *, browser: str | None = None, formats: Sequence[str] = FORMATS
-) -> list[Path]:
+def write_page_images(figures: Iterable[go.Figure], folder: str | Path, *, browser: str | None = None,
+                      formats: Sequence[str] = FORMATS) -> list[Path]:
     """Every figure of a page into `folder`; images of an earlier render that this one does not
     produce are removed (the folder holds only what the page shows now)."""
     folder = Path(folder)

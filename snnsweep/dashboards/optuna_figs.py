@@ -6,12 +6,10 @@ objective, lets the page set their width, says how few trials an importance was 
 a figure Optuna cannot draw yet (e.g. importance with one trial) into a note. Optuna numbers trials
 0, 1, ...; the tables show that number beside our database ids ("Optuna trial").
 """
-
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import plotly.graph_objects as go
 
@@ -47,11 +45,8 @@ def study_figures(study: optuna.Study, objective_names: list[str] | None = None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # metric_names is marked experimental
         stored = getattr(study, "metric_names", None)
-    names = (
-        objective_names
-        or stored
-        or (["objective (return)"] if n_obj == 1 else [f"objective {i}" for i in range(n_obj)])
-    )
+    names = objective_names or stored or (
+        ["objective (return)"] if n_obj == 1 else [f"objective {i}" for i in range(n_obj)])
     done = _complete(study)
     if not done:
         return [Note(f"Study '{study.study_name}' has no completed trials yet.")]
@@ -68,7 +63,7 @@ def study_figures(study: optuna.Study, objective_names: list[str] | None = None)
             kw = {"target": (lambda t, i=i: t.values[i])} if n_obj > 1 else {}
             block = _safe(fn, study, f"{title} · {names[i]}", target_name=names[i], **kw)
             if fn is ov.plot_optimization_history and isinstance(block, go.Figure):
-                block.update_xaxes(title_text='Optuna trial number (the tables\' "Optuna trial" column)')
+                block.update_xaxes(title_text="Optuna trial number (the tables' \"Optuna trial\" column)")
             blocks.append(block)
             if fn is ov.plot_param_importances and len(done) < FEW_FOR_IMPORTANCE:
                 blocks.append(Note(importance_caveat(len(done)), "warn"))
@@ -81,11 +76,9 @@ FEW_FOR_IMPORTANCE = 20
 
 
 def importance_caveat(n_complete: int) -> str:
-    return (
-        f"Parameter importance is fitted (fANOVA: a random forest) to only {n_complete} completed trial"
-        f"{'s' if n_complete != 1 else ''}: with fewer than {FEW_FOR_IMPORTANCE} treat the ranking as a rough "
-        "hint; another few trials can reorder it."
-    )
+    return (f"Parameter importance is fitted (fANOVA: a random forest) to only {n_complete} completed trial"
+            f"{'s' if n_complete != 1 else ''}: with fewer than {FEW_FOR_IMPORTANCE} treat the ranking as a rough "
+            "hint; another few trials can reorder it.")
 
 
 def _safe(fn: Callable, study: optuna.Study, title: str, **kw) -> Block:

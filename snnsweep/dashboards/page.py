@@ -3,13 +3,12 @@
 Pages load plotly.js from one file beside them (`<script src="../plotly.min.js">`), so each page
 holds only its figures' JSON and opens offline.
 """
-
 from __future__ import annotations
 
 import html
-from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import datetime, timezone
+from typing import Sequence, Union
 
 import plotly.graph_objects as go
 import plotly.io as pio
@@ -29,7 +28,7 @@ class Cell:
 @dataclass
 class Table:
     columns: list[str]
-    rows: list[list[Cell | str]]
+    rows: list[list[Union[Cell, str]]]
     caption: str = ""
     note: str = ""
 
@@ -43,7 +42,7 @@ class Note:
     link: tuple[str, str] | None = None  # (label, href) appended to the text
 
 
-Block = go.Figure | Table | Note | str
+Block = Union[go.Figure, Table, Note, str]
 
 
 @dataclass
@@ -120,22 +119,13 @@ def figure_html(fig: go.Figure, div_id: str) -> str:
     return f'<div class="plot">{body}</div>'
 
 
-def render_page(
-    title: str,
-    sections: Sequence[Section],
-    *,
-    plotly_src: str | None,
-    subtitle: str = "",
-    links: Sequence[tuple[str, str]] = (),
-    refresh_s: int | None = None,
-) -> str:
+def render_page(title: str, sections: Sequence[Section], *, plotly_src: str | None, subtitle: str = "",
+                links: Sequence[tuple[str, str]] = (), refresh_s: int | None = None) -> str:
     """A complete HTML document; `plotly_src` is the relative path of plotly.min.js (None: no plots)."""
-    now = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
-    head = [
-        '<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">',
-        '<meta name="viewport" content="width=device-width, initial-scale=1">',
-        f"<title>{esc(title)}</title><style>{CSS}</style>",
-    ]
+    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    head = ['<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">',
+            '<meta name="viewport" content="width=device-width, initial-scale=1">',
+            f"<title>{esc(title)}</title><style>{CSS}</style>"]
     if refresh_s:
         head.append(f'<meta http-equiv="refresh" content="{int(refresh_s)}">')
     if plotly_src:

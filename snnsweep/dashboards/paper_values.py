@@ -11,13 +11,10 @@ plot.
 The paper used gym's Ant-v3, HalfCheetah-v3, Hopper-v3 and Pendulum-v0; gymnasium 1.x ships -v5
 and Pendulum-v1 (see snnsweep.envs), so environments are matched by name without the version.
 """
-
 from __future__ import annotations
 
-CITATION = (
-    "Akl, Ergene, Walter, Knoll: \u201cToward robust and scalable deep spiking reinforcement learning\u201d, "
-    "Frontiers in Neurorobotics (2023)"
-)
+CITATION = ("Akl, Ergene, Walter, Knoll: \u201cToward robust and scalable deep spiking reinforcement learning\u201d, "
+            "Frontiers in Neurorobotics (2023)")
 
 # Table 1: % of the (alpha = beta) x threshold combinations whose DQN reached the reward threshold
 # (CartPole-v0, 195) within 1,000 episodes, per simulation time and input encoding.
@@ -41,19 +38,12 @@ TABLE3_P_BELOW = 0.001
 
 # Table 4: average firing rate (%) of hidden layers 1 and 2 over 100 evaluation episodes.
 TABLE4: dict[str, tuple[float, float]] = {
-    "Ant": (6.77, 1.69),
-    "HalfCheetah": (10.99, 6.87),
-    "Hopper": (5.77, 7.88),
-    "Pendulum": (3.12, 12.86),
+    "Ant": (6.77, 1.69), "HalfCheetah": (10.99, 6.87), "Hopper": (5.77, 7.88), "Pendulum": (3.12, 12.86),
 }
 
 # The paper's environment ids, in the order of its tables.
-PAPER_ENV_IDS: dict[str, str] = {
-    "Ant": "Ant-v3",
-    "HalfCheetah": "HalfCheetah-v3",
-    "Hopper": "Hopper-v3",
-    "Pendulum": "Pendulum-v0",
-}
+PAPER_ENV_IDS: dict[str, str] = {"Ant": "Ant-v3", "HalfCheetah": "HalfCheetah-v3", "Hopper": "Hopper-v3",
+                                 "Pendulum": "Pendulum-v0"}
 TD3_ENVS = tuple(PAPER_ENV_IDS)
 
 

@@ -1,5 +1,4 @@
 """The few reads the dashboards need beyond snnsweep.results' frames (read-only, on an engine they are given)."""
-
 from __future__ import annotations
 
 from typing import Any
@@ -18,11 +17,8 @@ def status_counts(engine: Engine) -> dict[str, dict[str, int]]:
     with Session(engine) as s:
         for name in s.scalars(select(Sweep.name)):
             out[name] = dict.fromkeys(STATUSES, 0)
-        rows = s.execute(
-            select(Sweep.name, Trial.status, func.count())
-            .join(Trial, Trial.sweep_id == Sweep.id)
-            .group_by(Sweep.name, Trial.status)
-        )
+        rows = s.execute(select(Sweep.name, Trial.status, func.count()).join(Trial, Trial.sweep_id == Sweep.id)
+                         .group_by(Sweep.name, Trial.status))
         for name, status, n in rows:
             out.setdefault(name, dict.fromkeys(STATUSES, 0))[status] = int(n)
     return out
@@ -31,7 +27,6 @@ def status_counts(engine: Engine) -> dict[str, dict[str, int]]:
 def trial_settings(engine: Engine, sweep: str, keys: tuple[str, ...]) -> dict[int, dict[str, Any]]:
     """trial id -> the named agent settings the trial trained with (e.g. eval_every), for the page's notes."""
     with Session(engine) as s:
-        rows = s.execute(
-            select(Trial.id, Trial.settings).join(Sweep, Sweep.id == Trial.sweep_id).where(Sweep.name == sweep)
-        )
+        rows = s.execute(select(Trial.id, Trial.settings).join(Sweep, Sweep.id == Trial.sweep_id)
+                         .where(Sweep.name == sweep))
         return {int(tid): {k: (settings or {}).get(k) for k in keys} for tid, settings in rows}

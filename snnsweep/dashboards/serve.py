@@ -1,5 +1,4 @@
 """`snnsweep serve`: the rendered dashboards folder over HTTP on loopback, for people who prefer a URL."""
-
 from __future__ import annotations
 
 import functools
@@ -14,9 +13,7 @@ class _QuietHandler(http.server.SimpleHTTPRequestHandler):
         pass
 
 
-def make_server(
-    out_dir: str | Path = "dashboards", host: str = "127.0.0.1", port: int = 8000
-) -> http.server.ThreadingHTTPServer:
+def make_server(out_dir: str | Path = "dashboards", host: str = "127.0.0.1", port: int = 8000) -> http.server.ThreadingHTTPServer:
     """A server for `out_dir` (port 0: any free port); call serve_forever() on it."""
     root = Path(out_dir)
     if not (root / "index.html").exists():

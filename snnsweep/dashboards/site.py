@@ -7,14 +7,12 @@ the folder opens offline and can be copied anywhere. Every file is written atomi
 + os.replace), so an interrupted render never leaves half a page. The database is opened
 read-only; nothing here writes to it.
 """
-
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -36,9 +34,8 @@ TOP_N = 20
 def check_sweep_name(name: str, out_dir: Path | None = None) -> str:
     """A sweep name is a folder name under the output folder: refuse anything that could escape it."""
     if not isinstance(name, str) or not SWEEP_NAME.match(name):
-        raise UserError(
-            f"invalid sweep name {name!r}: use 1-64 letters, digits, '.', '_' or '-', not starting with '.' or '-'"
-        )
+        raise UserError(f"invalid sweep name {name!r}: use 1-64 letters, digits, '.', '_' or '-', not starting with "
+                        "'.' or '-'")
     if out_dir is not None:
         root = Path(out_dir).resolve()
         target = (root / name).resolve()
@@ -61,7 +58,6 @@ def ensure_plotly_js(out_dir: Path) -> Path:
 
 
 # --- what a page is made of ----------------------------------------------------------------------
-
 
 @dataclass
 class SweepData:
@@ -143,31 +139,21 @@ def time_rows(trials: pd.DataFrame, running: bool) -> list[list[Cell]]:
         if use.steps_per_busy_s is not None:
             rates.append(f"{use.steps_per_busy_s:,.0f} per core-second")
         steps = f"{use.env_steps:,}" + (f" ({', '.join(rates)})" if rates else "")
-    return [
-        [Cell("wall time"), Cell(wall)],
-        [Cell("busy time (cores)"), Cell(busy)],
-        [Cell("environment steps"), Cell(steps)],
-    ]
+    return [[Cell("wall time"), Cell(wall)], [Cell("busy time (cores)"), Cell(busy)],
+            [Cell("environment steps"), Cell(steps)]]
 
 
 def overview_section(data: SweepData) -> Section:
     t, m = data.trials, data.meta
     counts = t["status"].value_counts() if len(t) else pd.Series(dtype=int)
     total = int(m.get("n_trials") or len(t))
-    rows = [
-        [Cell(k), Cell(str(v))]
-        for k, v in [
-            ("sweep", m.get("name")),
-            ("kind", m.get("kind")),
-            ("algorithm", m.get("algorithm", "")),
-            ("environment(s)", ", ".join(sorted(t["env_id"].dropna().unique())) if len(t) else "–"),
-            ("status", m.get("status")),
-            ("preset", m.get("preset") or "–"),
-            ("created", _fmt_time(m.get("created_at"))),
-            ("started", _fmt_time(m.get("started_at"))),
-            ("finished", _fmt_time(m.get("finished_at"))),
-        ]
-    ]
+    rows = [[Cell(k), Cell(str(v))] for k, v in [
+        ("sweep", m.get("name")), ("kind", m.get("kind")), ("algorithm", m.get("algorithm", "")),
+        ("environment(s)", ", ".join(sorted(t["env_id"].dropna().unique())) if len(t) else "–"),
+        ("status", m.get("status")), ("preset", m.get("preset") or "–"),
+        ("created", _fmt_time(m.get("created_at"))), ("started", _fmt_time(m.get("started_at"))),
+        ("finished", _fmt_time(m.get("finished_at"))),
+    ]]
     rows.append([Cell("trials"), Cell(status_line(counts, total))])
     if len(t):
         rows += time_rows(t, m.get("status") == "running")
@@ -181,15 +167,11 @@ def failures_section(trials: pd.DataFrame) -> Section | None:
     f = trials[trials["status"] == "failed"]
     if f.empty:
         return None
-    cols = [
-        c for c in ("trial_id", "env_id", "variant", "sim_time", "encoding", "alpha", "threshold", "seed") if c in f
-    ]
+    cols = [c for c in ("trial_id", "env_id", "variant", "sim_time", "encoding", "alpha", "threshold", "seed") if c in f]
     rows = [[Cell(str(r[c])) for c in cols] + [Cell(str(r.get("error") or "")[:300])] for _, r in f.head(50).iterrows()]
-    return Section(
-        "Failed trials",
-        [Table(cols + ["error"], rows, caption=f"{len(f)} failed trial(s)" + (" (first 50)" if len(f) > 50 else ""))],
-        anchor="failed",
-    )
+    return Section("Failed trials", [Table(cols + ["error"], rows,
+                                           caption=f"{len(f)} failed trial(s)" + (" (first 50)" if len(f) > 50 else ""))],
+                   anchor="failed")
 
 
 def emulator_section(data: SweepData) -> Section | None:
@@ -198,16 +180,11 @@ def emulator_section(data: SweepData) -> Section | None:
         return None
     figs = emulator.emulator_figures(scored)
     if not figs:
-        return Section(
-            "Neuromorphic emulator", [Note("Emulator scores exist but none has a return yet.")], anchor="emulator"
-        )
-    return Section(
-        "Neuromorphic emulator",
-        figs,
-        anchor="emulator",
-        intro="Closed-loop scores of the trained spiking networks on the fixed-point (Loihi-style) emulator. "
-        "Energies are estimates from published per-operation figures, not measurements.",
-    )
+        return Section("Neuromorphic emulator", [Note("Emulator scores exist but none has a return yet.")],
+                       anchor="emulator")
+    return Section("Neuromorphic emulator", figs, anchor="emulator",
+                   intro="Closed-loop scores of the trained spiking networks on the fixed-point (Loihi-style) emulator. "
+                         "Energies are estimates from published per-operation figures, not measurements.")
 
 
 def spikes_pareto(trials: pd.DataFrame, title: str) -> Block | None:
@@ -216,24 +193,15 @@ def spikes_pareto(trials: pd.DataFrame, title: str) -> Block | None:
     if d.empty:
         return None
     d["firing"] = d[["firing_rate_l1", "firing_rate_l2"]].mean(axis=1)
-    return common.pareto_figure(
-        d,
-        "metric",
-        "firing",
-        x_title="reward (the sweep's metric)",
-        y_title="mean firing rate, hidden layers (%)",
-        y_scale=100.0,
-        title=title,
-    )
+    return common.pareto_figure(d, "metric", "firing", x_title="reward (the sweep's metric)",
+                                y_title="mean firing rate, hidden layers (%)", y_scale=100.0, title=title)
 
 
 def _no_metric_note(trials: pd.DataFrame) -> Note:
     """Why a metric figure is empty: nothing finished yet, or runs too short for a 100-episode window."""
     if trials["status"].isin(stats.FINISHED).any():
-        return Note(
-            "No finished trial has a metric: the metric is the best 100-episode average, so a trial "
-            "needs at least 100 episodes (a smoke preset has fewer)."
-        )
+        return Note("No finished trial has a metric: the metric is the best 100-episode average, so a trial "
+                    "needs at least 100 episodes (a smoke preset has fewer).")
     return Note("No finished trials yet.")
 
 
@@ -254,39 +222,23 @@ def grid_sections(data: SweepData) -> list[Section]:
     series = ["encoding"] + splits
     fig4 = grid.mean_reward_vs_sim_time(t, series) or no_metric
     table1 = grid.crossing_table(t, series, data.reward_threshold) or Note("No finished trials yet.")
-    solved = (
-        f" The translucent plane is the solved level (reward {data.reward_threshold:g})."
-        if (data.reward_threshold is not None)
-        else ""
-    )
+    solved = f" The translucent plane is the solved level (reward {data.reward_threshold:g})." if (
+        data.reward_threshold is not None) else ""
     out = [
-        Section(
-            "Reward surfaces (Fig. 3)",
-            surf,
-            anchor="fig3",
-            intro="Metric: the maximum 100-episode average of the training return. Drag to rotate; the slider "
-            "selects the simulation time. Cells average over seeds when a configuration has several. "
-            "A plane with failed or pending cells is drawn through its measured cells, and the empty "
-            f"cells are marked on the floor by why they are empty.{solved}",
-        ),
+        Section("Reward surfaces (Fig. 3)", surf, anchor="fig3",
+                intro="Metric: the maximum 100-episode average of the training return. Drag to rotate; the slider "
+                      "selects the simulation time. Cells average over seeds when a configuration has several. "
+                      "A plane with failed or pending cells is drawn through its measured cells, and the empty "
+                      f"cells are marked on the floor by why they are empty.{solved}"),
         Section("Robustness vs simulation time (Fig. 4, Table 1)", [fig4, table1], anchor="fig4"),
-        Section(
-            "Heatmaps",
-            heat or [no_metric],
-            anchor="heatmaps",
-            intro="The same grid flat: reward, learning speed (episodes until the 100-episode average first "
-            "reached the threshold) and firing rate. Cells without a result are marked: × failed, "
-            "○ not run yet, ◇ finished without a metric.",
-        ),
+        Section("Heatmaps", heat or [no_metric], anchor="heatmaps",
+                intro="The same grid flat: reward, learning speed (episodes until the 100-episode average first "
+                      "reached the threshold) and firing rate. Cells without a result are marked: × failed, "
+                      "○ not run yet, ◇ finished without a metric."),
         # both rank by the metric: when trials finished without one, say why (not "no trials yet")
-        Section(
-            "Best configurations",
-            [
-                grid.top_table(t, TOP_N) or no_metric,
-                spikes_pareto(t, "Reward vs spiking activity: Pareto front") or no_metric,
-            ],
-            anchor="top",
-        ),
+        Section("Best configurations", [grid.top_table(t, TOP_N) or no_metric,
+                                        spikes_pareto(t, "Reward vs spiking activity: Pareto front")
+                                        or no_metric], anchor="top"),
     ]
     return out
 
@@ -297,11 +249,9 @@ def no_eval_curve_note(data: SweepData, env: str) -> Note:
     t = data.trials[data.trials["env_id"] == env]
     every = {data.settings.get(int(i), {}).get("eval_every") for i in t["trial_id"]} - {None}
     if every and not any(every):
-        return Note(
-            f"{env}: no evaluation curve, because this sweep's trials train with eval_every = 0 (no "
-            "evaluations during training). The training return per episode is plotted instead, and the "
-            "final evaluation is in the table below."
-        )
+        return Note(f"{env}: no evaluation curve, because this sweep's trials train with eval_every = 0 (no "
+                    "evaluations during training). The training return per episode is plotted instead, and the "
+                    "final evaluation is in the table below.")
     period = f" (an evaluation every {', '.join(f'{e:,}' for e in sorted(every))} environment steps)" if every else ""
     if t["status"].isin(("pending", "running")).any():
         return Note(f"{env}: no evaluation point recorded yet{period}.")
@@ -325,28 +275,16 @@ def td3_sections(data: SweepData) -> list[Section]:
                 rasters.append(fig)
     return [
         Section("Learning curves (Fig. 5)", curves, anchor="fig5"),
-        Section(
-            "Uniform vs randomised membranes (Table 3)",
-            [
-                td3.ttest_table(t)
-                or Note("This sweep has no snn-uniform or snn-random trials: Table 3 compares the two.")
-            ],
-            anchor="table3",
-        ),
-        Section(
-            "Firing rates (Table 4)", [td3.firing_table(t) or Note("No completed spiking trials yet.")], anchor="table4"
-        ),
-        Section(
-            "Spike raster (Fig. 6)",
-            rasters or [Note("No spike raster recorded yet.")],
-            anchor="fig6",
-            intro="The first evaluation episode of the best seed per variant.",
-        ),
-        Section(
-            "Final evaluation",
-            [grid.top_table(t, TOP_N, caption="Trials by final evaluation return") or Note("No completed trials yet.")],
-            anchor="top",
-        ),
+        Section("Uniform vs randomised membranes (Table 3)",
+                [td3.ttest_table(t) or Note("This sweep has no snn-uniform or snn-random trials: Table 3 compares "
+                                            "the two.")],
+                anchor="table3"),
+        Section("Firing rates (Table 4)", [td3.firing_table(t) or Note("No completed spiking trials yet.")],
+                anchor="table4"),
+        Section("Spike raster (Fig. 6)", rasters or [Note("No spike raster recorded yet.")], anchor="fig6",
+                intro="The first evaluation episode of the best seed per variant."),
+        Section("Final evaluation", [grid.top_table(t, TOP_N, caption="Trials by final evaluation return")
+                                     or Note("No completed trials yet.")], anchor="top"),
     ]
 
 
@@ -359,11 +297,8 @@ def _raster_for(data: SweepData, env: str, variant: str):
             continue
         layers, sim_time = td3.load_raster(path)
         return td3.raster_figure(
-            layers,
-            f"Fig. 6 · {env}, {variant} (trial {row['trial_id']}, seed {row['seed']}): spikes in one "
-            "evaluation episode",
-            sim_time,
-        )
+            layers, f"Fig. 6 · {env}, {variant} (trial {row['trial_id']}, seed {row['seed']}): spikes in one "
+                    "evaluation episode", sim_time)
     return None
 
 
@@ -374,20 +309,11 @@ def optuna_sections(data: SweepData) -> list[Section]:
     else:
         figs = optuna_figs.study_figures(data.study)
     return [
-        Section(
-            "Optuna study",
-            figs,
-            anchor="optuna",
-            intro="Optuna's own visualisations of the study stored in the same database.",
-        ),
-        Section(
-            "Best configurations",
-            [
-                grid.top_table(t, TOP_N) or Note("No completed trials yet."),
-                spikes_pareto(t, "Reward vs spiking activity: Pareto front") or Note("No firing rates recorded yet."),
-            ],
-            anchor="top",
-        ),
+        Section("Optuna study", figs, anchor="optuna",
+                intro="Optuna's own visualisations of the study stored in the same database."),
+        Section("Best configurations", [grid.top_table(t, TOP_N) or Note("No completed trials yet."),
+                                        spikes_pareto(t, "Reward vs spiking activity: Pareto front")
+                                        or Note("No firing rates recorded yet.")], anchor="top"),
     ]
 
 
@@ -417,18 +343,14 @@ def build_sweep_page(data: SweepData, sections: list[Section] | None = None) -> 
     kind = data.meta.get("kind", "grid")
     running = data.meta.get("status") == "running"
     return render_page(
-        f"{data.meta.get('name')} · {kind} sweep",
-        sections or sweep_sections(data),
-        plotly_src=f"../{PLOTLY_JS}",
-        subtitle=f"status: {data.meta.get('status')}",
-        links=[("← all sweeps", "../index.html")],
+        f"{data.meta.get('name')} · {kind} sweep", sections or sweep_sections(data), plotly_src=f"../{PLOTLY_JS}",
+        subtitle=f"status: {data.meta.get('status')}", links=[("← all sweeps", "../index.html")],
         refresh_s=REFRESH_RUNNING_S if running else None,
     )
 
 
-def build_index_page(
-    sweeps: pd.DataFrame, counts: dict[str, dict[str, int]], rendered: set[str], studies: list[str] = ()
-) -> str:
+def build_index_page(sweeps: pd.DataFrame, counts: dict[str, dict[str, int]], rendered: set[str],
+                     studies: list[str] = ()) -> str:
     """The index: every sweep with status, progress and a link to its page; the rendered studies."""
     rows = []
     for _, s in sweeps.iterrows():
@@ -437,53 +359,29 @@ def build_index_page(
         total = int(s.get("n_trials") or sum(c.values()))
         done = int(c.get("completed", 0) + c.get("failed", 0) + c.get("pruned", 0))
         link = f"{name}/index.html" if name in rendered else None
-        rows.append(
-            [
-                Cell(name, href=link, title=None if link else "not rendered yet: snnsweep report " + name),
-                Cell(str(s.get("kind", ""))),
-                Cell(str(s.get("algorithm", ""))),
-                Cell(str(s.get("status", ""))),
-                Cell(f"{done} / {total}", numeric=True, title=status_line(c, total)),
-                Cell(str(c.get("pruned", 0)), numeric=True),
-                Cell(str(c.get("failed", 0)), numeric=True),
-                Cell(_fmt_time(s.get("created_at"))),
-                Cell(_fmt_time(s.get("finished_at"))),
-            ]
-        )
-    blocks: list[Block] = (
-        [
-            Table(
-                ["sweep", "kind", "algorithm", "status", "finished trials", "pruned", "failed", "created", "finished"],
-                rows,
-                caption=f"{len(rows)} sweep(s)",
-                note="Finished: completed, pruned (Optuna stopped them early) and failed trials.",
-            )
-        ]
-        if rows
-        else [Note("The results database has no sweeps yet. Run one, e.g. `snnsweep grid cartpole --preset quick`.")]
-    )
+        rows.append([
+            Cell(name, href=link, title=None if link else "not rendered yet: snnsweep report " + name),
+            Cell(str(s.get("kind", ""))), Cell(str(s.get("algorithm", ""))), Cell(str(s.get("status", ""))),
+            Cell(f"{done} / {total}", numeric=True, title=status_line(c, total)),
+            Cell(str(c.get("pruned", 0)), numeric=True), Cell(str(c.get("failed", 0)), numeric=True),
+            Cell(_fmt_time(s.get("created_at"))), Cell(_fmt_time(s.get("finished_at"))),
+        ])
+    blocks: list[Block] = [Table(["sweep", "kind", "algorithm", "status", "finished trials", "pruned", "failed",
+                                  "created", "finished"], rows, caption=f"{len(rows)} sweep(s)",
+                                 note="Finished: completed, pruned (Optuna stopped them early) and failed trials."
+                                 )] if rows else [
+        Note("The results database has no sweeps yet. Run one, e.g. `snnsweep grid cartpole --preset quick`.")]
     sections = [Section("Sweeps", blocks, anchor="sweeps")]
     if studies:
-        sections.append(
-            Section(
-                "Studies",
-                [
-                    Table(
-                        ["study"],
-                        [[Cell(n, href=f"{STUDIES}/{n}/index.html")] for n in studies],
-                        caption="Several sweeps read against the paper",
-                    )
-                ],
-                anchor="studies",
-            )
-        )
-    return render_page(
-        "snnsweep dashboards", sections, plotly_src=None, subtitle="static pages rendered from the results database"
-    )
+        sections.append(Section("Studies", [Table(["study"], [[Cell(n, href=f"{STUDIES}/{n}/index.html")]
+                                                              for n in studies],
+                                                  caption="Several sweeps read against the paper")],
+                                anchor="studies"))
+    return render_page("snnsweep dashboards", sections, plotly_src=None,
+                       subtitle="static pages rendered from the results database")
 
 
 # --- reading the database and writing files ------------------------------------------------------
-
 
 def _reward_threshold(env_ids) -> float | None:
     """The environment's reward threshold from gymnasium's registry (CartPole-v0: 195), for captions only."""
@@ -534,13 +432,8 @@ def _load_sweep_data(db_url: str, sweep: str) -> SweepData:
         engine.dispose()
     meta["name"] = sweep
     meta["n_trials"] = meta.get("trials", len(trials))
-    data = SweepData(
-        meta=meta,
-        trials=trials,
-        raster_path=_raster_locator(url),
-        reward_threshold=_reward_threshold(trials["env_id"].dropna().unique()),
-        settings=settings,
-    )
+    data = SweepData(meta=meta, trials=trials, raster_path=_raster_locator(url),
+                     reward_threshold=_reward_threshold(trials["env_id"].dropna().unique()), settings=settings)
     if meta.get("kind") == "optuna":
         data.study = optuna_figs.load_study(url, sweep)
         if data.study is None:
@@ -553,15 +446,8 @@ def write_trials_csv(trials: pd.DataFrame, folder: Path) -> None:
     write_atomic(folder / "trials.csv", trials[cols].to_csv(index=False))
 
 
-def render_sweep(
-    db_url: str | None,
-    sweep: str,
-    out_dir: str | Path = "dashboards",
-    *,
-    images: bool = False,
-    browser: str | None = None,
-    index: bool = True,
-) -> Path:
+def render_sweep(db_url: str | None, sweep: str, out_dir: str | Path = "dashboards", *, images: bool = False,
+                 browser: str | None = None, index: bool = True) -> Path:
     """Render one sweep's page (and refresh the index); returns the path of the sweep's index.html.
 
     images: also every figure as PNG and SVG in `<out>/<sweep>/images/` (needs Chromium: found, or

@@ -5,11 +5,10 @@ Table 4), the per-simulation-time means (Fig. 4), percentile bands across seeds 
 best configurations, and the Pareto front. Every function takes the frame that
 `snnsweep.results.load_trials` returns (or a subset of it) and returns a tidy frame or a dict.
 """
-
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -60,9 +59,8 @@ def crossing_counts(trials: pd.DataFrame, series_cols: Sequence[str] = ("encodin
     completed = done["status"] == "completed"
     measured = ~completed | done["metric"].notna()
     solved = completed & measured & done["solved"].fillna(False).astype(bool)
-    g = done.assign(_solved=solved, _measured=measured, _unmeasured=~measured).groupby(
-        ["sim_time", "series"], sort=True
-    )
+    g = done.assign(_solved=solved, _measured=measured, _unmeasured=~measured).groupby(["sim_time", "series"],
+                                                                                          sort=True)
     out = g.agg(solved=("_solved", "sum"), total=("_measured", "sum"), unmeasured=("_unmeasured", "sum"))
     out = out.reset_index().astype({"solved": int, "total": int, "unmeasured": int})
     out["percent"] = (100.0 * out["solved"] / out["total"]).where(out["total"] > 0)
@@ -138,10 +136,8 @@ def cell_states(trials: pd.DataFrame, decays, thresholds) -> np.ndarray:
 
 # --- TD3 ------------------------------------------------------------------------------------
 
-
-def percentile_band(
-    curves: Iterable[tuple[Sequence[float], Sequence[float]]], percentiles: tuple[float, float] = BAND_PERCENTILES
-) -> pd.DataFrame:
+def percentile_band(curves: Iterable[tuple[Sequence[float], Sequence[float]]],
+                    percentiles: tuple[float, float] = BAND_PERCENTILES) -> pd.DataFrame:
     """Mean and percentile band across seeds of curves given as (x, y) pairs, aligned on x.
 
     A point is used where at least one seed has it (a running sweep has seeds at different
@@ -205,32 +201,19 @@ def paired_training_ttest(trials: pd.DataFrame, a: str = "snn-uniform", b: str =
         if missing:
             reason = f"no completed {' or '.join(missing)} trial with a training curve yet"
         elif k < 2:
-            reason = (
-                "1 pair: the shortest seed trained one episode, and the test needs at least 2 paired "
-                "episodes (a longer budget gives more)"
-            )
+            reason = ("1 pair: the shortest seed trained one episode, and the test needs at least 2 paired "
+                      "episodes (a longer budget gives more)")
         else:
             reason = ""
         if reason:
-            out.append(PairedTest(str(env_id), a, b, int(k), len(ra), len(rb), np.nan, np.nan, np.nan, np.nan, reason))
+            out.append(PairedTest(str(env_id), a, b, int(k), len(ra), len(rb), np.nan, np.nan, np.nan, np.nan,
+                                  reason))
             continue
         ma = np.mean([r[:k] for r in ra], axis=0)
         mb = np.mean([r[:k] for r in rb], axis=0)
         res = sps.ttest_rel(ma, mb)
-        out.append(
-            PairedTest(
-                str(env_id),
-                a,
-                b,
-                int(k),
-                len(ra),
-                len(rb),
-                float(ma.mean()),
-                float(mb.mean()),
-                float(res.statistic),
-                float(res.pvalue),
-            )
-        )
+        out.append(PairedTest(str(env_id), a, b, int(k), len(ra), len(rb), float(ma.mean()), float(mb.mean()),
+                              float(res.statistic), float(res.pvalue)))
     return out
 
 
@@ -270,22 +253,9 @@ def paired_seed_test(trials: pd.DataFrame, a: str = "snn-uniform", b: str = "snn
         sd = float(diff.std(ddof=1))
         t = sps.ttest_rel(xa, xb)
         w = sps.wilcoxon(xa, xb) if np.any(diff != 0) else None
-        out.append(
-            SeedPairedTest(
-                str(env_id),
-                a,
-                b,
-                len(seeds),
-                float(xa.mean()),
-                float(xb.mean()),
-                float(diff.mean()),
-                sd,
-                float(t.statistic),
-                float(t.pvalue),
-                float(diff.mean() / sd) if sd > 0 else np.nan,
-                float(w.pvalue) if w is not None else 1.0,
-            )
-        )
+        out.append(SeedPairedTest(str(env_id), a, b, len(seeds), float(xa.mean()), float(xb.mean()), float(diff.mean()),
+                                  sd, float(t.statistic), float(t.pvalue), float(diff.mean() / sd) if sd > 0 else np.nan,
+                                  float(w.pvalue) if w is not None else 1.0))
     return out
 
 
@@ -321,7 +291,6 @@ def pareto_mask(maximise: Sequence[float], minimise: Sequence[float]) -> np.ndar
 
 
 # --- time and throughput ----------------------------------------------------------------------
-
 
 @dataclass
 class TimeUse:
@@ -391,11 +360,6 @@ def time_use(trials: pd.DataFrame) -> TimeUse:
                 cur_f = max(cur_f, fi)
         active += (cur_f - cur_s).total_seconds()
     steps = pd.to_numeric(ended["env_steps"], errors="coerce")
-    return TimeUse(
-        wall_s=wall,
-        active_s=active,
-        busy_s=float(sum(known)) if known else None,
-        env_steps=int(steps.sum()) if steps.notna().any() else None,
-        runs=len(runs),
-        runs_without_duration=len(durations) - len(known),
-    )
+    return TimeUse(wall_s=wall, active_s=active, busy_s=float(sum(known)) if known else None,
+                   env_steps=int(steps.sum()) if steps.notna().any() else None, runs=len(runs),
+                   runs_without_duration=len(durations) - len(known))

@@ -7,13 +7,12 @@ members' `load_trials` frames concatenated; the `sweep` column says whose), so o
 (docs/REPRODUCTION.md) can draw the same figures and tables; the published values come from
 paper_values.py.
 """
-
 from __future__ import annotations
 
 import fnmatch
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -22,14 +21,7 @@ import plotly.graph_objects as go
 from snnsweep.dashboards import emulator, grid, paper_values, queries, stats, style, td3
 from snnsweep.dashboards.page import PLOTLY_JS, Block, Cell, Note, Section, Table, render_page
 from snnsweep.dashboards.site import (
-    STUDIES,
-    SWEEP_NAME,
-    check_sweep_name,
-    ensure_plotly_js,
-    figures_of,
-    fmt_duration,
-    render_index,
-    render_sweep,
+    STUDIES, SWEEP_NAME, check_sweep_name, ensure_plotly_js, figures_of, fmt_duration, render_index, render_sweep,
     status_line,
 )
 from snnsweep.errors import UserError
@@ -50,7 +42,6 @@ def _diff(ours, paper, unit: str = "") -> str:
 
 
 # --- Section 3: the grid ------------------------------------------------------------------------
-
 
 def grid_series(trials: pd.DataFrame) -> list[str]:
     """Series of the grid comparison: the encoding, and what else varies across the grid sweeps."""
@@ -89,13 +80,8 @@ def table1_vs_paper(trials: pd.DataFrame, series_cols: Sequence[str] | None = No
         row: list = [Cell(str(t), numeric=True)]
         for enc, members in groups:
             paper = paper_values.table1(t, enc)
-            row.append(
-                Cell(
-                    _pct(paper) if paper is not None else NOT_PUBLISHED,
-                    numeric=True,
-                    best=paper is not None and paper == paper_best.get(enc),
-                )
-            )
+            row.append(Cell(_pct(paper) if paper is not None else NOT_PUBLISHED, numeric=True,
+                            best=paper is not None and paper == paper_best.get(enc)))
             for s in members:
                 hit = c[(c["sim_time"] == t) & (c["series"] == s)]
                 if hit.empty:
@@ -106,14 +92,11 @@ def table1_vs_paper(trials: pd.DataFrame, series_cols: Sequence[str] | None = No
         rows.append(row)
     envs = ", ".join(sorted(trials["env_id"].dropna().unique()))
     na = f" n/a: {grid.no_metric_reason(trials)}." if c["percent"].isna().any() else ""
-    return Table(
-        columns,
-        rows,
-        caption=f"Table 1 · % of parameter combinations that solve the task (ours: {envs}; paper: "
-        f"{paper_values.TABLE1_ENV}, reward ≥ {paper_values.TABLE1_THRESHOLD:g}, 1,000 episodes)",
-        note=f"Bold: the best per column, ours and the paper's. Δ = ours − paper in percentage points. Paper: "
-        f"{paper_values.CITATION}, Table 1.{na}",
-    )
+    return Table(columns, rows,
+                 caption=f"Table 1 · % of parameter combinations that solve the task (ours: {envs}; paper: "
+                         f"{paper_values.TABLE1_ENV}, reward ≥ {paper_values.TABLE1_THRESHOLD:g}, 1,000 episodes)",
+                 note=f"Bold: the best per column, ours and the paper's. Δ = ours − paper in percentage points. Paper: "
+                      f"{paper_values.CITATION}, Table 1.{na}")
 
 
 SERIES_SYMBOLS = ("circle", "square", "triangle-up", "x", "star")
@@ -131,37 +114,21 @@ def table1_vs_paper_figure(trials: pd.DataFrame, series_cols: Sequence[str] | No
         colour = style.colour(i)
         if enc in grid.ENCODINGS:
             ts = sorted(paper_values.TABLE1)
-            fig.add_trace(
-                go.Scatter(
-                    x=ts,
-                    y=[paper_values.TABLE1[t][enc] for t in ts],
-                    mode="lines+markers",
-                    name=f"paper · {enc}",
-                    line={"color": colour, "dash": "dash"},
-                    marker={"symbol": "diamond-open", "size": 9},
-                    hovertemplate=f"paper · {enc}<br>T = %{{x}}<br>%{{y:.2f}}%<extra></extra>",
-                )
-            )
+            fig.add_trace(go.Scatter(x=ts, y=[paper_values.TABLE1[t][enc] for t in ts], mode="lines+markers",
+                                     name=f"paper · {enc}", line={"color": colour, "dash": "dash"},
+                                     marker={"symbol": "diamond-open", "size": 9},
+                                     hovertemplate=f"paper · {enc}<br>T = %{{x}}<br>%{{y:.2f}}%<extra></extra>"))
         for k, s in enumerate(members):
             g = c[(c["series"] == s) & c["percent"].notna()]
-            fig.add_trace(
-                go.Scatter(
-                    x=g["sim_time"],
-                    y=g["percent"],
-                    mode="lines+markers",
-                    name=f"ours · {s}",
-                    line={"color": colour},
-                    marker={"symbol": SERIES_SYMBOLS[k % len(SERIES_SYMBOLS)], "size": 8},
-                    customdata=np.stack([g["solved"], g["total"]], axis=1),
-                    hovertemplate=f"ours · {s}<br>T = %{{x}}<br>%{{y:.2f}}% "
-                    "(%{customdata[0]} of %{customdata[1]})<extra></extra>",
-                )
-            )
+            fig.add_trace(go.Scatter(x=g["sim_time"], y=g["percent"], mode="lines+markers", name=f"ours · {s}",
+                                     line={"color": colour}, marker={"symbol": SERIES_SYMBOLS[k % len(SERIES_SYMBOLS)],
+                                                                     "size": 8},
+                                     customdata=np.stack([g["solved"], g["total"]], axis=1),
+                                     hovertemplate=f"ours · {s}<br>T = %{{x}}<br>%{{y:.2f}}% "
+                                                   "(%{customdata[0]} of %{customdata[1]})<extra></extra>"))
     fig.update_xaxes(title_text=style.SIM_TIME, dtick=1)
     fig.update_yaxes(title_text="parameter combinations that solve the task (%)", rangemode="tozero")
-    return style.finish(
-        fig, "Table 1 as a figure · reward-threshold crossings vs simulation time, ours and the paper's"
-    )
+    return style.finish(fig, "Table 1 as a figure · reward-threshold crossings vs simulation time, ours and the paper's")
 
 
 def grid_sections(trials: pd.DataFrame) -> list[Section]:
@@ -170,17 +137,14 @@ def grid_sections(trials: pd.DataFrame) -> list[Section]:
         return [Section("Membrane-parameter grid (Section 3)", [Note("No grid sweep in this study.")], anchor="grid")]
     series = grid_series(g)
     fig4 = grid.mean_reward_vs_sim_time(g, series)
-    blocks: list[Block] = [
-        table1_vs_paper(g, series) or Note("No finished grid trials yet."),
-        table1_vs_paper_figure(g, series) or Note("Table 1 has no measured percentage yet (n/a)."),
-        fig4 or Note("Fig. 4: no finished trial has a metric yet (it needs 100 episodes)."),
-        Note("Fig. 4: the paper publishes it as a plot only, so ours is shown without its values."),
-    ]
+    blocks: list[Block] = [table1_vs_paper(g, series) or Note("No finished grid trials yet."),
+                           table1_vs_paper_figure(g, series) or Note("Table 1 has no measured percentage yet (n/a)."),
+                           fig4 or Note("Fig. 4: no finished trial has a metric yet (it needs 100 episodes)."),
+                           Note("Fig. 4: the paper publishes it as a plot only, so ours is shown without its values.")]
     return [Section("Membrane-parameter grid (Section 3: Table 1, Fig. 4)", blocks, anchor="grid")]
 
 
 # --- Section 4: TD3 ---------------------------------------------------------------------------
-
 
 def study_envs(trials: pd.DataFrame) -> list[str]:
     """Our environments, in the paper's order (Ant, HalfCheetah, Hopper, Pendulum), then any others."""
@@ -202,7 +166,7 @@ def table3_vs_paper(trials: pd.DataFrame, a: str = "snn-uniform", b: str = "snn-
     rows = []
     for name, env in _rows_per_env(trials):
         paper_t = paper_values.TABLE3_T.get(name)
-        paper = f"t = {paper_t:.2f}, p < {paper_values.TABLE3_P_BELOW:g}" if paper_t is not None else NOT_PUBLISHED
+        paper = (f"t = {paper_t:.2f}, p < {paper_values.TABLE3_P_BELOW:g}" if paper_t is not None else NOT_PUBLISHED)
         r = tests.get(env) if env else None
         if r is None:
             why = "no TD3 sweep of this environment in the study" if env is None else f"no {a} / {b} trials"
@@ -210,24 +174,13 @@ def table3_vs_paper(trials: pd.DataFrame, a: str = "snn-uniform", b: str = "snn-
         else:
             ours, pairs = td3.ttest_cell(r), f"{r.n_pairs} ({r.n_seeds_a} / {r.n_seeds_b} seeds)"
             dt = _diff(None if r.reason else r.t, paper_t)
-        rows.append(
-            [
-                Cell(env or "–"),
-                Cell(paper_values.PAPER_ENV_IDS.get(name, "–")),
-                ours,
-                Cell(pairs, numeric=True),
-                Cell(paper),
-                Cell(dt, numeric=True),
-            ]
-        )
-    return Table(
-        ["environment (ours)", "paper's environment", "ours", "pairs (episodes)", PAPER_HEAD, "Δ t"],
-        rows,
-        caption=f"Table 3 · dependent t-test for paired samples, {a} vs {b} training rewards",
-        note="t < 0: uniform membranes earned less than randomised ones, the paper's sign. Our pairing is "
-        "stated on each sweep's page (the paper does not say how it paired episodes). Paper: "
-        f"{paper_values.CITATION}, Table 3.",
-    )
+        rows.append([Cell(env or "–"), Cell(paper_values.PAPER_ENV_IDS.get(name, "–")), ours,
+                     Cell(pairs, numeric=True), Cell(paper), Cell(dt, numeric=True)])
+    return Table(["environment (ours)", "paper's environment", "ours", "pairs (episodes)", PAPER_HEAD, "Δ t"], rows,
+                 caption=f"Table 3 · dependent t-test for paired samples, {a} vs {b} training rewards",
+                 note="t < 0: uniform membranes earned less than randomised ones, the paper's sign. Our pairing is "
+                      "stated on each sweep's page (the paper does not say how it paired episodes). Paper: "
+                      f"{paper_values.CITATION}, Table 3.")
 
 
 def table4_vs_paper(trials: pd.DataFrame, variants: Sequence[str] = ("snn-uniform", "snn-random")) -> Table:
@@ -251,38 +204,29 @@ def table4_vs_paper(trials: pd.DataFrame, variants: Sequence[str] = ("snn-unifor
     cols = ["environment (ours)", "paper's environment"]
     for layer in ("hidden layer 1", "hidden layer 2"):
         cols += [f"{layer}: {PAPER_HEAD}"] + [f"{layer}: {v}" for v in variants]
-    return Table(
-        cols,
-        rows,
-        caption="Table 4 · average firing rates in the hidden layers, ours (Δ to the paper, "
-        "percentage points) and the paper's",
-        note="Ours: spikes per neuron and simulation step over the final evaluation episodes, mean over "
-        f"seeds. The paper measured over 100 evaluation episodes. Paper: {paper_values.CITATION}, "
-        "Table 4.",
-    )
+    return Table(cols, rows, caption="Table 4 · average firing rates in the hidden layers, ours (Δ to the paper, "
+                                     "percentage points) and the paper's",
+                 note="Ours: spikes per neuron and simulation step over the final evaluation episodes, mean over "
+                      f"seeds. The paper measured over 100 evaluation episodes. Paper: {paper_values.CITATION}, "
+                      "Table 4.")
 
 
 def td3_sections(trials: pd.DataFrame) -> list[Section]:
     t = trials[trials["kind"] == "td3"]
     if t.empty:
-        return [Section("TD3: ANN vs spiking actors (Section 4)", [Note("No TD3 sweep in this study.")], anchor="td3")]
+        return [Section("TD3: ANN vs spiking actors (Section 4)", [Note("No TD3 sweep in this study.")],
+                        anchor="td3")]
     fig5 = td3.learning_curve_panels(t, study_envs(t))
     return [
-        Section(
-            "Learning curves (Fig. 5)",
-            [
-                fig5 or Note("No learning curve recorded yet."),
-                Note("Fig. 5: the paper publishes it as plots only, so ours is shown without its values."),
-            ],
-            anchor="fig5",
-        ),
+        Section("Learning curves (Fig. 5)", [fig5 or Note("No learning curve recorded yet."),
+                                             Note("Fig. 5: the paper publishes it as plots only, so ours is shown "
+                                                  "without its values.")], anchor="fig5"),
         Section("Uniform vs randomised membranes (Table 3)", [table3_vs_paper(t)], anchor="table3"),
         Section("Firing rates (Table 4)", [table4_vs_paper(t)], anchor="table4"),
     ]
 
 
 # --- the emulator -------------------------------------------------------------------------------
-
 
 def emulator_table(trials: pd.DataFrame) -> Table | None:
     """Per sweep (and timing, simulation time, encoding): retention and energy on the emulator."""
@@ -292,40 +236,19 @@ def emulator_table(trials: pd.DataFrame) -> Table | None:
     for sweep, g in trials.groupby("sweep", sort=False):
         s = emulator_summary(g)
         for r in s.itertuples():
-            rows.append(
-                [
-                    Cell(str(sweep)),
-                    Cell(str(r.timing)),
-                    Cell(str(int(r.sim_time)), numeric=True),
-                    Cell(str(r.encoding)),
-                    Cell(str(int(r.scored)), numeric=True),
-                    Cell(_num(r.retention_mean, ".3f"), numeric=True),
-                    Cell(_num(r.retention_min, ".3f"), numeric=True),
-                    Cell(_num(r.energy_nj_est, ".3g"), numeric=True),
-                    Cell(_num(r.ann_energy_nj_est, ".3g"), numeric=True),
-                    Cell(NOT_PUBLISHED),
-                ]
-            )
+            rows.append([Cell(str(sweep)), Cell(str(r.timing)), Cell(str(int(r.sim_time)), numeric=True),
+                         Cell(str(r.encoding)), Cell(str(int(r.scored)), numeric=True),
+                         Cell(_num(r.retention_mean, ".3f"), numeric=True),
+                         Cell(_num(r.retention_min, ".3f"), numeric=True),
+                         Cell(_num(r.energy_nj_est, ".3g"), numeric=True),
+                         Cell(_num(r.ann_energy_nj_est, ".3g"), numeric=True), Cell(NOT_PUBLISHED)])
     if not rows:
         return None
-    return Table(
-        [
-            "sweep",
-            "training timing",
-            "T",
-            "encoding",
-            "scored",
-            "retention (mean)",
-            "retention (min)",
-            "SNN energy / inference (nJ, est.)",
-            "ANN energy / inference (nJ, est.)",
-            PAPER_HEAD,
-        ],
-        rows,
-        caption="Neuromorphic emulator · retention (emulated / float return) and energy per inference",
-        note="The paper reports no emulator or energy numbers. Energies are estimates from published "
-        "per-operation figures, not measurements.",
-    )
+    return Table(["sweep", "training timing", "T", "encoding", "scored", "retention (mean)", "retention (min)",
+                  "SNN energy / inference (nJ, est.)", "ANN energy / inference (nJ, est.)", PAPER_HEAD], rows,
+                 caption="Neuromorphic emulator · retention (emulated / float return) and energy per inference",
+                 note="The paper reports no emulator or energy numbers. Energies are estimates from published "
+                      "per-operation figures, not measurements.")
 
 
 def _num(v, fmt: str) -> str:
@@ -335,16 +258,14 @@ def _num(v, fmt: str) -> str:
 def emulator_sections(trials: pd.DataFrame) -> list[Section]:
     table = emulator_table(trials)
     if table is None:
-        return [
-            Section("Neuromorphic emulator", [Note("No trial of this study has an emulator score.")], anchor="emulator")
-        ]
+        return [Section("Neuromorphic emulator", [Note("No trial of this study has an emulator score.")],
+                        anchor="emulator")]
     scored = emulator.scored_trials(trials)
     figs = [f for f in (emulator.float_vs_emulated(scored), emulator.energy_figure(scored)) if f is not None]
     return [Section("Neuromorphic emulator", [table, *figs], anchor="emulator")]
 
 
 # --- the page -----------------------------------------------------------------------------------
-
 
 @dataclass
 class StudyData:
@@ -362,44 +283,24 @@ def members_section(data: StudyData) -> Section:
         t = data.trials[data.trials["sweep"] == name]
         total = int(s.get("trials") or len(t))
         use = stats.time_use(t)
-        rows.append(
-            [
-                Cell(name, href=f"../../{name}/index.html" if name in data.rendered else None),
-                Cell(str(s["kind"])),
-                Cell(", ".join(sorted(t["env_id"].dropna().unique())) or "–"),
-                Cell(str(s["status"])),
-                Cell(status_line(data.counts.get(name, {}), total)),
-                Cell(fmt_duration(use.wall_s), numeric=True),
-                Cell(fmt_duration(use.busy_s), numeric=True),
-            ]
-        )
-    return Section(
-        "Sweeps in this study",
-        [
-            Table(["sweep", "kind", "environment(s)", "status", "trials", "wall time", "busy time (cores)"], rows),
-            Note(f"Published values: {paper_values.CITATION}."),
-        ],
-        anchor="sweeps",
-    )
+        rows.append([Cell(name, href=f"../../{name}/index.html" if name in data.rendered else None),
+                     Cell(str(s["kind"])), Cell(", ".join(sorted(t["env_id"].dropna().unique())) or "–"),
+                     Cell(str(s["status"])), Cell(status_line(data.counts.get(name, {}), total)),
+                     Cell(fmt_duration(use.wall_s), numeric=True), Cell(fmt_duration(use.busy_s), numeric=True)])
+    return Section("Sweeps in this study", [Table(["sweep", "kind", "environment(s)", "status", "trials", "wall time",
+                                                   "busy time (cores)"], rows),
+                                            Note(f"Published values: {paper_values.CITATION}.")], anchor="sweeps")
 
 
 def study_sections(data: StudyData) -> list[Section]:
-    return [
-        members_section(data),
-        *grid_sections(data.trials),
-        *td3_sections(data.trials),
-        *emulator_sections(data.trials),
-    ]
+    return [members_section(data), *grid_sections(data.trials), *td3_sections(data.trials),
+            *emulator_sections(data.trials)]
 
 
 def build_study_page(data: StudyData, sections: list[Section] | None = None) -> str:
-    return render_page(
-        f"{data.name} · study of {len(data.sweeps)} sweep(s)",
-        sections or study_sections(data),
-        plotly_src=f"../../{PLOTLY_JS}",
-        subtitle="ours beside the paper's published values",
-        links=[("← all sweeps", "../../index.html")],
-    )
+    return render_page(f"{data.name} · study of {len(data.sweeps)} sweep(s)", sections or study_sections(data),
+                       plotly_src=f"../../{PLOTLY_JS}", subtitle="ours beside the paper's published values",
+                       links=[("← all sweeps", "../../index.html")])
 
 
 def resolve_members(known: Sequence[str], patterns: Sequence[str]) -> list[str]:
@@ -408,11 +309,8 @@ def resolve_members(known: Sequence[str], patterns: Sequence[str]) -> list[str]:
         raise UserError("a study needs at least one sweep: snnsweep report --study NAME SWEEP [SWEEP...]")
     out: list[str] = []
     for p in patterns:
-        hits = (
-            [k for k in known if fnmatch.fnmatchcase(k, p)]
-            if any(ch in p for ch in "*?[")
-            else ([p] if p in known else [])
-        )
+        hits = [k for k in known if fnmatch.fnmatchcase(k, p)] if any(ch in p for ch in "*?[") else (
+            [p] if p in known else [])
         if not hits:
             raise UserError(f"no sweep named {p!r} (known: {', '.join(known) or 'none'})")
         out += [h for h in hits if h not in out]
@@ -439,15 +337,8 @@ def load_study(db_url: str | None, name: str, patterns: Sequence[str]) -> StudyD
     return StudyData(name=name, sweeps=chosen, trials=trials, counts=counts)
 
 
-def render_study(
-    db_url: str | None,
-    name: str,
-    patterns: Sequence[str],
-    out_dir: str | Path = "dashboards",
-    *,
-    images: bool = False,
-    browser: str | None = None,
-) -> Path:
+def render_study(db_url: str | None, name: str, patterns: Sequence[str], out_dir: str | Path = "dashboards", *,
+                 images: bool = False, browser: str | None = None) -> Path:
     """Render the member sweeps' pages and the study page `<out>/studies/<name>/index.html` (and the
     study's figures as PNG and SVG in its images/ folder with `images`); returns the study page's path."""
     out = Path(out_dir)

@@ -1,5 +1,4 @@
 """Shared look of every dashboard figure: axis labels (with units), colours, layout defaults."""
-
 from __future__ import annotations
 
 import plotly.graph_objects as go
@@ -31,7 +30,7 @@ def colour(i: int) -> str:
 def finish(fig: go.Figure, title: str, height: int = 450, **layout) -> go.Figure:
     """Title, template and margins shared by all figures."""
     layout = {"margin": {"l": 60, "r": 30, "t": 70, "b": 55}, "hoverlabel": {"align": "left"}, **layout}
-    fig.update_layout(
-        title={"text": title, "x": 0.01, "xanchor": "left"}, template="plotly_white", height=height, **layout
-    )
+    fig.update_layout(title={"text": title, "x": 0.01, "xanchor": "left"}, template="plotly_white", height=height,
+                      **layout)
     return fig
+

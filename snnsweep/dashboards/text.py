@@ -7,7 +7,6 @@ output is a file or a pipe (a terminal-width table cut every column to a few let
 `csv` writes a `# <summary>` line, then each table as CSV under a `# <name>: <title>` line (read one
 with pandas.read_csv(..., comment="#") after splitting on blank lines), `json` one object of them all.
 """
-
 from __future__ import annotations
 
 import json
@@ -39,24 +38,14 @@ def sweep_tables(trials: pd.DataFrame, top: int) -> list[ResultTable]:
         return []
     out = [ResultTable("best", f"best configurations (top {top})", best)]
     if (trials["network"] == "snn").any() and trials["variant"].nunique() == 1:  # a membrane grid
-        out.append(
-            ResultTable(
-                "crossings",
-                "reward threshold crossings per simulation time and encoding (Table 1)",
-                crossing_counts(trials),
-            )
-        )
+        out.append(ResultTable("crossings", "reward threshold crossings per simulation time and encoding (Table 1)",
+                               crossing_counts(trials)))
     if trials["variant"].nunique() > 1:
         out.append(ResultTable("variants", "per variant (mean over seeds)", variant_summary(trials)))
     emulated = emulator_summary(trials)
     if not emulated.empty:
-        out.append(
-            ResultTable(
-                "emulator",
-                "neuromorphic emulator: float vs emulated return, retention, energy per inference (estimates)",
-                emulated,
-            )
-        )
+        out.append(ResultTable("emulator", "neuromorphic emulator: float vs emulated return, retention, energy per "
+                                           "inference (estimates)", emulated))
     return out
 
 
@@ -133,19 +122,9 @@ def _json_value(v: Any) -> Any:
 
 def write(header: str, tables: list[ResultTable], fmt: str, stream: TextIO, terminal: bool) -> None:
     if fmt == "json":
-        doc = {
-            "summary": header,
-            "tables": {
-                t.name: {
-                    "title": t.title,
-                    "rows": [
-                        {str(k): _json_value(v) for k, v in zip(t.frame.columns, row)}
-                        for row in t.frame.itertuples(index=False)
-                    ],
-                }
-                for t in tables
-            },
-        }
+        doc = {"summary": header, "tables": {t.name: {"title": t.title, "rows": [
+            {str(k): _json_value(v) for k, v in zip(t.frame.columns, row)} for row in t.frame.itertuples(index=False)]}
+            for t in tables}}
         stream.write(json.dumps(doc, indent=1) + "\n")
     elif fmt == "csv":
         stream.write(f"# {header}\n")

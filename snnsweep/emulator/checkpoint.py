@@ -4,7 +4,6 @@ Files are read with `torch.load(weights_only=True)` only, so a checkpoint can ne
 Every problem (missing file, checksum mismatch, not a checkpoint, shapes that do not fit the
 configured network) is a `UserError` naming the file and the problem.
 """
-
 from __future__ import annotations
 
 import hashlib
@@ -32,10 +31,8 @@ def load_checkpoint(path: str | Path, sha256: str | None = None) -> dict[str, to
         state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for foreign files; all mean the same to a user
         raise UserError(f"{p} is not a checkpoint torch can load safely: {str(exc).splitlines()[0][:200]}") from None
-    if (
-        not isinstance(state, dict)
-        or not state
-        or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items())
+    if not isinstance(state, dict) or not state or not all(
+        isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()
     ):
         raise UserError(f"{p} is not a checkpoint: expected a dict of named tensors")
     return state
@@ -51,21 +48,16 @@ def check_shapes(state: dict[str, torch.Tensor], sizes: list[int]) -> None:
             expected[f"{name}_{li}"] = (1, 1, n)
     expected["readout_alpha"] = expected["readout_beta"] = (1, 1, 1)
     if not any(k.startswith(("alpha_", "beta_", "theta_")) for k in state):
-        raise UserError(
-            "checkpoint has no membrane parameters (alpha_0, beta_0, theta_0, ...): "
-            "an ANN? only spiking networks run on the emulator"
-        )
+        raise UserError("checkpoint has no membrane parameters (alpha_0, beta_0, theta_0, ...): "
+                        "an ANN? only spiking networks run on the emulator")
     for key, shape in expected.items():
         if key not in state:
             raise UserError(f"checkpoint lacks {key!r} (network sizes {sizes})")
         got = tuple(state[key].shape)
         if got != shape:
             raise UserError(f"checkpoint entry {key!r} has shape {got}, expected {shape} for network sizes {sizes}")
-    extra = sorted(
-        k
-        for k in state
-        if (k.startswith("weights.") or k.rsplit("_", 1)[0] in ("alpha", "beta", "theta")) and k not in expected
-    )
+    extra = sorted(k for k in state if (k.startswith("weights.") or k.rsplit("_", 1)[0] in ("alpha", "beta", "theta"))
+                   and k not in expected)
     if extra:
         raise UserError(f"checkpoint has entries {extra} that a network of sizes {sizes} does not have")
 

@@ -14,7 +14,6 @@ computes the weighted observation x W_0 (float) and writes it as the first layer
 mantissa with a 3-bit exponent (`quantise_bias`), in that layer's u/v units. The readout layer
 never spikes (no threshold); its voltage / (64 S_v) is the network's output.
 """
-
 from __future__ import annotations
 
 import math
@@ -126,9 +125,7 @@ def quantise_bias(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tor
     return mant, exp, mant << exp
 
 
-def split_state(
-    state: dict[str, torch.Tensor],
-) -> tuple[list[np.ndarray], list[tuple[np.ndarray, ...]], tuple[float, float]]:
+def split_state(state: dict[str, torch.Tensor]) -> tuple[list[np.ndarray], list[tuple[np.ndarray, ...]], tuple[float, float]]:
     """(weights [in, out] per layer, (alpha, beta, theta) per hidden layer, readout (alpha, beta)) of a P=1 state."""
     n_layers = sum(1 for k in state if k.startswith("weights."))
     if n_layers < 2:
@@ -167,9 +164,7 @@ def convert(
     n_layers = len(weights)
     updates = None if sim_time is None else max(int(sim_time) - 1, 1)
     layers: list[ChipLayer] = []
-    rep = QuantisationReport(
-        [], [], [], [], [], [], [], [], [], [], saturated={"weights": 0, "du": 0, "dv": 0, "vth": 0}
-    )
+    rep = QuantisationReport([], [], [], [], [], [], [], [], [], [], saturated={"weights": 0, "du": 0, "dv": 0, "vth": 0})
     for li, w in enumerate(weights):
         readout = li == n_layers - 1
         width = w.shape[1]
@@ -221,10 +216,8 @@ def convert(
         rep.max_alpha_error.append(float(np.abs(alpha - (4095 - du) / 4096).max()))
         rep.max_beta_error.append(float(np.abs(beta - (4096 - dv) / 4096).max()))
         if exp != 0:
-            rep.notes.append(
-                f"layer {li}: weight exponent {exp} (u/v grid 2**{-exp} coarser) to fit "
-                f"{'the threshold' if theta is not None and float(np.max(theta)) * s_w > VTH_MAX else 'the worst-case current'}"
-            )
+            rep.notes.append(f"layer {li}: weight exponent {exp} (u/v grid 2**{-exp} coarser) to fit "
+                             f"{'the threshold' if theta is not None and float(np.max(theta)) * s_w > VTH_MAX else 'the worst-case current'}")
         layers.append(ChipLayer(du=du, dv=dv, vth=vth, weights=w_int, weight_exp=exp))
     rep.notes.append("layer 0 weights stay on the host (float); the weighted observation is the chip's bias")
     return ChipNetwork(

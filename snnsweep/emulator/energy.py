@@ -16,11 +16,10 @@ Counting rules (ours; the figures don't fix them):
   MACs (it becomes the chip's bias), reported separately and included in `total_pj`;
 - ANN: the same-sized ANN (layers [in, H1, ..., out]) costs one fp32 MAC per weight.
 """
-
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Sequence
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,6 @@ All state is int64 torch tensors on the device the engine is given. The Dense ac
 as a float matmul of 0/1 spikes with integer weights, which is exact while every partial sum stays
 below 2**24 (float32; fan-in < 65536) or 2**53 (float64, used off-CPU so that TF32 cannot touch it).
 """
-
 from __future__ import annotations
 
 import copy
@@ -148,9 +147,7 @@ class ChipEngine:
     computes alone.
     """
 
-    def __init__(
-        self, layers: list[ChipLayer], device: torch.device | str | None = None, compile: bool = False
-    ) -> None:
+    def __init__(self, layers: list[ChipLayer], device: torch.device | str | None = None, compile: bool = False) -> None:
         """compile=True fuses each LIF update with torch.compile: about 10x faster on big batches
         (measured [256, 400] on the 2-core CPU), after ~15 s of compilation per process."""
         self._setup([layers], False, device, compile)
@@ -158,7 +155,7 @@ class ChipEngine:
     @classmethod
     def stacked(
         cls, networks: list[list[ChipLayer]], device: torch.device | str | None = None, compile: bool = False
-    ) -> ChipEngine:
+    ) -> "ChipEngine":
         """One engine for P networks with identical layer widths; `run` takes and returns a member axis first."""
         engine = cls.__new__(cls)
         engine._setup(networks, True, device, compile)
@@ -188,7 +185,7 @@ class ChipEngine:
             fanout = [(np.asarray(net[li + 1].weights) != 0).sum(axis=1) for net in networks]
             self.layers[li].fanout = self._per_neuron(fanout)
 
-    def select(self, members: list[int]) -> ChipEngine:
+    def select(self, members: list[int]) -> "ChipEngine":
         """The stacked engine of some of its members, in the given order (same integers, fewer rows)."""
         if self.members is None:
             raise ValueError("select needs a stacked engine")
@@ -199,10 +196,8 @@ class ChipEngine:
 
         sub = copy.copy(self)
         sub.members = len(members)
-        sub.layers = [
-            dataclasses.replace(layer, **{f.name: pick(getattr(layer, f.name)) for f in dataclasses.fields(layer)})
-            for layer in self.layers
-        ]
+        sub.layers = [dataclasses.replace(layer, **{f.name: pick(getattr(layer, f.name)) for f in dataclasses.fields(layer)})
+                      for layer in self.layers]
         return sub
 
     def _per_neuron(self, values: list) -> torch.Tensor:
@@ -214,9 +209,7 @@ class ChipEngine:
         width = position[0].width
 
         def ints(get):
-            return self._per_neuron(
-                [np.broadcast_to(np.asarray(get(layer), dtype=np.int64), (width,)) for layer in position]
-            )
+            return self._per_neuron([np.broadcast_to(np.asarray(get(layer), dtype=np.int64), (width,)) for layer in position])
 
         if len({layer.vth is None for layer in position}) > 1:
             raise ValueError("stacked networks disagree on which layers spike")
@@ -230,19 +223,14 @@ class ChipEngine:
                 if col >= limit:
                     raise ValueError("fan-in too large for an exact float accumulation")
                 bound = col << layer.weight_exp if layer.weight_exp > 0 else col >> -layer.weight_exp
-                wrap32 = (
-                    wrap32 or (bound << ACT_SHIFT) + UV_HALF >= 2**31
-                )  # wrapping is the identity where it cannot happen
+                wrap32 = wrap32 or (bound << ACT_SHIFT) + UV_HALF >= 2**31  # wrapping is the identity where it cannot happen
                 input_bound = max(input_bound, int(bound) << ACT_SHIFT)
                 mats.append(w)
             weights = torch.as_tensor(np.stack(mats), dtype=self.float_dtype, device=self.device)
             weights = weights[0] if self.members is None else weights
         exps = {int(layer.weight_exp) for layer in position}
-        weight_exp: int | torch.Tensor = (
-            exps.pop()
-            if len(exps) == 1
-            else torch.as_tensor([int(layer.weight_exp) for layer in position], device=self.device).view(-1, 1, 1)
-        )
+        weight_exp: int | torch.Tensor = exps.pop() if len(exps) == 1 else torch.as_tensor(
+            [int(layer.weight_exp) for layer in position], device=self.device).view(-1, 1, 1)
         has_bias = any(layer.bias is not None for layer in position)
         cu = DECAY_UNITY - (ints(lambda layer: layer.du) + 1)
         cv = DECAY_UNITY - ints(lambda layer: layer.dv)
@@ -281,12 +269,8 @@ class ChipEngine:
             u_max = min(layer.input_bound * _growth(layer.cu_max, steps), UV_HALF)
             b_max = layer.bias_bound + (extra if li == 0 else 0)
             v_max = (u_max + b_max) * _growth(layer.cv_max, steps)
-            checks.append(
-                (
-                    layer.input_bound * _growth(layer.cu_max, steps) * (1 + 1e-6) >= UV_HALF,
-                    v_max * (1 + 1e-6) >= V_LIMIT,
-                )
-            )
+            checks.append((layer.input_bound * _growth(layer.cu_max, steps) * (1 + 1e-6) >= UV_HALF,
+                           v_max * (1 + 1e-6) >= V_LIMIT))
         return checks
 
     def _lead(self, bias: torch.Tensor | None, inputs: torch.Tensor | None, batch: int | None) -> tuple[int, ...]:
@@ -364,19 +348,8 @@ class ChipEngine:
                     a = self._dense(layer, prev_spikes)
                 extra_bias = bias if li == 0 else None
                 may_wrap, may_saturate = checks[li]
-                u[li], v[li], s, sat, wrapped = self._lif_fn(
-                    u[li],
-                    v[li],
-                    a,
-                    layer.bias,
-                    extra_bias,
-                    layer.cu,
-                    layer.cv,
-                    layer.vth_e,
-                    layer.wrap32,
-                    may_wrap,
-                    may_saturate,
-                )
+                u[li], v[li], s, sat, wrapped = self._lif_fn(u[li], v[li], a, layer.bias, extra_bias, layer.cu, layer.cv,
+                                                             layer.vth_e, layer.wrap32, may_wrap, may_saturate)
                 if sat is not None:
                     sats[li] += sat
                 if wrapped is not None:
@@ -405,14 +378,8 @@ class ChipEngine:
             steps=steps,
             saturations=sats,
             wraps=wraps,
-            raster=[
-                torch.stack(raster[i])
-                if raster[i]
-                else torch.zeros(0, *lead, self.widths[i], dtype=torch.bool, device=dev)
-                for i in spiking
-            ]
-            if raster is not None
-            else None,
+            raster=[torch.stack(raster[i]) if raster[i] else torch.zeros(0, *lead, self.widths[i], dtype=torch.bool, device=dev)
+                    for i in spiking] if raster is not None else None,
             trace=[{k: torch.stack(x) for k, x in tr.items()} for tr in trace] if trace is not None else None,
         )
         return v[-1], rec

@@ -6,11 +6,10 @@ scorer relies on that for bit-identical batched scores). CartPole runs on `Batch
 training environment: gymnasium's dynamics as one numpy call, tested equal to gymnasium step by
 step); every other environment is one gymnasium env per member and seed.
 """
-
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Sequence
+from typing import Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -46,9 +45,8 @@ class GymEpisodes:
             raise
 
     def reset(self) -> np.ndarray:
-        return np.stack(
-            [np.asarray(env.reset(seed=s)[0], dtype=np.float32).reshape(-1) for env, s in zip(self.envs, self.seeds)]
-        )
+        return np.stack([np.asarray(env.reset(seed=s)[0], dtype=np.float32).reshape(-1)
+                         for env, s in zip(self.envs, self.seeds)])
 
     def step(self, index: np.ndarray, actions: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         obs, rewards, done = [], np.zeros(len(index)), np.zeros(len(index), dtype=bool)

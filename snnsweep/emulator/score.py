@@ -21,14 +21,12 @@ quantisation from the loss due to the delay. The float model runs in the timing 
 with (`float_return_*`, the baseline of `retention`) and, when that differs, also in the engine's
 timing (`float_same_timing_return_*`, the baseline of `retention_same_timing`).
 """
-
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -60,7 +58,7 @@ class ScoreConfig:
     sizes: tuple[int, ...] | None = None  # [in, H1, ..., out]; read off the checkpoint when absent
 
     @classmethod
-    def from_dict(cls, config: dict[str, Any]) -> ScoreConfig:
+    def from_dict(cls, config: dict[str, Any]) -> "ScoreConfig":
         """Top-level keys first; a key that is absent or None there is looked up in config["settings"]
         (the agent settings the sweep worker passes along)."""
         settings = config.get("settings") or {}
@@ -152,9 +150,7 @@ def prepare_member(state: dict[str, torch.Tensor], config: dict[str, Any]) -> Me
     action_space = probe.action_space
     probe.close()
     if encoded_size(obs_dim, cfg.encoding) != sizes[0]:
-        raise UserError(
-            f"{cfg.env_id} observations ({obs_dim}, {cfg.encoding}) do not fit the network input {sizes[0]}"
-        )
+        raise UserError(f"{cfg.env_id} observations ({obs_dim}, {cfg.encoding}) do not fit the network input {sizes[0]}")
     max_action = None
     if cfg.readout == "leaky":
         if not isinstance(action_space, gym.spaces.Discrete) or action_space.n != sizes[-1]:
@@ -166,9 +162,7 @@ def prepare_member(state: dict[str, torch.Tensor], config: dict[str, Any]) -> Me
     scale = None
     if obs_max is not None:
         if obs_max.numel() != obs_dim:
-            raise UserError(
-                f"checkpoint {OBS_MAX_KEY} has {obs_max.numel()} entries, {cfg.env_id} observations {obs_dim}"
-            )
+            raise UserError(f"checkpoint {OBS_MAX_KEY} has {obs_max.numel()} entries, {cfg.env_id} observations {obs_dim}")
         scale = obs_max.reshape(-1).to(torch.float32).cpu()
     build_float_network(net_state, cfg, sizes)  # refuses entries a network of these sizes does not have
     return Member(cfg, sizes, net_state, scale, convert(net_state, sim_time=cfg.sim_time), max_action)
@@ -193,21 +187,15 @@ class MemberNetworks(SpikingNetwork):
 
     def __init__(self, members: Sequence[Member], device: torch.device) -> None:
         first = members[0]
-        super().__init__(
-            first.sizes,
-            [PLACEHOLDER_MEMBRANE] * len(members),
-            [0] * len(members),
-            first.cfg.sim_time,
-            first.cfg.timing,
-            first.cfg.readout,
-        )
+        super().__init__(first.sizes, [PLACEHOLDER_MEMBRANE] * len(members), [0] * len(members),
+                         first.cfg.sim_time, first.cfg.timing, first.cfg.readout)
         self.load_state_dict({k: torch.cat([m.state[k] for m in members]) for k in first.state}, strict=True)
         self.to(device).eval()
         self.rows: list[int] = [0] * len(members)
         self._members, self._device = list(members), device
         self._subset: tuple[tuple[int, ...], MemberNetworks] | None = None
 
-    def subset(self, index: Sequence[int]) -> MemberNetworks:
+    def subset(self, index: Sequence[int]) -> "MemberNetworks":
         """The networks of some members; the last one asked is kept (a rollout's live set only shrinks)."""
         key = tuple(index)
         if len(key) == self.num_members:
@@ -422,9 +410,7 @@ def score_prepared(
     return out  # type: ignore[return-value]
 
 
-def _score_batch(
-    members: list[Member], episodes: int, engine_timing: str, seed: int, dev: torch.device
-) -> list[dict[str, Any]]:
+def _score_batch(members: list[Member], episodes: int, engine_timing: str, seed: int, dev: torch.device) -> list[dict[str, Any]]:
     started = time.perf_counter()
     cfg = members[0].cfg
     scale = None if members[0].obs_scale is None else torch.stack([m.obs_scale for m in members]).unsqueeze(1)
@@ -460,30 +446,17 @@ def _score_batch(
     finally:
         envs.close()
     wall = time.perf_counter() - started
-    common = {
-        "episodes": episodes,
-        "seed": seed,
-        "timing": engine_timing,
-        "wall_time_s": wall,
-        "scored_together": len(members),
-    }
+    common = {"episodes": episodes, "seed": seed, "timing": engine_timing, "wall_time_s": wall,
+              "scored_together": len(members)}
     return [
         _summary(m, i, emulated, float_trained, agreement[i], emu_returns[i], float_returns[i], same_returns[i], common)
         for i, m in enumerate(members)
     ]
 
 
-def _summary(
-    member: Member,
-    i: int,
-    emulated: EmulatedPolicy,
-    float_trained: FloatPolicy,
-    agreement: list[float],
-    emu_returns: np.ndarray,
-    float_returns: np.ndarray,
-    same_returns: np.ndarray,
-    common: dict[str, Any],
-) -> dict[str, Any]:
+def _summary(member: Member, i: int, emulated: EmulatedPolicy, float_trained: FloatPolicy, agreement: list[float],
+             emu_returns: np.ndarray, float_returns: np.ndarray, same_returns: np.ndarray,
+             common: dict[str, Any]) -> dict[str, Any]:
     """Member i's dict, from its row of the batch's counters."""
     cfg, sizes, chip = member.cfg, member.sizes, member.chip
     engine_timing = common["timing"]
@@ -499,10 +472,8 @@ def _summary(
     same_mean, same_std = _stats(same_returns)
     notes = []
     if engine_timing == "chip" and cfg.sim_time - 1 < len(sizes) - 1:
-        notes.append(
-            f"chip timing: the readout is {len(sizes) - 1} updates from the input but T={cfg.sim_time} "
-            f"gives {cfg.sim_time - 1}, so it never receives a spike (output 0)"
-        )
+        notes.append(f"chip timing: the readout is {len(sizes) - 1} updates from the input but T={cfg.sim_time} "
+                     f"gives {cfg.sim_time - 1}, so it never receives a spike (output 0)")
     if emulated.wraps[i].any() or emulated.saturations[i].any() or emulated.bias_saturations[i]:
         notes.append("integer range exceeded: see current_wraps, voltage_saturations, bias_saturations")
     float_inferences = max(int(float_trained.inferences[i]), 1)

@@ -4,7 +4,6 @@ parameters in the results database, score it, optionally store the score in its 
 This is the one place the emulator reads the results database; scoring itself
 (`score_checkpoint`) only ever sees weights and a config dict.
 """
-
 from __future__ import annotations
 
 from typing import Any
@@ -47,15 +46,12 @@ def score_trial(
             if trial is None:
                 raise UserError(f"no trial {trial_id} in the results database")
             if trial.network != "snn":
-                raise UserError(
-                    f"trial {trial_id} is an ANN ({trial.variant}); only spiking trials run on the emulator"
-                )
+                raise UserError(f"trial {trial_id} is an ANN ({trial.variant}); only spiking trials run on the emulator")
             if trial.status != "completed" or not trial.checkpoint_path:
                 raise UserError(f"trial {trial_id} has no checkpoint (status {trial.status})")
             state = load_checkpoint(trial.checkpoint_path, trial.checkpoint_sha256)
-            result = score_checkpoint(
-                state, trial_config(trial), episodes=episodes, timing=timing, seed=seed, device=device
-            )
+            result = score_checkpoint(state, trial_config(trial), episodes=episodes, timing=timing, seed=seed,
+                                      device=device)
             result["trial_id"] = trial_id
             if save:
                 row = session.query(EmulatorScore).filter_by(trial_id=trial_id).one_or_none()
@@ -87,11 +83,9 @@ SUMMARY_FIELDS = [  # (label, key, format) of the one-screen summary the CLI pri
 
 
 def summary_rows(result: dict[str, Any]) -> list[tuple[str, str]]:
-    rows = [
-        ("environment", result["env_id"]),
-        ("timing: engine / trained", f"{result['timing']} / {result['trained_timing']}"),
-        ("episodes (seeds)", f"{result['episodes']} ({result['seed']}..{result['seed'] + result['episodes'] - 1})"),
-    ]
+    rows = [("environment", result["env_id"]),
+            ("timing: engine / trained", f"{result['timing']} / {result['trained_timing']}"),
+            ("episodes (seeds)", f"{result['episodes']} ({result['seed']}..{result['seed'] + result['episodes'] - 1})")]
     for label, key, fmt in SUMMARY_FIELDS:
         value = result.get(key)
         if value is not None:

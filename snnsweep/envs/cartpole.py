@@ -7,12 +7,11 @@ exactly as `env.reset(seed=seed)` seeds gymnasium's, and draws every initial sta
 (uniform(-0.05, 0.05)); so member i replays gymnasium's episodes for `reset(seed=s_i)` followed
 by plain `reset()` calls. Finished members are reset automatically inside `step`.
 """
-
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
@@ -38,9 +37,7 @@ class CartPoleStep:
     next_obs: np.ndarray  # [M, 4] float32: the observation the action led to (before any auto-reset)
     reward: np.ndarray  # [M] float32
     terminated: np.ndarray  # [M] bool: pole fell or cart left the track
-    truncated: (
-        np.ndarray
-    )  # [M] bool: time limit reached (set even if the step also terminated, as gymnasium's TimeLimit)
+    truncated: np.ndarray  # [M] bool: time limit reached (set even if the step also terminated, as gymnasium's TimeLimit)
     obs: np.ndarray  # [M, 4] float32: the observation to act on next (a fresh initial state where the episode ended)
 
 
@@ -91,12 +88,8 @@ class BatchedCartPole:
         )
         self.state[rows] = new
         self.elapsed[rows] += 1
-        terminated = (
-            (new[:, 0] < -X_THRESHOLD)
-            | (new[:, 0] > X_THRESHOLD)
-            | (new[:, 2] < -THETA_THRESHOLD)
-            | (new[:, 2] > THETA_THRESHOLD)
-        )
+        terminated = (new[:, 0] < -X_THRESHOLD) | (new[:, 0] > X_THRESHOLD) | (
+            new[:, 2] < -THETA_THRESHOLD) | (new[:, 2] > THETA_THRESHOLD)
         truncated = self.elapsed[rows] >= self.max_steps  # gymnasium's TimeLimit
         next_obs = new.astype(np.float32)
         done = rows[terminated | truncated]

@@ -14,11 +14,10 @@ The paper used the -v3 MuJoCo ids (Hopper-v3, ...); gymnasium 1.x with the `mujo
 only ships -v5 (v3 needs the retired mujoco-py), so we use Pendulum-v1, Hopper-v5,
 HalfCheetah-v5 and Ant-v5.
 """
-
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Sequence
 
 import gymnasium as gym
 import numpy as np

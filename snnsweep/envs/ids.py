@@ -1,6 +1,5 @@
 """The environments by name: CartPole versions (DQN) and gymnasium ids (TD3); no torch, no gymnasium,
 so that settings and specs are validated without loading either."""
-
 from __future__ import annotations
 
 from snnsweep.errors import UserError

@@ -4,7 +4,6 @@ Validates everything before anything is written, shows live progress (trials don
 running, best so far), prints the best configuration or the Pareto front, where the study is, and
 how to open it in optuna-dashboard. Returns the exit code (0; 130 after Ctrl-C).
 """
-
 from __future__ import annotations
 
 import math
@@ -37,13 +36,8 @@ class SearchProgress:
             self.console.print(self.header, soft_wrap=True)
             self.header = None
         self.progress = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            TextColumn("{task.completed:.0f}/{task.total:.0f} trials"),
-            TextColumn("{task.fields[status]}"),
-            TimeElapsedColumn(),
-            console=self.console,
-            refresh_per_second=2,
+            TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f} trials"),
+            TextColumn("{task.fields[status]}"), TimeElapsedColumn(), console=self.console, refresh_per_second=2,
         )
         self.progress.start()
         self.task = self.progress.add_task(sweep, total=total, completed=done, status="")
@@ -52,11 +46,8 @@ class SearchProgress:
         if self.progress is None:
             return
         best_text = "-" if best is None else f"{best:.1f}"
-        self.progress.update(
-            self.task,
-            completed=done + pruned + failed,
-            status=f"complete {done}  pruned {pruned}  failed {failed}  running {running}  best {best_text}",
-        )
+        self.progress.update(self.task, completed=done + pruned + failed,
+                             status=f"complete {done}  pruned {pruned}  failed {failed}  running {running}  best {best_text}")
 
     def stop(self) -> None:
         if self.progress is not None:
@@ -65,17 +56,8 @@ class SearchProgress:
 
 
 def run_optuna(
-    study: str,
-    *,
-    trials: int | None,
-    preset: str | None,
-    name: str | None,
-    db: str | None,
-    storage: Path,
-    address: str | None,
-    concurrency: int | None,
-    device: str | None,
-    dashboards: Path | None,
+    study: str, *, trials: int | None, preset: str | None, name: str | None, db: str | None, storage: Path,
+    address: str | None, concurrency: int | None, device: str | None, dashboards: Path | None,
 ) -> int:
     """`snnsweep optuna <env>`: validate the spec (nothing written if bad), then run or continue the search."""
     from snnsweep.optuna.spec import load_optuna_spec
@@ -84,16 +66,8 @@ def run_optuna(
     return _run(spec, name=name, db=db, storage=storage, address=address, device=device, dashboards=dashboards)
 
 
-def resume_optuna(
-    sweep: str,
-    *,
-    trials: int | None,
-    db: str | None,
-    storage: Path,
-    address: str | None,
-    device: str | None,
-    dashboards: Path | None,
-) -> int:
+def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Path, address: str | None,
+                  device: str | None, dashboards: Path | None) -> int:
     """`snnsweep resume <optuna sweep>`: continue the study from its stored spec and trial budget."""
     from snnsweep.optuna.search import spec_of_sweep
     from snnsweep.results import connect
@@ -106,16 +80,8 @@ def resume_optuna(
     return _run(spec, name=sweep, db=db, storage=storage, address=address, device=device, dashboards=dashboards)
 
 
-def _run(
-    spec: Any,
-    *,
-    name: str | None,
-    db: str | None,
-    storage: Path,
-    address: str | None,
-    device: str | None,
-    dashboards: Path | None,
-) -> int:
+def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, device: str | None,
+         dashboards: Path | None) -> int:
     from snnsweep.optuna.search import SearchInterrupted, default_sweep_name, run_search
     from snnsweep.results import connect, resolve_url
 
@@ -125,23 +91,14 @@ def _run(
     engine = connect(db)
     err = Console(stderr=True, highlight=False)
     mode = "objectives " + " vs ".join(spec.objectives) + (", ASHA pruning" if spec.pruning.enabled else "")
-    header = (
-        f"search {label}: {spec.description or spec.name} (preset {spec.preset or '-'}; {spec.trials} trials "
-        f"x {len(spec.seeds)} seeds; {mode})"
-    )
+    header = (f"search {label}: {spec.description or spec.name} (preset {spec.preset or '-'}; {spec.trials} trials "
+              f"x {len(spec.seeds)} seeds; {mode})")
     try:
-        outcome = run_search(
-            engine, spec, storage, url, name=label, address=address, reporter=SearchProgress(err, header), device=device
-        )
+        outcome = run_search(engine, spec, storage, url, name=label, address=address,
+                             reporter=SearchProgress(err, header), device=device)
     except SearchInterrupted as exc:
-        return report_interrupted(
-            err,
-            f"interrupted: {exc.done}/{exc.total} trials finished and are in the study; "
-            "unfinished ones were failed as interrupted and will be replaced.",
-            label,
-            db,
-            storage,
-        )
+        return report_interrupted(err, f"interrupted: {exc.done}/{exc.total} trials finished and are in the study; "
+                                  "unfinished ones were failed as interrupted and will be replaced.", label, db, storage)
     finally:
         engine.dispose()
     print_outcome(outcome, spec)
@@ -161,22 +118,15 @@ def _fmt(v: Any) -> str:
 
 def print_outcome(outcome: Any, spec: Any) -> None:
     now = f" ({outcome.trained_now} run now)" if outcome.trained_now is not None else ""
-    out.print(
-        f"search {outcome.sweep}: {outcome.completed} complete, {outcome.pruned} pruned, {outcome.failed} failed "
-        f"of {outcome.total} trials{now}"
-    )
+    out.print(f"search {outcome.sweep}: {outcome.completed} complete, {outcome.pruned} pruned, {outcome.failed} failed "
+              f"of {outcome.total} trials{now}")
     if outcome.best is not None:
         b = outcome.best
         params = ", ".join(f"{k}={_fmt(v)}" for k, v in b["params"].items())
-        out.print(
-            f"best:        trial {b['number']}: mean return {b['value']:.1f} over {len(spec.seeds)} seeds ({params})"
-        )
+        out.print(f"best:        trial {b['number']}: mean return {b['value']:.1f} over {len(spec.seeds)} seeds ({params})")
         if outcome.worst_value is not None:
-            pruned = (
-                ""
-                if outcome.worst_pruned is None
-                else (f"; pruned trials' last evaluations down to {outcome.worst_pruned:.1f}")
-            )
+            pruned = "" if outcome.worst_pruned is None else (
+                f"; pruned trials' last evaluations down to {outcome.worst_pruned:.1f}")
             out.print(f"worst:       mean return {outcome.worst_value:.1f} (completed trials){pruned}")
     if outcome.pareto:
         names = list(spec.objectives)
@@ -186,11 +136,8 @@ def print_outcome(outcome: Any, spec: Any) -> None:
             table.add_column(n, justify="right")
         table.add_column("parameters")
         for t in outcome.pareto:
-            table.add_row(
-                str(t["number"]),
-                *(_fmt(v) for v in t["values"]),
-                ", ".join(f"{k}={_fmt(v)}" for k, v in t["params"].items()),
-            )
+            table.add_row(str(t["number"]), *(_fmt(v) for v in t["values"]),
+                          ", ".join(f"{k}={_fmt(v)}" for k, v in t["params"].items()))
         out.print(table)
 
 
@@ -208,12 +155,7 @@ def study_frame(study: Any, spec: Any) -> list[dict[str, Any]]:
         row.update({k: t.params.get(k, "-") for k in spec.params if spec.params[k].kind != "fixed"})
         row["snn trial ids"] = ",".join(str(i) for i in t.user_attrs.get("snn_trial_ids", []))
         rows.append(row)
-    rows.sort(
-        key=lambda r: (
-            math.isnan(r[spec.objectives[0]]),
-            sign * (r[spec.objectives[0]] if not math.isnan(r[spec.objectives[0]]) else 0),
-        )
-    )
+    rows.sort(key=lambda r: (math.isnan(r[spec.objectives[0]]), sign * (r[spec.objectives[0]] if not math.isnan(r[spec.objectives[0]]) else 0)))
     return rows
 
 

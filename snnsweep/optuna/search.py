@@ -20,7 +20,6 @@ interrupted driver left RUNNING, and runs a fresh Tuner for only the remaining t
 a searcher over the loaded study (the sampler sees every earlier trial). The sampler's seed is
 `sampler_seed + len(study.trials)`, so a resumed run does not replay the first run's random draws.
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -34,10 +33,9 @@ import socket
 import tempfile
 import threading
 import warnings
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 import numpy as np
 from sqlalchemy import Engine
@@ -130,17 +128,10 @@ def trial_plans(spec: OptunaSpec, params: dict[str, Any], number: int) -> list[T
     sigma = float(params.get("sigma", 0.0))
     return [
         TrialPlan(
-            index=number,
-            variant="snn-random" if sigma > 0 else "snn-uniform",
-            network="snn",
-            seed=int(seed),
-            alpha=float(params["alpha"]),
-            beta=float(params["beta"]),
-            threshold=float(params["threshold"]),
-            sigma=sigma,
-            sim_time=int(params.get("sim_time", settings.sim_time)),
-            encoding=str(params.get("encoding", settings.encoding)),
-            timing=str(params.get("timing", settings.timing)),
+            index=number, variant="snn-random" if sigma > 0 else "snn-uniform", network="snn", seed=int(seed),
+            alpha=float(params["alpha"]), beta=float(params["beta"]), threshold=float(params["threshold"]),
+            sigma=sigma, sim_time=int(params.get("sim_time", settings.sim_time)),
+            encoding=str(params.get("encoding", settings.encoding)), timing=str(params.get("timing", settings.timing)),
         )
         for seed in spec.seeds
     ]
@@ -149,12 +140,8 @@ def trial_plans(spec: OptunaSpec, params: dict[str, Any], number: int) -> list[T
 def population_for(spec: OptunaSpec, params: dict[str, Any], number: int, trial_ids: list[int]) -> Population:
     plans = trial_plans(spec, params, number)
     return Population(
-        label=f"optuna-{number}",
-        algorithm=spec.algorithm,
-        settings=settings_for(spec, plans[0]),
-        plans=plans,
-        trial_ids=trial_ids,
-        emulator_episodes=spec.execution.emulator_episodes,
+        label=f"optuna-{number}", algorithm=spec.algorithm, settings=settings_for(spec, plans[0]), plans=plans,
+        trial_ids=trial_ids, emulator_episodes=spec.execution.emulator_episodes,
     )
 
 
@@ -183,9 +170,7 @@ def energy_per_inference(emulator: dict[str, Any] | None) -> float:
     """The emulator's energy estimate per inference (NaN when the member was not scored)."""
     if not emulator or "error" in emulator:
         return math.nan
-    energy = emulator.get(
-        "energy_total_nj"
-    )  # snnsweep.emulator.score: chip + host input, nJ per inference (an estimate)
+    energy = emulator.get("energy_total_nj")  # snnsweep.emulator.score: chip + host input, nJ per inference (an estimate)
     return float(energy) if isinstance(energy, (int, float)) else math.nan
 
 
@@ -203,8 +188,7 @@ def summarise(spec: OptunaSpec, pop: Population, outcomes: list[Any]) -> dict[st
         report[metric] = float(np.mean(v)) if v and not failed else math.nan
     if not failed and any(not math.isfinite(report[METRICS[o]]) for o in spec.objectives):
         report["failed"] = "an objective could not be computed: " + ", ".join(
-            o for o in spec.objectives if not math.isfinite(report[METRICS[o]])
-        )
+            o for o in spec.objectives if not math.isfinite(report[METRICS[o]]))
     return report
 
 
@@ -222,14 +206,9 @@ def train_trial(config: dict[str, Any], spec: OptunaSpec, device: str | None = N
 
     def on_eval(env_steps: int, returns: list[float]) -> None:
         finite = [r for r in returns if math.isfinite(r)]
-        tune.report(
-            {
-                **dict.fromkeys(METRICS.values(), math.nan),  # Tune wants every objective in every report
-                "eval_return": float(np.mean(finite)) if finite else math.nan,
-                "env_steps": int(env_steps),
-                "final": False,
-            }
-        )
+        tune.report({**dict.fromkeys(METRICS.values(), math.nan),  # Tune wants every objective in every report
+                     "eval_return": float(np.mean(finite)) if finite else math.nan, "env_steps": int(env_steps),
+                     "final": False})
 
     results = algo.train_population(pop.settings, pop.members(), device=device, on_eval=on_eval)
     host = socket.gethostname()
@@ -251,9 +230,7 @@ def make_sampler(spec: OptunaSpec, n_existing: int) -> Any:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         return optuna.samplers.TPESampler(
-            seed=spec.sampler_seed + n_existing,
-            n_startup_trials=spec.startup_trials,
-            multivariate=True,
+            seed=spec.sampler_seed + n_existing, n_startup_trials=spec.startup_trials, multivariate=True,
             constant_liar=True,  # concurrent trials: pretend running ones scored badly, so they differ
         )
 
@@ -276,9 +253,8 @@ def open_study(spec: OptunaSpec, storage: Any, name: str) -> Any:
     study = optuna.create_study(storage=storage, study_name=name, directions=spec.directions, load_if_exists=True)
     have = [d.name.lower() for d in study.directions]
     if have != spec.directions:
-        raise UserError(
-            f"study {name!r} in the database optimises {have}, the spec asks for {spec.directions}; use another --name"
-        )
+        raise UserError(f"study {name!r} in the database optimises {have}, the spec asks for {spec.directions}; "
+                        "use another --name")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         study.set_metric_names([METRICS[o] for o in spec.objectives])  # names on optuna-dashboard's axes
@@ -315,8 +291,8 @@ def finished_count(study: Any) -> tuple[int, int, int]:
 def make_searcher(spec: OptunaSpec, storage: Any, name: str, n_existing: int, recorder: Recorder) -> Any:
     """OptunaSearch over the study already in `storage` (create_study(load_if_exists=True) inside), telling
     `recorder` of every trial end it tells the study, inside the recorder's interrupt guard."""
-    from optuna.trial import TrialState
     from ray.tune.search.optuna import OptunaSearch
+    from optuna.trial import TrialState
 
     metrics = [METRICS[o] for o in spec.objectives]
     modes = ["max" if d == "maximize" else "min" for d in spec.directions]
@@ -376,12 +352,9 @@ def make_searcher(spec: OptunaSpec, storage: Any, name: str, n_existing: int, re
             pass  # the study in the database is the searcher's state; Tune's copy is never restored (issue 30861)
 
     searcher = StudySearch(
-        define_space(spec),
-        metric=metrics if spec.multi_objective else metrics[0],
-        mode=modes if spec.multi_objective else modes[0],
-        sampler=make_sampler(spec, n_existing),
-        study_name=name,
-        storage=storage,
+        define_space(spec), metric=metrics if spec.multi_objective else metrics[0],
+        mode=modes if spec.multi_objective else modes[0], sampler=make_sampler(spec, n_existing),
+        study_name=name, storage=storage,
     )
     searcher._metrics, searcher._guard, searcher._on_end = metrics, recorder.guard, recorder.ended
     recorder.searcher = searcher
@@ -400,16 +373,8 @@ class Recorder:
     """Tune callback in the driver: our snn_trials rows (created when a trial starts, filled when it
     ends: completed, failed, pruned), progress counts and the best value so far."""
 
-    def __init__(
-        self,
-        engine: Engine,
-        spec: OptunaSpec,
-        sweep_id: int,
-        study: Any,
-        checkpoint_dir: Path,
-        reporter: SearchReporter | None,
-        counts: tuple[int, int, int],
-    ) -> None:
+    def __init__(self, engine: Engine, spec: OptunaSpec, sweep_id: int, study: Any, checkpoint_dir: Path,
+                 reporter: SearchReporter | None, counts: tuple[int, int, int]) -> None:
         self.engine, self.spec, self.sweep_id, self.study = engine, spec, sweep_id, study
         self.checkpoint_dir, self.reporter = checkpoint_dir, reporter
         self.completed, self.pruned, self.failed = counts
@@ -448,15 +413,10 @@ class Recorder:
     def started(self, trial_id: str, config: dict[str, Any], tune_trial: Any = None) -> None:
         number = int(config["optuna_trial"])
         pop = population_for(self.spec, config, number, [])
-        rows = [
-            dict(
-                **trial_row(
-                    self.spec.algorithm, pop.settings, p, index=number, key=row_key(number, p), population=pop.label
-                ),
-                extra={"optuna_trial": number, "study": self.study.study_name},
-            )
-            for p in pop.plans
-        ]
+        rows = [dict(
+            **trial_row(self.spec.algorithm, pop.settings, p, index=number, key=row_key(number, p), population=pop.label),
+            extra={"optuna_trial": number, "study": self.study.study_name},
+        ) for p in pop.plans]
         pop.trial_ids = store.start_trials(self.engine, self.sweep_id, rows)
         self.study._storage.set_trial_user_attr(_trial_id_of(self.study, number), "snn_trial_ids", pop.trial_ids)
         self.live[trial_id] = _Live(number, pop, tune_trial)
@@ -478,12 +438,8 @@ class Recorder:
         outcomes = pickle.loads(payload) if payload is not None else RuntimeError("the final report had no results")
         records = trial_records(live.pop, outcomes)
         for rec in records:
-            rec.extra = {
-                **rec.extra,
-                "optuna_trial": live.number,
-                "study": self.study.study_name,
-                "mean_eval_curve": live.curve,
-            }
+            rec.extra = {**rec.extra, "optuna_trial": live.number, "study": self.study.study_name,
+                         "mean_eval_curve": live.curve}
         store.record_results(self.engine, self.sweep_id, records, self.checkpoint_dir)
         self.searcher.tell(trial_id, result, False)  # from now on the searcher tells no other end of it
         self.trained_now += 1
@@ -492,11 +448,7 @@ class Recorder:
         else:
             self.completed += 1
             value = result.get(METRICS[self.spec.objectives[0]])
-            if (
-                value is not None
-                and math.isfinite(value)
-                and (self.best is None or self.sign * (value - self.best) > 0)
-            ):
+            if value is not None and math.isfinite(value) and (self.best is None or self.sign * (value - self.best) > 0):
                 self.best = float(value)
         self._progress()
 
@@ -514,16 +466,9 @@ class Recorder:
         error = _error_text(live.tune_trial) if failed else None
         status = "failed" if error else "pruned"
         steps = live.curve[-1][0] if live.curve else 0
-        store.end_trials(
-            self.engine,
-            live.pop.trial_ids,
-            TrialEnd(
-                status,
-                error,
-                steps,
-                {"optuna_trial": live.number, "study": self.study.study_name, "mean_eval_curve": live.curve},
-            ),
-        )
+        store.end_trials(self.engine, live.pop.trial_ids, TrialEnd(
+            status, error, steps, {"optuna_trial": live.number, "study": self.study.study_name, "mean_eval_curve": live.curve},
+        ))
         self.trained_now += 1
         if error:
             self.failed += 1
@@ -564,18 +509,11 @@ def reconcile_rows(engine: Engine, sweep_id: int, study: Any, interrupted: list[
     has as pruned or failed (a driver killed between the two writes) take that end."""
     from optuna.trial import TrialState
 
-    ends = {
-        t.number: _end_of(t, study.study_name)
-        for t in study.get_trials(deepcopy=False, states=(TrialState.PRUNED, TrialState.FAIL))
-        if not t.user_attrs.get(INTERRUPTED)
-    }
-    store.settle_open_trials(
-        engine,
-        sweep_id,
-        failed=interrupted,
-        ends=ends,
-        error=("interrupted: the driver stopped before the trial finished (not counted; a new trial takes its place)"),
-    )
+    ends = {t.number: _end_of(t, study.study_name)
+            for t in study.get_trials(deepcopy=False, states=(TrialState.PRUNED, TrialState.FAIL))
+            if not t.user_attrs.get(INTERRUPTED)}
+    store.settle_open_trials(engine, sweep_id, failed=interrupted, ends=ends, error=(
+        "interrupted: the driver stopped before the trial finished (not counted; a new trial takes its place)"))
 
 
 def _end_of(t: Any, study_name: str) -> TrialEnd:
@@ -603,31 +541,16 @@ def prepare(engine: Engine, spec: OptunaSpec, name: str | None = None) -> tuple[
 
     name = check_sweep_name(name or default_sweep_name(spec))
     sweep_id = store.create_or_verify_sweep(
-        engine,
-        name=name,
-        kind=KIND,
-        algorithm=spec.algorithm,
-        preset=spec.preset,
-        spec_path=spec.path,
-        spec_toml=spec.source,
-        spec_json=spec.resolved,
-        spec_hash=spec.spec_hash,
-        trials=[],
+        engine, name=name, kind=KIND, algorithm=spec.algorithm, preset=spec.preset, spec_path=spec.path,
+        spec_toml=spec.source, spec_json=spec.resolved, spec_hash=spec.spec_hash, trials=[],
     )
     store.set_trial_budget(engine, sweep_id, spec.trials)
     return sweep_id, name
 
 
 def run_search(
-    engine: Engine,
-    spec: OptunaSpec,
-    storage_dir: Path,
-    url: str,
-    *,
-    name: str | None = None,
-    address: str | None = None,
-    reporter: SearchReporter | None = None,
-    device: str | None = None,
+    engine: Engine, spec: OptunaSpec, storage_dir: Path, url: str, *, name: str | None = None,
+    address: str | None = None, reporter: SearchReporter | None = None, device: str | None = None,
 ) -> SearchOutcome:
     """Run (or continue) the search until `spec.trials` trials have finished; one writer: this process."""
     sweep_id, name = prepare(engine, spec, name)
@@ -636,17 +559,8 @@ def run_search(
         return _search(engine, spec, storage_dir, url, sweep_id, name, address, reporter, device)
 
 
-def _search(
-    engine: Engine,
-    spec: OptunaSpec,
-    storage_dir: Path,
-    url: str,
-    sweep_id: int,
-    name: str,
-    address: str | None,
-    reporter: SearchReporter | None,
-    device: str | None,
-) -> SearchOutcome:
+def _search(engine: Engine, spec: OptunaSpec, storage_dir: Path, url: str, sweep_id: int, name: str,
+            address: str | None, reporter: SearchReporter | None, device: str | None) -> SearchOutcome:
     storage = storage_for(url)
     study = open_study(spec, storage, name)
     reconcile_rows(engine, sweep_id, study, fail_unfinished(study))
@@ -684,21 +598,11 @@ def seed_asha_rungs(scheduler: Any, study: Any) -> int:
     return seeded
 
 
-def _tune(
-    spec: OptunaSpec,
-    storage: Any,
-    study: Any,
-    name: str,
-    remaining: int,
-    address: str | None,
-    recorder: Recorder,
-    device: str | None,
-) -> None:
+def _tune(spec: OptunaSpec, storage: Any, study: Any, name: str, remaining: int, address: str | None,
+          recorder: Recorder, device: str | None) -> None:
     os.environ.setdefault("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "1")  # the database is the record, not Tune's files
     os.environ.setdefault("TUNE_RESULT_BUFFER_LENGTH", "1")  # each evaluation reaches the scheduler at once
-    os.environ.setdefault(
-        "RAY_AIR_NEW_OUTPUT", "0"
-    )  # Tune's console tables: off (verbose=0); our reporter shows progress
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")  # Tune's console tables: off (verbose=0); our reporter shows progress
     logging.getLogger("ray.tune").setLevel(logging.ERROR)  # no notes about Tune's result files, which we turn off
     from ray import tune
     from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
@@ -708,12 +612,8 @@ def _tune(
     settings = population_for(spec, _any_params(spec), 0, []).settings
     if spec.pruning.enabled:
         scheduler = ASHAScheduler(
-            time_attr="training_iteration",
-            metric=METRICS["return"],
-            mode="max",
-            max_t=n_reports(settings),
-            grace_period=min(spec.pruning.grace_evals, n_reports(settings)),
-            reduction_factor=spec.pruning.reduction_factor,
+            time_attr="training_iteration", metric=METRICS["return"], mode="max", max_t=n_reports(settings),
+            grace_period=min(spec.pruning.grace_evals, n_reports(settings)), reduction_factor=spec.pruning.reduction_factor,
         )
         seed_asha_rungs(scheduler, study)
     else:
@@ -731,16 +631,10 @@ def _tune(
     try:
         tuner = tune.Tuner(
             trainable,
-            tune_config=tune.TuneConfig(
-                search_alg=searcher,
-                scheduler=scheduler,
-                num_samples=remaining,
-                max_concurrent_trials=concurrency,
-                reuse_actors=True,
-            ),
-            run_config=tune.RunConfig(
-                name=name, storage_path=tune_dir, verbose=0, callbacks=[recorder.callback()], log_to_file=False
-            ),
+            tune_config=tune.TuneConfig(search_alg=searcher, scheduler=scheduler, num_samples=remaining,
+                                        max_concurrent_trials=concurrency, reuse_actors=True),
+            run_config=tune.RunConfig(name=name, storage_path=tune_dir, verbose=0, callbacks=[recorder.callback()],
+                                      log_to_file=False),
         )
         with _interrupts_raise(recorder.guard):
             tuner.fit()
@@ -818,39 +712,19 @@ def _any_params(spec: OptunaSpec) -> dict[str, Any]:
     return point
 
 
-def summarize_study(
-    study: Any,
-    spec: OptunaSpec,
-    name: str,
-    url: str,
-    sweep_id: int,
-    trained_now: int | None,
-    checkpoint_dir: Path | None = None,
-) -> SearchOutcome:
+def summarize_study(study: Any, spec: OptunaSpec, name: str, url: str, sweep_id: int, trained_now: int | None,
+                    checkpoint_dir: Path | None = None) -> SearchOutcome:
     from optuna.trial import TrialState
 
     completed, pruned, failed = finished_count(study)
     done = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-    outcome = SearchOutcome(
-        name,
-        sweep_id,
-        name,
-        url,
-        spec.trials,
-        completed,
-        pruned,
-        failed,
-        trained_now,
-        best=None,
-        checkpoint_dir=checkpoint_dir,
-    )
+    outcome = SearchOutcome(name, sweep_id, name, url, spec.trials, completed, pruned, failed, trained_now,
+                            best=None, checkpoint_dir=checkpoint_dir)
     if not done:
         return outcome
     if spec.multi_objective:
-        outcome.pareto = [
-            {"number": t.number, "values": list(t.values), "params": dict(t.params)}
-            for t in sorted(study.best_trials, key=lambda t: t.number)
-        ]
+        outcome.pareto = [{"number": t.number, "values": list(t.values), "params": dict(t.params)}
+                          for t in sorted(study.best_trials, key=lambda t: t.number)]
     else:
         best = study.best_trial
         outcome.best = {"number": best.number, "value": best.value, "params": dict(best.params)}
@@ -881,7 +755,6 @@ def spec_of_sweep(engine: Engine, name: str) -> OptunaSpec:
         raise UserError(f"sweep {name!r} is a {sweep.kind} sweep, not an Optuna search")
     spec = parse_optuna_spec(sweep.spec_toml, sweep.spec_path or f"{name}.toml", sweep.preset or None)
     if spec.spec_hash != sweep.spec_hash:
-        raise UserError(
-            f"sweep {name!r}: its stored spec no longer validates to the same hash; start it again under a new --name"
-        )
+        raise UserError(f"sweep {name!r}: its stored spec no longer validates to the same hash; "
+                        "start it again under a new --name")
     return spec.with_overrides(trials=sweep.n_trials) if sweep.n_trials else spec

@@ -15,7 +15,6 @@ A search spec is the sibling of a grid spec (snnsweep.spec): the same [sweep], [
 The sweep identity (spec_hash) leaves out `optuna.trials` and `optuna.concurrency`: asking for more
 trials, or running on a bigger cluster, continues the same study instead of starting another.
 """
-
 from __future__ import annotations
 
 import hashlib
@@ -182,11 +181,9 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         if key not in head:
             raise UserError(f"{where}: [sweep] needs {key!r}")
     if head["kind"] != "optuna":
-        raise UserError(f'{where}: sweep.kind is {echo(head["kind"])}; an Optuna search spec has kind "optuna"')
+        raise UserError(f"{where}: sweep.kind is {echo(head['kind'])}; an Optuna search spec has kind \"optuna\"")
     if head["algorithm"] != "td3":
-        raise UserError(
-            f"{where}: sweep.algorithm {echo(head['algorithm'])}: Optuna searches train td3 (continuous control)"
-        )
+        raise UserError(f"{where}: sweep.algorithm {echo(head['algorithm'])}: Optuna searches train td3 (continuous control)")
     name = check_sweep_name(head["name"])
 
     agent = expect_table(f"{where}: [agent]", doc.get("agent", {}))
@@ -203,8 +200,7 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
     beta_tied = search.get("beta") == "alpha"
     params = {
         p: _param(f"{where}: search.{p}", p, search[p])
-        for p in PARAMETERS
-        if p in search and not (p == "beta" and beta_tied)
+        for p in PARAMETERS if p in search and not (p == "beta" and beta_tied)
     }
 
     opt = expect_table(f"{where}: [optuna]", doc.get("optuna", {}))
@@ -217,12 +213,10 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         raise UserError(f"{where}: optuna.seeds has repeated seeds {list(seeds)}")
     objectives = opt.get("objectives", ["return"])
     if not isinstance(objectives, list) or not objectives or objectives[0] != "return":
-        raise UserError(f'{where}: optuna.objectives must be a list starting with "return", got {echo(objectives)}')
+        raise UserError(f"{where}: optuna.objectives must be a list starting with \"return\", got {echo(objectives)}")
     for o in objectives:
         if o not in OBJECTIVES:
-            raise UserError(
-                f"{where}: unknown objective {echo(o)}{did_you_mean(str(o), OBJECTIVES)}; expected one of {', '.join(OBJECTIVES)}"
-            )
+            raise UserError(f"{where}: unknown objective {echo(o)}{did_you_mean(str(o), OBJECTIVES)}; expected one of {', '.join(OBJECTIVES)}")
     if len(set(objectives)) != len(objectives):
         raise UserError(f"{where}: optuna.objectives repeats an objective: {objectives}")
 
@@ -242,40 +236,24 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         defaults = get_algorithm(head["algorithm"]).default_settings()
         steps, every = agent.get("steps", defaults.steps), agent.get("eval_every", defaults.eval_every)
         if not 0 < every < steps:
-            raise UserError(
-                f"{where}: pruning needs evaluations during training: agent.eval_every = {every} must lie "
-                f"between 1 and agent.steps - 1 = {steps - 1} (or set pruning.enabled = false)"
-            )
+            raise UserError(f"{where}: pruning needs evaluations during training: agent.eval_every = {every} must lie "
+                            f"between 1 and agent.steps - 1 = {steps - 1} (or set pruning.enabled = false)")
     ex_raw = expect_table(f"{where}: [execution]", doc.get("execution", {}))
     check_keys(f"{where}: [execution]", ex_raw, EXECUTION_KEYS)
-    execution = Execution(
-        emulator_episodes=_setting(
-            where, "execution", "emulator_episodes", ex_raw.get("emulator_episodes", DEFAULT_EMULATOR_EPISODES)
-        )
-    )
+    execution = Execution(emulator_episodes=_setting(where, "execution", "emulator_episodes",
+                                                     ex_raw.get("emulator_episodes", DEFAULT_EMULATOR_EPISODES)))
     if "energy" in objectives and execution.emulator_episodes == 0:
         raise UserError(f"{where}: the energy objective needs the emulator: set execution.emulator_episodes > 0")
 
     return OptunaSpec(
-        name=name,
-        algorithm=head["algorithm"],
-        description=head.get("description", ""),
-        preset=chosen,
-        default_preset=default_preset,
-        presets=presets,
-        agent=dict(agent),
-        params=params,
-        beta_tied=beta_tied,
-        trials=_setting(where, "optuna", "trials", opt.get("trials", 20)),
-        seeds=seeds,
+        name=name, algorithm=head["algorithm"], description=head.get("description", ""), preset=chosen,
+        default_preset=default_preset, presets=presets, agent=dict(agent), params=params, beta_tied=beta_tied,
+        trials=_setting(where, "optuna", "trials", opt.get("trials", 20)), seeds=seeds,
         sampler_seed=_setting(where, "optuna", "sampler_seed", opt.get("sampler_seed", 0)),
         startup_trials=_setting(where, "optuna", "startup_trials", opt.get("startup_trials", 10)),
         objectives=tuple(objectives),
         concurrency=_setting(where, "optuna", "concurrency", opt.get("concurrency", 0)),
-        pruning=pruning,
-        execution=execution,
-        source=text,
-        path=str(path),
+        pruning=pruning, execution=execution, source=text, path=str(path),
         resolved={**doc, "sweep": {k: v for k, v in head.items() if k not in ("description", "default_preset")}},
     )
 

@@ -4,24 +4,18 @@
 `connect_readonly(url)` opens it so that no statement can change it (SQLite: URI mode=ro plus
 PRAGMA query_only; other backends: read-only transactions).
 """
-
 from __future__ import annotations
 
 import os
 import sqlite3
 import time
-from collections.abc import Callable
 from pathlib import Path
+from typing import Callable
 
 from sqlalchemy import Engine, create_engine, event, inspect, select
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import (
-    ArgumentError,
-    DatabaseError,
-    IntegrityError,
-    NoSuchModuleError,
-    OperationalError,
-    ProgrammingError,
+    ArgumentError, DatabaseError, IntegrityError, NoSuchModuleError, OperationalError, ProgrammingError,
 )
 from sqlalchemy.orm import Session
 
@@ -49,10 +43,8 @@ def resolve_url(db: str | None) -> str:
         hint = "; for PostgreSQL use postgresql+psycopg://" if url.get_backend_name() == "postgres" else ""
         raise UserError(f"database URL {shown}: SQLAlchemy has no dialect {echo(url.drivername)}{hint}") from None
     except ImportError as exc:
-        raise UserError(
-            f"database URL {shown}: its driver module {echo(exc.name or str(exc))} is not installed "
-            "(PostgreSQL: pip install 'snnsweep[postgres]' and use postgresql+psycopg://)"
-        ) from None
+        raise UserError(f"database URL {shown}: its driver module {echo(exc.name or str(exc))} is not installed "
+                        "(PostgreSQL: pip install 'snnsweep[postgres]' and use postgresql+psycopg://)") from None
     return db
 
 
@@ -64,15 +56,7 @@ def sqlite_path(url: str) -> Path | None:
 
 
 # pragmas that take an argument and only read (SQLAlchemy's inspector uses them)
-READ_PRAGMAS = {
-    "table_info",
-    "table_xinfo",
-    "index_list",
-    "index_info",
-    "index_xinfo",
-    "foreign_key_list",
-    "table_list",
-}
+READ_PRAGMAS = {"table_info", "table_xinfo", "index_list", "index_info", "index_xinfo", "foreign_key_list", "table_list"}
 
 
 def _read_only_authorizer(action: int, arg1: object, arg2: object, _db: object, _trigger: object) -> int:
@@ -173,7 +157,6 @@ def connect_readonly(db: str | None = None) -> Engine:
         _sqlite_pragmas(engine, readonly=True)
     else:
         engine = create_engine(url, future=True, execution_options={"postgresql_readonly": True})
-
     def check() -> None:
         with engine.connect() as conn:
             check_version(conn)

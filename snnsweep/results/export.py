@@ -6,7 +6,6 @@ holding the sweep's own record (spec, preset, times) as JSON. `load_export` retu
 `load_trials` does (same columns, same types), so tables, figures and the dashboards' builders
 work on an export exactly as on a live database: results that outlive the machine they ran on.
 """
-
 from __future__ import annotations
 
 import datetime as dt
@@ -32,17 +31,8 @@ JSON_COLUMNS = ("returns", "firing_rates", "extra", "emulator")
 DROPPED = ("host", "checkpoint_path")
 EXPORT_COLUMNS = [c for c in TRIAL_COLUMNS if c not in DROPPED]
 INTEGER_COLUMNS = ("trial_id", "index", "sim_time", "seed", "budget", "episodes_to_solve", "env_steps", "attempts")
-FLOAT_COLUMNS = (
-    "alpha",
-    "beta",
-    "threshold",
-    "sigma",
-    "metric",
-    "firing_rate_l1",
-    "firing_rate_l2",
-    "wall_time_s",
-    "emulator_retention",
-)
+FLOAT_COLUMNS = ("alpha", "beta", "threshold", "sigma", "metric", "firing_rate_l1", "firing_rate_l2", "wall_time_s",
+                 "emulator_retention")
 
 
 def _plain(value: Any) -> Any:
@@ -67,21 +57,10 @@ def export_sweep(db: Any, sweep: str, path: str | Path) -> Path:
     engine = db if isinstance(db, Engine) else connect(db, create=False)
     try:
         sw = sweep_by_name(engine, sweep)
-        record = {
-            "name": sw.name,
-            "kind": sw.kind,
-            "algorithm": sw.algorithm,
-            "preset": sw.preset,
-            "status": sw.status,
-            "n_trials": sw.n_trials,
-            "version": sw.version,
-            "spec_hash": sw.spec_hash,
-            "spec_toml": sw.spec_toml,
-            "spec_json": sw.spec_json,
-            "created_at": sw.created_at,
-            "started_at": sw.started_at,
-            "finished_at": sw.finished_at,
-        }
+        record = {"name": sw.name, "kind": sw.kind, "algorithm": sw.algorithm, "preset": sw.preset,
+                  "status": sw.status, "n_trials": sw.n_trials, "version": sw.version, "spec_hash": sw.spec_hash,
+                  "spec_toml": sw.spec_toml, "spec_json": sw.spec_json, "created_at": sw.created_at,
+                  "started_at": sw.started_at, "finished_at": sw.finished_at}
     finally:
         if engine is not db:
             engine.dispose()
@@ -107,7 +86,7 @@ def read_export(path: str | Path) -> tuple[dict[str, Any], pd.DataFrame]:
     first, _, body = raw.partition("\n")
     if not first.startswith(HEADER):
         raise UserError(f"{path} is not a snnsweep export (no header line)")
-    record = json.loads(first[len(HEADER) :])
+    record = json.loads(first[len(HEADER):])
     frame = pd.read_csv(io.StringIO(body), dtype=object, keep_default_na=False)
     missing = [c for c in EXPORT_COLUMNS if c not in frame.columns]
     if missing:
@@ -116,11 +95,7 @@ def read_export(path: str | Path) -> tuple[dict[str, Any], pd.DataFrame]:
     for row in frame.to_dict(orient="records"):
         rec = {c: _cell(c, row[c]) for c in EXPORT_COLUMNS}
         rec.update({c: None for c in DROPPED})
-        rec["returns"], rec["firing_rates"], rec["extra"] = (
-            rec["returns"] or [],
-            rec["firing_rates"] or [],
-            rec["extra"] or {},
-        )
+        rec["returns"], rec["firing_rates"], rec["extra"] = rec["returns"] or [], rec["firing_rates"] or [], rec["extra"] or {}
         records.append(rec)
     return record, trials_frame(records)
 

@@ -4,15 +4,13 @@ Column names of `load_trials` are a contract with the dashboards: alpha, beta, t
 encoding, sigma, timing, seed, algorithm, env_id, variant, network, status, metric, solved,
 episodes_to_solve, firing_rate_l1, firing_rate_l2, returns (list), extra (dict), trial_id, sweep.
 """
-
 from __future__ import annotations
 
 import contextlib
 import itertools
 import sqlite3
-from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Iterator
 
 import pandas as pd
 from sqlalchemy import Engine, func, select
@@ -24,53 +22,13 @@ from snnsweep.results.engine import connect, connect_readonly
 from snnsweep.results.schema import EmulatorScore, Sweep, Trial
 from snnsweep.results.store import sweep_by_name
 
-PARAMETERS = [
-    "alpha",
-    "beta",
-    "threshold",
-    "sim_time",
-    "encoding",
-    "sigma",
-    "timing",
-    "seed",
-    "algorithm",
-    "env_id",
-    "variant",
-    "network",
-    "budget",
-    "budget_unit",
-]
-OUTCOMES = [
-    "status",
-    "error",
-    "metric",
-    "solved",
-    "episodes_to_solve",
-    "firing_rate_l1",
-    "firing_rate_l2",
-    "firing_rates",
-    "returns",
-    "extra",
-    "wall_time_s",
-    "env_steps",
-    "host",
-    "attempts",
-    "started_at",
-    "finished_at",
-    "checkpoint_path",
-    "checkpoint_sha256",
-]
-TRIAL_COLUMNS = [
-    "trial_id",
-    "sweep",
-    "index",
-    "key",
-    "population",
-    *PARAMETERS,
-    *OUTCOMES,
-    "emulator_retention",
-    "emulator",
-]
+PARAMETERS = ["alpha", "beta", "threshold", "sim_time", "encoding", "sigma", "timing", "seed",
+              "algorithm", "env_id", "variant", "network", "budget", "budget_unit"]
+OUTCOMES = ["status", "error", "metric", "solved", "episodes_to_solve", "firing_rate_l1", "firing_rate_l2",
+            "firing_rates", "returns", "extra", "wall_time_s", "env_steps", "host", "attempts",
+            "started_at", "finished_at", "checkpoint_path", "checkpoint_sha256"]
+TRIAL_COLUMNS = ["trial_id", "sweep", "index", "key", "population", *PARAMETERS, *OUTCOMES,
+                 "emulator_retention", "emulator"]
 
 
 def _engine(db: Engine | str | None) -> tuple[Engine, bool]:
@@ -86,20 +44,13 @@ def load_trials(db: Engine | str | None, sweep: str) -> pd.DataFrame:
         sw = sweep_by_name(engine, sweep)
         with Session(engine) as s:
             rows = s.execute(
-                select(Trial, EmulatorScore)
-                .outerjoin(EmulatorScore, EmulatorScore.trial_id == Trial.id)
-                .where(Trial.sweep_id == sw.id)
-                .order_by(Trial.index)
+                select(Trial, EmulatorScore).outerjoin(EmulatorScore, EmulatorScore.trial_id == Trial.id)
+                .where(Trial.sweep_id == sw.id).order_by(Trial.index)
             ).all()
             records = []
             for t, e in rows:
-                rec: dict[str, Any] = {
-                    "trial_id": t.id,
-                    "sweep": sw.name,
-                    "index": t.index,
-                    "key": t.key,
-                    "population": t.population,
-                }
+                rec: dict[str, Any] = {"trial_id": t.id, "sweep": sw.name, "index": t.index, "key": t.key,
+                                       "population": t.population}
                 for col in PARAMETERS + OUTCOMES:
                     rec[col] = getattr(t, col)
                 rec["returns"] = list(t.returns or [])
@@ -117,16 +68,7 @@ def load_trials(db: Engine | str | None, sweep: str) -> pd.DataFrame:
 def trials_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
     """The frame `load_trials` returns, from one plain dict per trial (also how exports read back)."""
     df = pd.DataFrame.from_records(records, columns=TRIAL_COLUMNS)
-    for col in (
-        "alpha",
-        "beta",
-        "threshold",
-        "sigma",
-        "metric",
-        "firing_rate_l1",
-        "firing_rate_l2",
-        "emulator_retention",
-    ):
+    for col in ("alpha", "beta", "threshold", "sigma", "metric", "firing_rate_l1", "firing_rate_l2", "emulator_retention"):
         df[col] = pd.to_numeric(df[col], errors="coerce").astype("float64")
     for col in ("sim_time", "episodes_to_solve", "env_steps"):
         df[col] = df[col].astype("Int64")
@@ -147,48 +89,19 @@ def load_sweeps(db: Engine | str | None) -> pd.DataFrame:
             records = []
             for sw in s.scalars(select(Sweep).order_by(Sweep.created_at)):
                 c = counts.get(sw.id, {})
-                records.append(
-                    {
-                        "sweep": sw.name,
-                        "kind": sw.kind,
-                        "algorithm": sw.algorithm,
-                        "preset": sw.preset,
-                        "status": sw.status,
-                        "trials": sw.n_trials,
-                        "completed": c.get("completed", 0),
-                        "failed": c.get("failed", 0),
-                        "running": c.get("running", 0),
-                        "pending": c.get("pending", 0),
-                        "created_at": sw.created_at,
-                        "started_at": sw.started_at,
-                        "finished_at": sw.finished_at,
-                        "version": sw.version,
-                        "spec_hash": sw.spec_hash,
-                    }
-                )
+                records.append({
+                    "sweep": sw.name, "kind": sw.kind, "algorithm": sw.algorithm, "preset": sw.preset,
+                    "status": sw.status, "trials": sw.n_trials, "completed": c.get("completed", 0),
+                    "failed": c.get("failed", 0), "running": c.get("running", 0), "pending": c.get("pending", 0),
+                    "created_at": sw.created_at, "started_at": sw.started_at, "finished_at": sw.finished_at,
+                    "version": sw.version, "spec_hash": sw.spec_hash,
+                })
     finally:
         if owned:
             engine.dispose()
-    return pd.DataFrame.from_records(
-        records,
-        columns=[
-            "sweep",
-            "kind",
-            "algorithm",
-            "preset",
-            "status",
-            "trials",
-            "completed",
-            "failed",
-            "running",
-            "pending",
-            "created_at",
-            "started_at",
-            "finished_at",
-            "version",
-            "spec_hash",
-        ],
-    )
+    return pd.DataFrame.from_records(records, columns=[
+        "sweep", "kind", "algorithm", "preset", "status", "trials", "completed", "failed", "running", "pending",
+        "created_at", "started_at", "finished_at", "version", "spec_hash"])
 
 
 def best_configurations(trials: pd.DataFrame, n: int = 10) -> pd.DataFrame:
@@ -197,11 +110,8 @@ def best_configurations(trials: pd.DataFrame, n: int = 10) -> pd.DataFrame:
     done["_speed"] = done["episodes_to_solve"].astype("Float64").fillna(float("inf"))
     done["_spikes"] = done[["firing_rate_l1", "firing_rate_l2"]].sum(axis=1, min_count=1).fillna(0.0)
     done = done.sort_values(["metric", "_speed", "_spikes"], ascending=[False, True, True], na_position="last")
-    params = [
-        c
-        for c in ["variant", "alpha", "beta", "threshold", "sigma", "sim_time", "encoding", "timing", "seed"]
-        if trials[c].nunique(dropna=False) > 1
-    ]  # what varies across the sweep
+    params = [c for c in ["variant", "alpha", "beta", "threshold", "sigma", "sim_time", "encoding", "timing", "seed"]
+              if trials[c].nunique(dropna=False) > 1]  # what varies across the sweep
     cols = ["trial_id", *params, "metric", "solved", "episodes_to_solve", "firing_rate_l1", "firing_rate_l2"]
     return done[cols].head(n).reset_index(drop=True)
 
@@ -211,13 +121,11 @@ def crossing_counts(trials: pd.DataFrame) -> pd.DataFrame:
     spiking = trials[(trials["network"] == "snn") & trials["status"].isin(["completed", "failed"])]
     keys = ["sim_time", "encoding"] + (["timing"] if spiking["timing"].nunique() > 1 else [])
     g = spiking.groupby(keys, dropna=False)
-    out = pd.DataFrame(
-        {
-            "trials": g.size(),
-            "solved": g["solved"].apply(lambda s: int(s.fillna(False).astype(bool).sum())),
-            "mean_metric": g["metric"].mean(),
-        }
-    ).reset_index()
+    out = pd.DataFrame({
+        "trials": g.size(),
+        "solved": g["solved"].apply(lambda s: int(s.fillna(False).astype(bool).sum())),
+        "mean_metric": g["metric"].mean(),
+    }).reset_index()
     out["percent_solved"] = 100.0 * out["solved"] / out["trials"]
     return out
 
@@ -226,15 +134,10 @@ def variant_summary(trials: pd.DataFrame) -> pd.DataFrame:
     """TD3 sweeps: per variant, the seeds' mean and std of the metric and the mean firing rates."""
     done = trials[trials["status"] == "completed"]
     g = done.groupby("variant", sort=False)
-    return pd.DataFrame(
-        {
-            "seeds": g.size(),
-            "metric_mean": g["metric"].mean(),
-            "metric_std": g["metric"].std(ddof=1),
-            "firing_rate_l1": g["firing_rate_l1"].mean(),
-            "firing_rate_l2": g["firing_rate_l2"].mean(),
-        }
-    ).reset_index()
+    return pd.DataFrame({
+        "seeds": g.size(), "metric_mean": g["metric"].mean(), "metric_std": g["metric"].std(ddof=1),
+        "firing_rate_l1": g["firing_rate_l1"].mean(), "firing_rate_l2": g["firing_rate_l2"].mean(),
+    }).reset_index()
 
 
 def emulator_summary(trials: pd.DataFrame) -> pd.DataFrame:
@@ -249,17 +152,15 @@ def emulator_summary(trials: pd.DataFrame) -> pd.DataFrame:
     scores = pd.DataFrame([{f: (e or {}).get(f) for f in fields} for e in scored["emulator"]], index=scored.index)
     frame = pd.concat([scored[["timing", "sim_time", "encoding", "emulator_retention"]], scores], axis=1)
     g = frame.groupby(["timing", "sim_time", "encoding"], dropna=False)
-    return pd.DataFrame(
-        {
-            "scored": g.size(),
-            "float_return": g["float_return_mean"].mean(),
-            "emulated_return": g["emulated_return_mean"].mean(),
-            "retention_mean": g["emulator_retention"].mean(),
-            "retention_min": g["emulator_retention"].min(),
-            "energy_nj_est": g["energy_total_nj"].mean(),
-            "ann_energy_nj_est": g["energy_ann_nj"].mean(),
-        }
-    ).reset_index()
+    return pd.DataFrame({
+        "scored": g.size(),
+        "float_return": g["float_return_mean"].mean(),
+        "emulated_return": g["emulated_return_mean"].mean(),
+        "retention_mean": g["emulator_retention"].mean(),
+        "retention_min": g["emulator_retention"].min(),
+        "energy_nj_est": g["energy_total_nj"].mean(),
+        "ann_energy_nj_est": g["energy_ann_nj"].mean(),
+    }).reset_index()
 
 
 QUERY_BATCH = 1000  # rows fetched from the database at a time: memory stays bounded however large the result

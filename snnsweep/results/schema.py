@@ -5,7 +5,6 @@ Optuna's RDB storage shares the database file and owns un-prefixed names (`studi
 Bump SCHEMA_VERSION with every change to these tables; a database written by a newer version
 is refused (see engine.check_schema).
 """
-
 from __future__ import annotations
 
 import datetime as dt
@@ -20,7 +19,7 @@ SWEEP_STATUSES = ("pending", "running", "interrupted", "completed", "failed")
 
 
 def utcnow() -> dt.datetime:
-    return dt.datetime.now(dt.UTC).replace(tzinfo=None)
+    return dt.datetime.now(dt.timezone.utc).replace(tzinfo=None)
 
 
 class Base(DeclarativeBase):

@@ -11,7 +11,6 @@ path, `record_results` flushes its rows inside the open transaction, appends a l
 sleeps $SNNSWEEP_FAULT_PAUSE_S (default 5) before committing, so a test can kill the driver in the
 middle of a write, or read the database while the write lock is held.
 """
-
 from __future__ import annotations
 
 import datetime as dt
@@ -21,10 +20,9 @@ import math
 import os
 import socket
 import time
-from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Mapping, Sequence
 
 from sqlalchemy import Engine, func, select, update
 from sqlalchemy.exc import IntegrityError
@@ -33,8 +31,8 @@ from sqlalchemy.orm import Session
 from snnsweep import __version__
 from snnsweep.errors import UserError, echo
 from snnsweep.files import write_atomic
-from snnsweep.results.engine import lock_for_writing
 from snnsweep.results.schema import Artifact, EmulatorScore, Sweep, Trial, utcnow
+from snnsweep.results.engine import lock_for_writing
 
 STALE_HEARTBEAT_S = 120  # a driver on another host that has not written for this long is presumed dead
 FAULT_PAUSE_ENV = "SNNSWEEP_FAULT_PAUSE_IN_WRITE"
@@ -78,17 +76,8 @@ def _finite(x: float | None) -> float | None:
 
 
 def create_or_verify_sweep(
-    engine: Engine,
-    *,
-    name: str,
-    kind: str,
-    algorithm: str,
-    preset: str,
-    spec_path: str,
-    spec_toml: str,
-    spec_json: dict[str, Any],
-    spec_hash: str,
-    trials: Sequence[dict[str, Any]],
+    engine: Engine, *, name: str, kind: str, algorithm: str, preset: str, spec_path: str, spec_toml: str,
+    spec_json: dict[str, Any], spec_hash: str, trials: Sequence[dict[str, Any]],
 ) -> int:
     """The sweep's id; creates the sweep and all its trial rows (pending) in one transaction if new."""
     args = (engine, name, kind, algorithm, preset, spec_path, spec_toml, spec_json, spec_hash, trials)
@@ -99,16 +88,8 @@ def create_or_verify_sweep(
 
 
 def _create_or_verify(
-    engine: Engine,
-    name: str,
-    kind: str,
-    algorithm: str,
-    preset: str,
-    spec_path: str,
-    spec_toml: str,
-    spec_json: dict[str, Any],
-    spec_hash: str,
-    trials: Sequence[dict[str, Any]],
+    engine: Engine, name: str, kind: str, algorithm: str, preset: str, spec_path: str, spec_toml: str,
+    spec_json: dict[str, Any], spec_hash: str, trials: Sequence[dict[str, Any]],
 ) -> int:
     with Session(engine) as s, s.begin():
         lock_for_writing(s.connection())
@@ -121,17 +102,8 @@ def _create_or_verify(
                 )
             return existing.id
         sweep = Sweep(
-            name=name,
-            kind=kind,
-            algorithm=algorithm,
-            preset=preset,
-            spec_path=spec_path,
-            spec_toml=spec_toml,
-            spec_json=spec_json,
-            spec_hash=spec_hash,
-            status="pending",
-            n_trials=len(trials),
-            version=__version__,
+            name=name, kind=kind, algorithm=algorithm, preset=preset, spec_path=spec_path, spec_toml=spec_toml,
+            spec_json=spec_json, spec_hash=spec_hash, status="pending", n_trials=len(trials), version=__version__,
         )
         s.add(sweep)
         s.flush()
@@ -178,31 +150,18 @@ def claim_sweep(engine: Engine, sweep_id: int) -> None:
         with Session(engine) as s, s.begin():
             taken = s.execute(
                 update(Sweep)
-                .where(
-                    Sweep.id == sweep_id,
-                    Sweep.driver_host.is_not_distinct_from(holder[0]),
-                    Sweep.driver_pid.is_not_distinct_from(holder[1]),
-                )
-                .values(
-                    driver_host=me[0],
-                    driver_pid=me[1],
-                    heartbeat_at=utcnow(),
-                    status="running",
-                    started_at=func.coalesce(Sweep.started_at, utcnow()),
-                    finished_at=None,
-                )
+                .where(Sweep.id == sweep_id, Sweep.driver_host.is_not_distinct_from(holder[0]),
+                       Sweep.driver_pid.is_not_distinct_from(holder[1]))
+                .values(driver_host=me[0], driver_pid=me[1], heartbeat_at=utcnow(), status="running",
+                        started_at=func.coalesce(Sweep.started_at, utcnow()), finished_at=None)
                 .execution_options(synchronize_session=False)
             ).rowcount
             if taken == 1:
-                s.execute(
-                    update(Trial)
-                    .where(Trial.sweep_id == sweep_id, Trial.status == "running")
-                    .values(status="pending", host=None)
-                )
+                s.execute(update(Trial).where(Trial.sweep_id == sweep_id, Trial.status == "running")
+                          .values(status="pending", host=None))
                 return
-    raise UserError(
-        f"sweep {echo(name)}: could not take the driver claim ({CLAIM_TRIES} drivers raced for it); try again"
-    )
+    raise UserError(f"sweep {echo(name)}: could not take the driver claim ({CLAIM_TRIES} drivers raced for it); "
+                    "try again")
 
 
 def heartbeat(engine: Engine, sweep_id: int) -> None:
@@ -220,21 +179,13 @@ def release_sweep(engine: Engine, sweep_id: int, status: str) -> None:
     with Session(engine) as s, s.begin():
         finished = utcnow() if status in ("completed", "failed") else None
         held = s.execute(
-            update(Sweep)
-            .where(Sweep.id == sweep_id, Sweep.driver_host == host, Sweep.driver_pid == pid)
-            .values(
-                status=status,
-                driver_host=None,
-                driver_pid=None,
-                heartbeat_at=utcnow(),
-                finished_at=func.coalesce(finished, Sweep.finished_at),
-            )
+            update(Sweep).where(Sweep.id == sweep_id, Sweep.driver_host == host, Sweep.driver_pid == pid)
+            .values(status=status, driver_host=None, driver_pid=None, heartbeat_at=utcnow(),
+                    finished_at=func.coalesce(finished, Sweep.finished_at))
             .execution_options(synchronize_session=False)
         ).rowcount
         if held:
-            s.execute(
-                update(Trial).where(Trial.sweep_id == sweep_id, Trial.status == "running").values(status="pending")
-            )
+            s.execute(update(Trial).where(Trial.sweep_id == sweep_id, Trial.status == "running").values(status="pending"))
 
 
 def todo_trials(engine: Engine, sweep_id: int, retry_failed: bool = False) -> dict[str, int]:
@@ -242,9 +193,7 @@ def todo_trials(engine: Engine, sweep_id: int, retry_failed: bool = False) -> di
     statuses = ["pending", "running"] + (["failed"] if retry_failed else [])
     with Session(engine) as s:
         rows = s.execute(
-            select(Trial.key, Trial.id)
-            .where(Trial.sweep_id == sweep_id, Trial.status.in_(statuses))
-            .order_by(Trial.index)
+            select(Trial.key, Trial.id).where(Trial.sweep_id == sweep_id, Trial.status.in_(statuses)).order_by(Trial.index)
         )
         return {k: i for k, i in rows}
 
@@ -253,8 +202,7 @@ def mark_running(engine: Engine, sweep_id: int, trial_ids: Iterable[int]) -> Non
     ids = list(trial_ids)
     with Session(engine) as s, s.begin():
         s.execute(
-            update(Trial)
-            .where(Trial.id.in_(ids), Trial.status != "completed")
+            update(Trial).where(Trial.id.in_(ids), Trial.status != "completed")
             .values(status="running", started_at=utcnow(), attempts=Trial.attempts + 1, error=None)
         )
         s.execute(update(Sweep).where(Sweep.id == sweep_id).values(heartbeat_at=utcnow()))
@@ -299,15 +247,10 @@ def record_results(engine: Engine, sweep_id: int, records: Sequence[TrialRecord]
                 s.execute(EmulatorScore.__table__.delete().where(EmulatorScore.trial_id == rec.trial_id))
                 scores = _plain(rec.emulator)
                 retention = scores.get("retention")
-                s.add(
-                    EmulatorScore(
-                        trial_id=rec.trial_id,
-                        episodes=rec.emulator_episodes,
-                        error=scores.get("error"),
-                        retention=_finite(retention) if isinstance(retention, (int, float)) else None,
-                        scores=scores,
-                    )
-                )
+                s.add(EmulatorScore(
+                    trial_id=rec.trial_id, episodes=rec.emulator_episodes, error=scores.get("error"),
+                    retention=_finite(retention) if isinstance(retention, (int, float)) else None, scores=scores,
+                ))
         _fault_pause(s)
         s.execute(update(Sweep).where(Sweep.id == sweep_id).values(heartbeat_at=utcnow()))
 
@@ -349,13 +292,8 @@ class TrialEnd:
 
 
 def _end_values(end: TrialEnd) -> dict[str, Any]:
-    return dict(
-        status=end.status,
-        error=end.error,
-        finished_at=end.finished_at or utcnow(),
-        env_steps=end.env_steps,
-        extra=end.extra,
-    )
+    return dict(status=end.status, error=end.error, finished_at=end.finished_at or utcnow(), env_steps=end.env_steps,
+                extra=end.extra)
 
 
 def end_trials(engine: Engine, trial_ids: Sequence[int], end: TrialEnd) -> None:
@@ -366,31 +304,21 @@ def end_trials(engine: Engine, trial_ids: Sequence[int], end: TrialEnd) -> None:
 OPEN_STATUSES = ("pending", "running")
 
 
-def settle_open_trials(
-    engine: Engine, sweep_id: int, *, failed: Sequence[int], error: str, ends: Mapping[int, TrialEnd]
-) -> None:
+def settle_open_trials(engine: Engine, sweep_id: int, *, failed: Sequence[int], error: str,
+                       ends: Mapping[int, TrialEnd]) -> None:
     """In one transaction, the rows still pending or running of a search's trials (by `index`, the trial's
     number): those of `failed` fail with `error`, those of a trial in `ends` take that end."""
     with Session(engine) as s, s.begin():
         if failed:
-            s.execute(
-                update(Trial)
-                .where(Trial.sweep_id == sweep_id, Trial.index.in_(list(failed)), Trial.status.in_(OPEN_STATUSES))
-                .values(status="failed", error=error, finished_at=utcnow())
-            )
-        stale = set(
-            s.scalars(
-                select(Trial.index).where(
-                    Trial.sweep_id == sweep_id, Trial.index.in_(list(ends)), Trial.status.in_(OPEN_STATUSES)
-                )
-            ).all()
-        )
+            s.execute(update(Trial).where(
+                Trial.sweep_id == sweep_id, Trial.index.in_(list(failed)), Trial.status.in_(OPEN_STATUSES)
+            ).values(status="failed", error=error, finished_at=utcnow()))
+        stale = set(s.scalars(select(Trial.index).where(
+            Trial.sweep_id == sweep_id, Trial.index.in_(list(ends)), Trial.status.in_(OPEN_STATUSES))).all())
         for number in sorted(stale):
-            s.execute(
-                update(Trial)
-                .where(Trial.sweep_id == sweep_id, Trial.index == number, Trial.status.in_(OPEN_STATUSES))
-                .values(**_end_values(ends[number]))
-            )
+            s.execute(update(Trial).where(
+                Trial.sweep_id == sweep_id, Trial.index == number, Trial.status.in_(OPEN_STATUSES)
+            ).values(**_end_values(ends[number])))
 
 
 def sweep_by_name(engine: Engine, name: str) -> Sweep:

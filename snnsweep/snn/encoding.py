@@ -1,5 +1,4 @@
 """Input encodings: how an observation becomes the first layer's injected current."""
-
 from __future__ import annotations
 
 import torch

@@ -1,9 +1,8 @@
 """Membrane parameters of a population: uniform, or randomised per neuron (the paper's Section 2.3)."""
-
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Sequence
 
 import torch
 
@@ -50,8 +49,12 @@ def stack_layers(
     membranes: Sequence[Membrane], widths: Sequence[int], generators: Sequence[torch.Generator]
 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
     """Per hidden layer, (alpha, beta, theta) stacked over members as [P, 1, width]."""
-    per_member = [[draw_layer(m, w, g) for w in widths] for m, g in zip(membranes, generators, strict=True)]
+    per_member = [
+        [draw_layer(m, w, g) for w in widths] for m, g in zip(membranes, generators, strict=True)
+    ]
     layers = []
     for li in range(len(widths)):
-        layers.append(tuple(torch.stack([pm[li][k] for pm in per_member]).unsqueeze(1) for k in range(3)))
+        layers.append(
+            tuple(torch.stack([pm[li][k] for pm in per_member]).unsqueeze(1) for k in range(3))
+        )
     return layers  # type: ignore[return-value]

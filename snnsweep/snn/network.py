@@ -7,11 +7,10 @@ updates; the first hidden layer receives the weighted observation as a constant 
 hard-reset to 0; the readout layer never spikes and its membrane after the last update is the
 output.
 """
-
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import torch
 from torch import nn
@@ -52,10 +51,7 @@ def init_weights(
 ) -> list[torch.Tensor]:
     """W_l ~ N(0, (weight_scale / sqrt(fan_in))^2) per member, drawn layer by layer from its own stream."""
     per_member = [
-        [
-            torch.randn(n_in, n_out, generator=g) * (weight_scale / n_in**0.5)
-            for n_in, n_out in zip(sizes[:-1], sizes[1:])
-        ]
+        [torch.randn(n_in, n_out, generator=g) * (weight_scale / n_in**0.5) for n_in, n_out in zip(sizes[:-1], sizes[1:])]
         for g in generators
     ]
     return [torch.stack([pm[li] for pm in per_member]) for li in range(len(sizes) - 1)]

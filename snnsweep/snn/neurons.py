@@ -3,7 +3,6 @@
 Everything that simulates a LIF layer (both timing modes, training, recording) calls
 `lif_update`, so the arithmetic lives in exactly one place.
 """
-
 from __future__ import annotations
 
 import torch

@@ -5,7 +5,6 @@ The sweep service knows the agents only through this table and the module contra
 without loading torch-heavy code until a sweep really trains. The settings classes live in a
 torch-free module (snnsweep.agents.settings), so spec validation never loads torch.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -49,10 +48,7 @@ class Algorithm:
     def make_settings(self, values: dict[str, Any]) -> Any:
         fields = self.settings_fields()
         # TOML has arrays, the settings dataclasses tuples (hidden layer widths)
-        fixed = {
-            k: tuple(v) if isinstance(v, list) and isinstance(fields[k].default, tuple) else v
-            for k, v in values.items()
-        }
+        fixed = {k: tuple(v) if isinstance(v, list) and isinstance(fields[k].default, tuple) else v for k, v in values.items()}
         return self.settings_type()(**fixed)
 
     def make_member(self, **kwargs: Any) -> Any:
@@ -60,9 +56,7 @@ class Algorithm:
 
 
 ALGORITHMS = {
-    "dqn": Algorithm(
-        "dqn", "snnsweep.agents.dqn", "DQNSettings", "DQNMember", "episodes", "episodes", "env_id", "leaky"
-    ),
+    "dqn": Algorithm("dqn", "snnsweep.agents.dqn", "DQNSettings", "DQNMember", "episodes", "episodes", "env_id", "leaky"),
     "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Settings", "TD3Member", "steps", "steps", "env", "integrate"),
 }
 

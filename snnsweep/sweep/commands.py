@@ -3,7 +3,6 @@
 Each function validates its input before anything is written, prints its result, and returns the
 process exit code (0; 130 after Ctrl-C). Bad input raises UserError (the CLI prints one line, exits 2).
 """
-
 from __future__ import annotations
 
 import csv
@@ -32,18 +31,8 @@ out = Console(highlight=False)
 
 
 def run_study(
-    kind: str,
-    study: str,
-    *,
-    preset: str | None,
-    name: str | None,
-    db: str | None,
-    storage: Path,
-    address: str | None,
-    executor: str,
-    workers: int | None,
-    device: str | None,
-    dashboards: Path | None,
+    kind: str, study: str, *, preset: str | None, name: str | None, db: str | None, storage: Path,
+    address: str | None, executor: str, workers: int | None, device: str | None, dashboards: Path | None,
     compile_mode: bool | None = None,
 ) -> int:
     """`grid <study>` / `td3 <env>`: validate the spec (nothing written if bad), then run or resume it."""
@@ -52,33 +41,13 @@ def run_study(
     spec = load_spec(find_spec(study, kind), preset)
     if spec.kind != kind:
         raise UserError(f"{spec.path} is a {spec.kind} spec; run it with `snnsweep {spec.kind} {study}`")
-    return _run(
-        spec,
-        name=name,
-        db=db,
-        storage=storage,
-        address=address,
-        executor=executor,
-        workers=workers,
-        device=device,
-        dashboards=dashboards,
-        retry_failed=False,
-        compile_mode=compile_mode,
-    )
+    return _run(spec, name=name, db=db, storage=storage, address=address, executor=executor, workers=workers,
+                device=device, dashboards=dashboards, retry_failed=False, compile_mode=compile_mode)
 
 
 def resume(
-    sweep: str,
-    *,
-    db: str | None,
-    storage: Path,
-    address: str | None,
-    executor: str,
-    workers: int | None,
-    device: str | None,
-    dashboards: Path | None,
-    retry_failed: bool,
-    compile_mode: bool | None = None,
+    sweep: str, *, db: str | None, storage: Path, address: str | None, executor: str, workers: int | None,
+    device: str | None, dashboards: Path | None, retry_failed: bool, compile_mode: bool | None = None,
 ) -> int:
     """`resume <grid or td3 sweep>` from its stored spec (the CLI sends an Optuna search to
     snnsweep.optuna.commands.resume_optuna)."""
@@ -90,35 +59,13 @@ def resume(
         spec = resume_spec(engine, sweep)
     finally:
         engine.dispose()
-    return _run(
-        spec,
-        name=sweep,
-        db=db,
-        storage=storage,
-        address=address,
-        executor=executor,
-        workers=workers,
-        device=device,
-        dashboards=dashboards,
-        retry_failed=retry_failed,
-        compile_mode=compile_mode,
-    )
+    return _run(spec, name=sweep, db=db, storage=storage, address=address, executor=executor, workers=workers,
+                device=device, dashboards=dashboards, retry_failed=retry_failed, compile_mode=compile_mode)
 
 
-def _run(
-    spec: Any,
-    *,
-    name: str | None,
-    db: str | None,
-    storage: Path,
-    address: str | None,
-    executor: str,
-    workers: int | None,
-    device: str | None,
-    dashboards: Path | None,
-    retry_failed: bool,
-    compile_mode: bool | None = None,
-) -> int:
+def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, executor: str,
+         workers: int | None, device: str | None, dashboards: Path | None, retry_failed: bool,
+         compile_mode: bool | None = None) -> int:
     from snnsweep.agents.compiling import use_cache_under
     from snnsweep.results import connect, resolve_url
     from snnsweep.sweep.driver import SweepInterrupted, run_sweep
@@ -139,33 +86,19 @@ def _run(
         use_cache_under(storage)  # before Ray starts: its workers inherit the compile cache's place
 
     try:
-        outcome = run_sweep(
-            engine,
-            spec,
-            storage,
-            name=label,
-            executor=executor,
-            address=address,
-            workers=workers,
-            reporter=RichReporter(err),
-            retry_failed=retry_failed,
-            device=device,
-            on_claimed=on_claimed,
-        )
+        outcome = run_sweep(engine, spec, storage, name=label, executor=executor, address=address, workers=workers,
+                            reporter=RichReporter(err), retry_failed=retry_failed, device=device, on_claimed=on_claimed)
     except SweepInterrupted as exc:
-        return report_interrupted(
-            err, f"interrupted: {exc.done}/{exc.total} trials have results; nothing was lost.", label, db, storage
-        )
+        return report_interrupted(err, f"interrupted: {exc.done}/{exc.total} trials have results; nothing was lost.",
+                                  label, db, storage)
     finally:
         engine.dispose()
     url = resolve_url(db)
-    out.print(
-        f"sweep {outcome.sweep}: {outcome.completed} completed, {outcome.failed} failed of {outcome.total} "
-        f"({outcome.trained_now} trained now)"
-    )
+    out.print(f"sweep {outcome.sweep}: {outcome.completed} completed, {outcome.failed} failed of {outcome.total} "
+              f"({outcome.trained_now} trained now)")
     for line in outcome.failures[:5]:
         out.print(f"  failed {line}")
-    out.print(f'results:     {url}  (snnsweep results {outcome.sweep}; snnsweep query "SELECT ...")')
+    out.print(f"results:     {url}  (snnsweep results {outcome.sweep}; snnsweep query \"SELECT ...\")")
     out.print(f"checkpoints: {outcome.checkpoint_dir}")
     show_dashboards(out, url, outcome.sweep, dashboards)
     return 0
@@ -222,11 +155,8 @@ def query(sql: str, db: str | None, fmt: str, limit: int | None = None) -> int:
             left = sum(1 for _ in result.rows)  # counted as they stream past, not kept
             print_frame(pd.DataFrame.from_records(shown, columns=result.columns))
             if left:
-                out.print(
-                    f"... {left:,} more rows not shown (the table shows the first {limit:,}: --limit N, or "
-                    "--format csv / json for every row)",
-                    soft_wrap=True,
-                )
+                out.print(f"... {left:,} more rows not shown (the table shows the first {limit:,}: --limit N, or "
+                          "--format csv / json for every row)", soft_wrap=True)
     return 0
 
 

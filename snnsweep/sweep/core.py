@@ -12,7 +12,6 @@
 The grid driver's heartbeat and its StorageError stay in snnsweep.sweep.driver: the search writes
 its trial ends as they come and has no loop of its own to beat from.
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -20,9 +19,8 @@ import shlex
 import signal
 import sys
 import traceback
-from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Callable, Iterator
 
 if TYPE_CHECKING:
     from rich.console import Console
@@ -48,12 +46,8 @@ class Interrupted(Exception):
 
 @contextlib.contextmanager
 def claimed(
-    engine: Engine,
-    sweep_id: int,
-    *,
-    resumable: tuple[type[BaseException], ...],
-    release_errors: tuple[type[BaseException], ...] = (),
-    on_claimed: Callable[[], None] | None = None,
+    engine: Engine, sweep_id: int, *, resumable: tuple[type[BaseException], ...],
+    release_errors: tuple[type[BaseException], ...] = (), on_claimed: Callable[[], None] | None = None,
 ) -> Iterator[None]:
     """Claim the sweep (refused while another live driver holds it), run `on_claimed`, then the body; release
     the sweep as completed, as interrupted (the body raised one of `resumable`) or as failed (anything else).
@@ -87,9 +81,7 @@ def default_sweep_name(spec: Any) -> str:
     return spec.name if spec.preset in ("", spec.default_preset) else f"{spec.name}-{spec.preset}"
 
 
-def trial_row(
-    algorithm: str, settings: Any, plan: TrialPlan, *, index: int, key: str, population: str
-) -> dict[str, Any]:
+def trial_row(algorithm: str, settings: Any, plan: TrialPlan, *, index: int, key: str, population: str) -> dict[str, Any]:
     """The columns of a trial's row that say what it trains: its parameters, settings and budget."""
     from snnsweep.sweep.algorithms import get_algorithm
     from snnsweep.sweep.populations import budget_of, settings_json
@@ -97,24 +89,11 @@ def trial_row(
     algo = get_algorithm(algorithm)
     p = plan
     return dict(
-        index=index,
-        key=key,
-        population=population,
-        algorithm=algorithm,
-        env_id=str(getattr(settings, algo.env_field)),
-        variant=p.variant,
-        network=p.network,
-        alpha=p.alpha,
-        beta=p.beta,
-        threshold=p.threshold,
-        sigma=p.sigma,
-        sim_time=p.sim_time,
-        encoding=p.encoding,
-        timing=p.timing,
-        seed=p.seed,
-        budget=budget_of(algo, settings),
-        budget_unit=algo.budget_unit,
-        settings=settings_json(settings),
+        index=index, key=key, population=population, algorithm=algorithm,
+        env_id=str(getattr(settings, algo.env_field)), variant=p.variant, network=p.network,
+        alpha=p.alpha, beta=p.beta, threshold=p.threshold, sigma=p.sigma, sim_time=p.sim_time,
+        encoding=p.encoding, timing=p.timing, seed=p.seed, budget=budget_of(algo, settings),
+        budget_unit=algo.budget_unit, settings=settings_json(settings),
     )
 
 
@@ -125,33 +104,21 @@ def trial_records(pop: Population, out: list[WorkerOutcome] | BaseException) -> 
     if isinstance(out, BaseException):
         reason = _failure_reason(out)
         return [
-            TrialRecord(tid, "failed", reason, None, 0.0, 0, [], None, False, None, [], {}) for tid in pop.trial_ids
+            TrialRecord(tid, "failed", reason, None, 0.0, 0, [], None, False, None, [], {})
+            for tid in pop.trial_ids
         ]
     if len(out) != len(pop.trial_ids):
         raise RuntimeError(f"population {pop.label}: {len(out)} results for {len(pop.trial_ids)} members")
     records = []
     for tid, o in zip(pop.trial_ids, out, strict=True):
         r = o.result
-        records.append(
-            TrialRecord(
-                trial_id=tid,
-                status=r.status,
-                error=r.error,
-                host=o.host,
-                wall_time_s=float(r.wall_time_s),
-                env_steps=int(r.env_steps),
-                returns=list(r.episode_returns),
-                metric=r.metric,
-                solved=bool(r.solved),
-                episodes_to_solve=r.episodes_to_solve,
-                firing_rates=list(r.firing_rates),
-                extra=dict(r.extra),
-                checkpoint=r.checkpoint,
-                artifacts=dict(r.artifacts),
-                emulator=o.emulator,
-                emulator_episodes=pop.emulator_episodes if o.emulator is not None else None,
-            )
-        )
+        records.append(TrialRecord(
+            trial_id=tid, status=r.status, error=r.error, host=o.host, wall_time_s=float(r.wall_time_s),
+            env_steps=int(r.env_steps), returns=list(r.episode_returns), metric=r.metric, solved=bool(r.solved),
+            episodes_to_solve=r.episodes_to_solve, firing_rates=list(r.firing_rates), extra=dict(r.extra),
+            checkpoint=r.checkpoint, artifacts=dict(r.artifacts), emulator=o.emulator,
+            emulator_episodes=pop.emulator_episodes if o.emulator is not None else None,
+        ))
     return records
 
 

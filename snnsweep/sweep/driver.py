@@ -7,14 +7,12 @@ returns its trials to pending and raises SweepInterrupted (the CLI prints the re
 exits 130). A sweep is its name plus the hash of its resolved spec: running it again, or `resume`,
 trains only the trials without a result.
 """
-
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
@@ -71,10 +69,8 @@ class SweepOutcome:
 
 
 def trial_rows(spec: SweepSpec, plans: list[TrialPlan]) -> list[dict[str, Any]]:
-    return [
-        trial_row(spec.algorithm, settings_for(spec, p), p, index=p.index, key=p.key, population=p.shape_label)
-        for p in plans
-    ]
+    return [trial_row(spec.algorithm, settings_for(spec, p), p, index=p.index, key=p.key, population=p.shape_label)
+            for p in plans]
 
 
 def _interrupt_like(exc: BaseException) -> bool:
@@ -89,50 +85,27 @@ def prepare(engine: Engine, spec: SweepSpec, name: str | None = None) -> tuple[i
     name = check_sweep_name(name if name is not None else default_sweep_name(spec))
     plans = expand(spec)
     sweep_id = store.create_or_verify_sweep(
-        engine,
-        name=name,
-        kind=spec.kind,
-        algorithm=spec.algorithm,
-        preset=spec.preset,
-        spec_path=spec.path,
-        spec_toml=spec.source,
-        spec_json=spec.resolved,
-        spec_hash=spec.spec_hash,
-        trials=trial_rows(spec, plans),
+        engine, name=name, kind=spec.kind, algorithm=spec.algorithm, preset=spec.preset, spec_path=spec.path,
+        spec_toml=spec.source, spec_json=spec.resolved, spec_hash=spec.spec_hash, trials=trial_rows(spec, plans),
     )
     return sweep_id, name, plans
 
 
 def run_sweep(
-    engine: Engine,
-    spec: SweepSpec,
-    storage: Path,
-    *,
-    name: str | None = None,
-    executor: str = "ray",
-    address: str | None = None,
-    workers: int | None = None,
-    reporter: Reporter | None = None,
-    retry_failed: bool = False,
-    device: str | None = None,
-    on_claimed: Callable[[], None] | None = None,
+    engine: Engine, spec: SweepSpec, storage: Path, *, name: str | None = None, executor: str = "ray",
+    address: str | None = None, workers: int | None = None, reporter: Reporter | None = None,
+    retry_failed: bool = False, device: str | None = None, on_claimed: Callable[[], None] | None = None,
 ) -> SweepOutcome:
     """Record (or verify) the sweep, claim it, then train what has no result; `on_claimed` runs once the claim is ours."""
     sweep_id, name, plans = prepare(engine, spec, name)
     # released as interrupted after Ctrl-C, and after a UserError (a full disk (StorageError), a cluster that
     # cannot be joined, ...): nothing is wrong with the sweep itself, resume it once the cause is fixed; a
     # database that cannot be written keeps the claim, and the error that brought us there speaks
-    with claimed(
-        engine,
-        sweep_id,
-        resumable=(SweepInterrupted, UserError),
-        release_errors=(OperationalError, OSError),
-        on_claimed=on_claimed,
-    ):
+    with claimed(engine, sweep_id, resumable=(SweepInterrupted, UserError), release_errors=(OperationalError, OSError),
+                 on_claimed=on_claimed):
         try:
-            return _drive(
-                engine, spec, storage, sweep_id, name, plans, executor, address, workers, reporter, retry_failed, device
-            )
+            return _drive(engine, spec, storage, sweep_id, name, plans, executor, address, workers, reporter,
+                          retry_failed, device)
         except KeyboardInterrupt:  # before any work was in flight (e.g. while Ray was starting)
             total, completed, failed = _counts(engine, sweep_id)
             raise SweepInterrupted(name, completed + failed, total) from None
@@ -145,26 +118,15 @@ def _counts(engine: Engine, sweep_id: int) -> tuple[int, int, int]:
     from snnsweep.results.schema import Trial
 
     with Session(engine) as s:
-        rows = dict(
-            s.execute(select(Trial.status, func.count()).where(Trial.sweep_id == sweep_id).group_by(Trial.status)).all()
-        )
+        rows = dict(s.execute(select(Trial.status, func.count()).where(Trial.sweep_id == sweep_id).group_by(Trial.status)).all())
     total = sum(rows.values())
     return total, rows.get("completed", 0), rows.get("failed", 0)
 
 
 def _drive(
-    engine: Engine,
-    spec: SweepSpec,
-    storage: Path,
-    sweep_id: int,
-    name: str,
-    plans: list[TrialPlan],
-    executor_kind: str,
-    address: str | None,
-    workers: int | None,
-    reporter: Reporter | None,
-    retry_failed: bool,
-    device: str | None,
+    engine: Engine, spec: SweepSpec, storage: Path, sweep_id: int, name: str, plans: list[TrialPlan],
+    executor_kind: str, address: str | None, workers: int | None, reporter: Reporter | None,
+    retry_failed: bool, device: str | None,
 ) -> SweepOutcome:
     todo = store.todo_trials(engine, sweep_id, retry_failed)
     by_key = {p.key: p for p in plans}

@@ -10,7 +10,6 @@ explicit num_cpus, memory and object store, and a temp dir of its own, removed a
 A population whose worker process dies is retried by Ray (max_retries); an exception raised by
 training is not retried (it would fail the same way) and fails the population's members.
 """
-
 from __future__ import annotations
 
 import contextlib
@@ -23,8 +22,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
-from typing import Any, Protocol
+from typing import Any, Callable, Iterator, Protocol
 
 from snnsweep.errors import UserError, echo
 from snnsweep.sweep import reaper
@@ -78,9 +76,8 @@ class InlineExecutor:
                 self.on_progress()
 
         try:
-            out: list[WorkerOutcome] | BaseException = run_population(
-                pop, threads=os.cpu_count() or 1, progress=progress, device=self.device
-            )
+            out: list[WorkerOutcome] | BaseException = run_population(pop, threads=os.cpu_count() or 1,
+                                                                       progress=progress, device=self.device)
         except Exception as exc:
             out = exc
         self.current.pop(pop.label, None)
@@ -123,10 +120,8 @@ def _host_port(address: str) -> tuple[str, int]:
     host, sep, port = address.rpartition(":")
     host = host.strip("[]")
     if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65_535 or any(c.isspace() for c in host):
-        raise UserError(
-            f"invalid Ray cluster address {echo(address)}: expected HOST:PORT of the head's GCS, "
-            "e.g. 10.0.0.5:6379 (or ray://HOST:PORT with the Ray Client extra)"
-        )
+        raise UserError(f"invalid Ray cluster address {echo(address)}: expected HOST:PORT of the head's GCS, "
+                        "e.g. 10.0.0.5:6379 (or ray://HOST:PORT with the Ray Client extra)")
     return host, int(port)
 
 
@@ -159,19 +154,15 @@ def check_address(address: str) -> str:
     if address in _answered:
         return address
     if address in ("auto", "local"):
-        raise UserError(
-            f"{where}: give the head's HOST:PORT (without --address or RAY_ADDRESS, snnsweep starts "
-            "its own local Ray instance)"
-        )
+        raise UserError(f"{where}: give the head's HOST:PORT (without --address or RAY_ADDRESS, snnsweep starts "
+                        "its own local Ray instance)")
     client = address.startswith("ray://")
     if client:
         from ray._private.utils import get_ray_client_dependency_error
 
         if get_ray_client_dependency_error() is not None:
-            raise UserError(
-                f"{where}: Ray Client requires pip package `ray[client]` (not installed); give the head's "
-                "GCS address HOST:PORT instead"
-            )
+            raise UserError(f"{where}: Ray Client requires pip package `ray[client]` (not installed); give the head's "
+                            "GCS address HOST:PORT instead")
     host, port = _host_port(address.removeprefix("ray://"))
     try:
         socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S).close()
@@ -182,18 +173,11 @@ def check_address(address: str) -> str:
         env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
         if _is_loopback(address):
             env["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
-        probe = subprocess.run(
-            [sys.executable, "-c", _GCS_PROBE, address, str(CONNECT_TIMEOUT_S)],
-            env=env,
-            capture_output=True,
-            text=True,
-            timeout=CONNECT_TIMEOUT_S + 120,
-        )
+        probe = subprocess.run([sys.executable, "-c", _GCS_PROBE, address, str(CONNECT_TIMEOUT_S)], env=env,
+                               capture_output=True, text=True, timeout=CONNECT_TIMEOUT_S + 120)
         if probe.returncode == 3:
-            raise UserError(
-                f"{where}: something listens there, but no Ray GCS answered within {CONNECT_TIMEOUT_S:g} s "
-                "(connect timeout); is it the head's GCS port (ray start --head --port)?"
-            )
+            raise UserError(f"{where}: something listens there, but no Ray GCS answered within {CONNECT_TIMEOUT_S:g} s "
+                            "(connect timeout); is it the head's GCS port (ray start --head --port)?")
         if probe.returncode != 0:
             lines = probe.stderr.strip().splitlines()
             raise UserError(f"{where}: {lines[-1] if lines else f'the GCS check failed (exit {probe.returncode})'}")
@@ -217,14 +201,10 @@ def check_device(device: str | None, local: bool) -> None:
     if dev.type == "cuda" and local:
         count = torch.cuda.device_count() if torch.cuda.is_available() else 0
         if count == 0:
-            raise UserError(
-                f"--device {echo(device)}: this machine has no CUDA device (torch.cuda.is_available() is "
-                "False); train on cpu, or on a cluster with GPUs via --address"
-            )
+            raise UserError(f"--device {echo(device)}: this machine has no CUDA device (torch.cuda.is_available() is "
+                            "False); train on cpu, or on a cluster with GPUs via --address")
         if dev.index is not None and dev.index >= count:
-            raise UserError(
-                f"--device {echo(device)}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}"
-            )
+            raise UserError(f"--device {echo(device)}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
 
 
 FORCE_PRESSES = 3  # Ctrl-C presses during Ray's start or stop that interrupt it at once
@@ -235,10 +215,8 @@ def _ctrl_c_deferred() -> Iterator[None]:
     """Ctrl-C during ray.init or ray.shutdown, raised when it returns. Interrupted half-way, Ray's core worker
     can abort the driver in C++ ("terminate called without an active exception", exit -6, no resume hint;
     1 in 16 double Ctrl-C runs of tests/test_reliability_signals.py). The third press interrupts at once."""
-    if (
-        threading.current_thread() is not threading.main_thread()
-        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
-    ):
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield  # not ours to change (a thread, or SIGINT ignored or handled by the caller)
         return
     pressed = []
@@ -248,11 +226,8 @@ def _ctrl_c_deferred() -> Iterator[None]:
         if len(pressed) >= FORCE_PRESSES:
             raise KeyboardInterrupt
         if len(pressed) == 1:
-            print(
-                f"interrupt: stopping once Ray has started or stopped (Ctrl-C {FORCE_PRESSES - 1} more times "
-                "to stop it at once)",
-                file=sys.stderr,
-            )
+            print(f"interrupt: stopping once Ray has started or stopped (Ctrl-C {FORCE_PRESSES - 1} more times "
+                  "to stop it at once)", file=sys.stderr)
 
     signal.signal(signal.SIGINT, note)
     try:
@@ -296,20 +271,13 @@ class RayExecutor:
             # Ray starts its workers at nice 15; on a machine doing anything else the sweep's own training
             # then gets the least CPU of all. Our workers ARE the job: run them at the driver's priority.
             os.environ.setdefault(WORKER_NICENESS_ENV, "0")
-            self.watchdog = reaper.start(
-                session_dir=self.temp_dir
-            )  # Ray's processes die with the driver, even a SIGKILLed one
+            self.watchdog = reaper.start(session_dir=self.temp_dir)  # Ray's processes die with the driver, even a SIGKILLed one
             try:
                 with _ctrl_c_deferred():
                     ray.init(
-                        num_cpus=workers,
-                        _memory=memory,
-                        object_store_memory=OBJECT_STORE_BYTES,
-                        _temp_dir=self.temp_dir,
-                        _node_ip_address="127.0.0.1",
-                        include_dashboard=False,
-                        log_to_driver=False,
-                        configure_logging=False,
+                        num_cpus=workers, _memory=memory, object_store_memory=OBJECT_STORE_BYTES,
+                        _temp_dir=self.temp_dir, _node_ip_address="127.0.0.1", include_dashboard=False,
+                        log_to_driver=False, configure_logging=False,
                     )
             except (ConnectionError, RuntimeError, ValueError, OSError) as exc:
                 self.shutdown()
@@ -337,8 +305,7 @@ class RayExecutor:
         # Ray hides GPUs from tasks that do not ask for one: with a CUDA device, each task takes a share
         gpus = 1.0 / self.slots if device and str(device).startswith("cuda") else 0
         self.remote = ray.remote(num_cpus=1, num_gpus=gpus, max_retries=MAX_RETRIES, retry_exceptions=False)(
-            _ray_population
-        )
+            _ray_population)
         self.refs: dict[Any, Population] = {}
         self.device = device
 

@@ -4,7 +4,6 @@ A trial's key is its canonical parameters (not its position), so the same trial 
 across runs of a sweep, and a member's result depends only on its key (configuration + seed).
 ANN trials have no membrane, simulation time or encoding: those axes collapse for them.
 """
-
 from __future__ import annotations
 
 import itertools
@@ -62,17 +61,10 @@ def expand(spec: SweepSpec) -> list[TrialPlan]:
             alpha = float(point["alpha"])
             sigma = variant.sigma if variant.sigma is not None else float(point.get("sigma", 0.0))
             plan = TrialPlan(
-                index=len(plans),
-                variant=variant.name,
-                network="snn",
-                seed=seed,
-                alpha=alpha,
-                beta=alpha if spec.beta_tied else float(point.get("beta", alpha)),
-                threshold=float(point["threshold"]),
-                sigma=float(sigma),
-                sim_time=int(point["sim_time"]),
-                encoding=str(point["encoding"]),
-                timing=str(point.get("timing", "reference")),
+                index=len(plans), variant=variant.name, network="snn", seed=seed,
+                alpha=alpha, beta=alpha if spec.beta_tied else float(point.get("beta", alpha)),
+                threshold=float(point["threshold"]), sigma=float(sigma), sim_time=int(point["sim_time"]),
+                encoding=str(point["encoding"]), timing=str(point.get("timing", "reference")),
             )
         if plan.key in seen:
             continue

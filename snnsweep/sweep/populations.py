@@ -5,13 +5,11 @@ settings); a group is cut into chunks of at most `population_size` members, and 
 further while there are fewer of them than workers, so every CPU has work. Splitting never changes
 a result: a member depends only on its configuration and seed.
 """
-
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 from snnsweep.spec import GRID_OWNED_SETTINGS, SweepSpec
 from snnsweep.sweep.algorithms import Algorithm, get_algorithm
@@ -91,11 +89,9 @@ def split_populations(
         first = chunk[0][0]
         pops.append(
             Population(
-                label=f"{first.shape_label}#{n}",
-                algorithm=spec.algorithm,
+                label=f"{first.shape_label}#{n}", algorithm=spec.algorithm,
                 settings=with_compile(settings_for(spec, first), spec.execution.compile),
-                plans=[p for p, _ in chunk],
-                trial_ids=[t for _, t in chunk],
+                plans=[p for p, _ in chunk], trial_ids=[t for _, t in chunk],
                 emulator_episodes=spec.execution.emulator_episodes if first.network == "snn" else 0,
             )
         )

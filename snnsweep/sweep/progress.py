@@ -1,5 +1,4 @@
 """Live progress of a sweep on the terminal (rich): done / running / failed and an ETA."""
-
 from __future__ import annotations
 
 import time
@@ -22,20 +21,13 @@ class RichReporter:
     def start(self, sweep: str, total: int, done: int, failed: int) -> None:
         self.t0, self.base = time.monotonic(), done + failed
         self.progress = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            TextColumn("{task.completed:.0f}/{task.total:.0f}"),
-            TextColumn("{task.fields[status]}"),
-            TimeElapsedColumn(),
-            TextColumn("ETA {task.fields[eta]}"),
-            console=self.console,
-            transient=False,
-            refresh_per_second=2,
+            TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed:.0f}/{task.total:.0f}"),
+            TextColumn("{task.fields[status]}"), TimeElapsedColumn(), TextColumn("ETA {task.fields[eta]}"),
+            console=self.console, transient=False, refresh_per_second=2,
         )
         self.progress.start()
-        self.task = self.progress.add_task(
-            sweep, total=total, completed=done + failed, status=f"done {done}  running 0  failed {failed}", eta="-"
-        )
+        self.task = self.progress.add_task(sweep, total=total, completed=done + failed,
+                                           status=f"done {done}  running 0  failed {failed}", eta="-")
 
     def update(self, done: int, failed: int, running: int, partial: float) -> None:
         if self.progress is None:
@@ -46,9 +38,8 @@ class RichReporter:
         total = self.progress.tasks[0].total or 0
         remaining = max(total - finished - partial, 0.0)
         eta = _fmt(elapsed / progressed * remaining) if progressed > 0 else "-"
-        self.progress.update(
-            self.task, completed=finished, status=f"done {done}  running {running}  failed {failed}", eta=eta
-        )
+        self.progress.update(self.task, completed=finished,
+                             status=f"done {done}  running {running}  failed {failed}", eta=eta)
 
     def stop(self) -> None:
         if self.progress is not None:

@@ -16,7 +16,6 @@ folder (a second Ctrl-C can cut the driver's own clean-up short).
 
     python -m snnsweep.sweep.reaper <driver pid> [--session-dir DIR]
 """
-
 from __future__ import annotations
 
 import os
@@ -119,9 +118,8 @@ def main(driver: int, session_dir: str | None = None) -> None:
 def start(driver: int | None = None, session_dir: str | None = None) -> subprocess.Popen:
     """Start the watchdog for this process; close its stdin (stop()) after Ray has shut down."""
     args = [str(driver or os.getpid())] + (["--session-dir", session_dir] if session_dir else [])
-    return subprocess.Popen(
-        [sys.executable, "-m", "snnsweep.sweep.reaper", *args], stdin=subprocess.PIPE, start_new_session=True
-    )
+    return subprocess.Popen([sys.executable, "-m", "snnsweep.sweep.reaper", *args],
+                            stdin=subprocess.PIPE, start_new_session=True)
 
 
 def stop(proc: subprocess.Popen) -> None:

@@ -4,7 +4,6 @@ Workers never open the database: they return plain data (MemberResult per member
 dict where one was computed, the host name), and the driver records it. So the same function runs
 in-process (inline executor), on the local Ray instance and on a remote cluster.
 """
-
 from __future__ import annotations
 
 import dataclasses
@@ -12,9 +11,8 @@ import socket
 import sys
 import time
 import traceback
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 from snnsweep.sweep.algorithms import get_algorithm
 from snnsweep.sweep.populations import Population
@@ -28,9 +26,7 @@ class WorkerOutcome:
 
     result: Any  # snnsweep.agents.common.MemberResult
     host: str
-    emulator: dict[str, Any] | None = (
-        None  # snnsweep.emulator's score dict, or {"error": ...}; both carry emulator_wall_s
-    )
+    emulator: dict[str, Any] | None = None  # snnsweep.emulator's score dict, or {"error": ...}; both carry emulator_wall_s
 
 
 def run_population(
