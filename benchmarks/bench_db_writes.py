@@ -75,10 +75,10 @@ def checkpoint_bytes(kind: str) -> bytes | None:
     g = torch.Generator().manual_seed(0)
     if kind == "dqn":  # two-neuron CartPole input (8), hidden 64, 64, two actions, plus membrane buffers
         shapes = {"w0": (8, 64), "w1": (64, 64), "w2": (64, 2)}
-        shapes |= {f"{p}_{l}": (1, 64) for p in ("alpha", "beta", "theta") for l in (1, 2)}
+        shapes |= {f"{p}_{layer}": (1, 64) for p in ("alpha", "beta", "theta") for layer in (1, 2)}
     elif kind == "td3":  # Hopper actor: 11 observations, hidden 400, 300, three actions
         shapes = {"w0": (11, 400), "w1": (400, 300), "w2": (300, 3), "obs_max": (1, 11)}
-        shapes |= {f"{p}_{l}": (1, n) for p in ("alpha", "beta", "theta") for l, n in ((1, 400), (2, 300))}
+        shapes |= {f"{p}_{layer}": (1, n) for p in ("alpha", "beta", "theta") for layer, n in ((1, 400), (2, 300))}
     else:
         return None
     return state_dict_bytes({k: torch.randn(*s, generator=g) for k, s in shapes.items()})

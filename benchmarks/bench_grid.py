@@ -98,7 +98,7 @@ class CpuSampler:
                 self.samples.append(1.0 - (i2 - idle) / (t2 - total))
             total, idle = t2, i2
 
-    def __enter__(self) -> "CpuSampler":
+    def __enter__(self) -> CpuSampler:
         self._thread.start()
         return self
 

@@ -28,8 +28,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from snnsweep.agents.compiling import is_mode as is_compile_mode
 from snnsweep import params
+from snnsweep.agents.compiling import is_mode as is_compile_mode
 from snnsweep.errors import UserError, did_you_mean, echo
 
 SPEC_KINDS = ("grid", "td3")

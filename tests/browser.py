@@ -121,7 +121,7 @@ class Chromium:
         self._next_id = 0
         self._events: list[dict] = []
 
-    def __enter__(self) -> "Chromium":
+    def __enter__(self) -> Chromium:
         self._proc = subprocess.Popen(
             [self.binary, *FLAGS, f"--user-data-dir={self._profile}", "about:blank"],
             stdout=subprocess.DEVNULL,

@@ -20,7 +20,13 @@ from snnsweep.agents.common import paper_metrics
 from snnsweep.agents.td3 import raster_npz
 from snnsweep.results import connect
 from snnsweep.results.store import (
-    TrialRecord, claim_sweep, create_or_verify_sweep, mark_running, record_results, release_sweep, todo_trials,
+    TrialRecord,
+    claim_sweep,
+    create_or_verify_sweep,
+    mark_running,
+    record_results,
+    release_sweep,
+    todo_trials,
 )
 
 GRID = "grid-demo"

@@ -12,7 +12,14 @@ import numpy as np
 
 from snnsweep.agents.common import paper_metrics
 from snnsweep.results import connect
-from snnsweep.results.store import TrialRecord, claim_sweep, create_or_verify_sweep, record_results, release_sweep, todo_trials
+from snnsweep.results.store import (
+    TrialRecord,
+    claim_sweep,
+    create_or_verify_sweep,
+    record_results,
+    release_sweep,
+    todo_trials,
+)
 
 BIG = "big-grid"
 
@@ -32,7 +39,7 @@ def big_grid_db(path: str, episodes: int = 300, checkpoint_dir=None) -> str:  # 
     claim_sweep(engine, sid)
     rng = np.random.default_rng(0)
     records = []
-    for (a, th, t, enc), tid in zip(grid, todo_trials(engine, sid).values(), strict=True):
+    for (a, th, t, _enc), tid in zip(grid, todo_trials(engine, sid).values(), strict=True):
         ceiling = float(np.clip(40 + 160 * (a - th + 0.1 * t), 9, 200))
         returns = np.clip(9 + (ceiling - 9) * np.minimum(1, np.arange(1, episodes + 1) / 50) + rng.normal(0, 5, episodes), 8, 200)
         metric, solved, to_solve = paper_metrics(returns.tolist(), 195.0)

@@ -39,8 +39,9 @@ import time
 from pathlib import Path
 
 import pytest
-from test_reliability import _grid_spec
+
 from netutil import free_port
+from test_reliability import _grid_spec
 
 RAY = str(Path(sys.executable).with_name("ray"))
 SNNSWEEP = str(Path(sys.executable).with_name("snnsweep"))

@@ -13,7 +13,13 @@ import pytest
 import torch
 
 from snnsweep.agents.dqn import (
-    AUTO_COMPILE_MEMBER_EPISODES, DQNMember, DQNPopulation, DQNSettings, WorkingSet, build_q_network, member_chunks,
+    AUTO_COMPILE_MEMBER_EPISODES,
+    DQNMember,
+    DQNPopulation,
+    DQNSettings,
+    WorkingSet,
+    build_q_network,
+    member_chunks,
 )
 from snnsweep.errors import UserError
 from snnsweep.snn import Membrane

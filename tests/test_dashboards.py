@@ -20,7 +20,6 @@ from scipy import stats as sps
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
-
 from snnsweep import files, results  # noqa: E402
 from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, td3  # noqa: E402
 from snnsweep.dashboards.serve import make_server  # noqa: E402

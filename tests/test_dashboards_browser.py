@@ -13,7 +13,6 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from browser import CHROMIUM, Chromium, save_screenshot  # noqa: E402
-
 from snnsweep.dashboards import site, study  # noqa: E402
 
 pytestmark = [

@@ -16,7 +16,6 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
-
 from snnsweep import results  # noqa: E402
 from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, td3  # noqa: E402
 

@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
+from snnsweep.agents.common import state_dict_bytes
 from snnsweep.emulator import ChipEngine, ChipLayer, convert, load_checkpoint, score_checkpoint
 from snnsweep.emulator.checkpoint import sha256_of
 from snnsweep.emulator.convert import decays, power_of_two_scale, quantise_bias, quantise_weights
 from snnsweep.emulator.energy import ENERGY_TABLE, ann_macs
 from snnsweep.errors import UserError
 from snnsweep.snn import Membrane, SpikingNetwork
-from snnsweep.agents.common import state_dict_bytes
 
 
 def test_worked_check_of_the_spec():
@@ -273,7 +273,7 @@ def test_range_checks_the_engine_skips_could_not_have_fired():
     random chains, with wrapping and saturating ones among them, skipping changes no integer."""
     g = np.random.default_rng(0)
     skipped = fired = 0
-    for case in range(40):
+    for _case in range(40):
         widths = [int(n) for n in g.integers(3, 12, size=3)]
         layers = []
         for li, n in enumerate(widths):

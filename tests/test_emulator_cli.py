@@ -13,8 +13,7 @@ from typer.testing import CliRunner
 from snnsweep.agents.common import state_dict_bytes
 from snnsweep.cli import app
 from snnsweep.errors import UserError
-from snnsweep.results import EmulatorScore, Trial, connect
-from snnsweep.results import store
+from snnsweep.results import EmulatorScore, Trial, connect, store
 from snnsweep.snn import Membrane, SpikingNetwork
 
 

@@ -18,8 +18,8 @@ import pytest
 from optuna.trial import TrialState
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
-from netutil import free_port
 
+from netutil import free_port
 from snnsweep.optuna.search import INTERRUPTED
 from snnsweep.results.schema import Trial
 

@@ -2,15 +2,23 @@
 from __future__ import annotations
 
 import pytest
-from optuna.storages._rdb import models as optuna_models
 from optuna.distributions import FloatDistribution
+from optuna.storages._rdb import models as optuna_models
 from optuna.trial import TrialState, create_trial
 from sqlalchemy import inspect, select, text
 from sqlalchemy.orm import Session
 
 from snnsweep.optuna.search import (
-    INTERRUPTED, InterruptGuard, fail_unfinished, finished_count, open_study, prepare, storage_for,
-    reconcile_rows, summarize_study, trial_plans,
+    INTERRUPTED,
+    InterruptGuard,
+    fail_unfinished,
+    finished_count,
+    open_study,
+    prepare,
+    reconcile_rows,
+    storage_for,
+    summarize_study,
+    trial_plans,
 )
 from snnsweep.optuna.spec import load_optuna_spec
 from snnsweep.results import connect

@@ -24,8 +24,8 @@ def test_every_row_says_name_type_range_unit_and_meaning():
 
 
 def test_the_grid_axes_and_the_search_dimensions_are_rows_of_the_table():
+    from snnsweep.optuna.spec import PARAMETERS as SEARCHED
     from snnsweep.spec import AXES
-    from snnsweep.sweep.optuna_spec import PARAMETERS as SEARCHED
 
     assert set(AXES) - {"variant"} == set(PARAMETERS)  # a spec defines its variants itself
     assert set(SEARCHED) <= set(PARAMETERS)
@@ -84,7 +84,7 @@ def test_spec_validation_does_not_import_torch():
     code = """if True:
         import sys
         from snnsweep.spec import available_specs, load_spec, read_spec_file, read_toml, sweeps_dir
-        from snnsweep.sweep.optuna_spec import load_optuna_spec
+        from snnsweep.optuna.spec import load_optuna_spec
 
         checked = 0
         for stem in available_specs():
@@ -113,7 +113,7 @@ def test_the_optuna_spec_parser_uses_only_public_helpers_of_the_grid_spec_parser
     import ast
     import inspect
 
-    from snnsweep.sweep import optuna_spec
+    from snnsweep.optuna import spec as optuna_spec
 
     tree = ast.parse(inspect.getsource(optuna_spec))
     imported = [a.name for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module == "snnsweep.spec"

@@ -14,9 +14,8 @@ import pandas as pd
 import pytest
 
 import postgres
-from test_optuna_storage import interrupted_trials_case
-
 from snnsweep.results import connect, load_trials
+from test_optuna_storage import interrupted_trials_case
 
 pytestmark = [
     pytest.mark.skipif(not postgres.AVAILABLE,

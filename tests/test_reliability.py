@@ -30,13 +30,12 @@ import pytest
 import torch
 
 from reliability_data import BIG, big_grid_db
-from test_sweep_e2e import _alive, _children, _cli, _statuses, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
-
 from snnsweep.errors import UserError
 from snnsweep.results import connect, load_trials, run_query
 from snnsweep.results.store import FAULT_PAUSE_ENV
 from snnsweep.spec import find_spec, load_spec, parse_spec
 from snnsweep.sweep.driver import run_sweep
+from test_sweep_e2e import _alive, _children, _cli, _statuses, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
 
 pytestmark = pytest.mark.timeout(300)  # a hung subprocess fails its test instead of the whole run
 

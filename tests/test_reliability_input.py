@@ -13,12 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from test_reliability import _run_cli_main
-
 from snnsweep.errors import UserError
 from snnsweep.results import connect
 from snnsweep.results.store import create_or_verify_sweep
 from snnsweep.sweep.executors import CONNECT_TIMEOUT_S, check_address
+from test_reliability import _run_cli_main
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -15,7 +15,6 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from browser import CHROMIUM  # noqa: E402
-
 from snnsweep import results  # noqa: E402
 from snnsweep.dashboards import grid, images, site  # noqa: E402
 from snnsweep.dashboards.images import write_figure  # noqa: E402
@@ -56,7 +55,7 @@ def test_slider_figure_becomes_one_image_per_step(db):
     fig = grid.reward_surfaces(t[t["timing"] == "reference"])
     views = images.static_views(fig)
     assert [title.split("T = ")[1] for title, _ in views] == [str(x) for x in data.GRID_TIMES]
-    for (title, view), step in zip(views, fig.layout.sliders[0].steps):
+    for (_title, view), step in zip(views, fig.layout.sliders[0].steps):
         assert not view.layout.sliders
         assert [bool(tr.visible) for tr in view.data] == list(step.args[0]["visible"])
     names = [n for n, _ in images.figure_files([fig, go.Figure(layout={"title": "Fig. 4 · α and θ"})])]

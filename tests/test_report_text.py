@@ -13,7 +13,6 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
-
 from snnsweep import results  # noqa: E402
 from snnsweep.dashboards import text  # noqa: E402
 

@@ -8,7 +8,6 @@ import pytest
 from snnsweep import reproduction
 from snnsweep.dashboards import paper_values, stats
 
-
 NONE = reproduction.Exports(pd.DataFrame(), pd.DataFrame())
 
 

@@ -12,8 +12,16 @@ import pytest
 from sqlalchemy import inspect, text
 
 from snnsweep.errors import UserError
-from snnsweep.results import SCHEMA_VERSION, TRIAL_COLUMNS, connect, crossing_counts, load_sweeps, load_trials, run_query
-from snnsweep.results import store
+from snnsweep.results import (
+    SCHEMA_VERSION,
+    TRIAL_COLUMNS,
+    connect,
+    crossing_counts,
+    load_sweeps,
+    load_trials,
+    run_query,
+    store,
+)
 from snnsweep.results.schema import Base
 
 DASHBOARD_COLUMNS = ["alpha", "beta", "threshold", "sim_time", "encoding", "sigma", "timing", "seed", "algorithm",

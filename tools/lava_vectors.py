@@ -146,7 +146,7 @@ def run_case(case: dict) -> list[dict]:
         prev_out = lif.s_out
     lifs[0].run(condition=RunSteps(num_steps=steps), run_cfg=Loihi2SimCfg(select_tag="fixed_pt"))
     records = []
-    for lif, mons in zip(lifs, monitors):
+    for _lif, mons in zip(lifs, monitors):
         rec = {}
         for name, m in mons.items():
             data = next(iter(m.get_data().values()))

@@ -1,7 +1,7 @@
 """A population of P ReLU multilayer perceptrons (ANN Q-networks, ANN actors, TD3 critics)."""
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import nn

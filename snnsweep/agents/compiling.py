@@ -13,8 +13,9 @@ import functools
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import torch
@@ -50,7 +51,7 @@ def use_cache_under(folder: str | Path) -> Path | None:
     return path
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def compile_unavailable(device: str) -> str | None:
     """Why torch.compile cannot run on `device` here (None: it can), found by compiling a tiny function."""
     import torch

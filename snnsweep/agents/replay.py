@@ -5,7 +5,7 @@ minibatches do not depend on which other members share the population.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

@@ -15,9 +15,10 @@ import json
 import os
 import shutil
 import tempfile
-from datetime import datetime, timezone
+from collections.abc import Callable, Iterator, Sequence
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -30,7 +31,7 @@ from snnsweep.params import PARAMETERS
 
 def default_run_dir(root: str | Path = "runs") -> Path:
     """runs/<UTC timestamp>, e.g. runs/20261214-190312."""
-    return Path(root) / datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return Path(root) / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
 
 
 def check_run_dir(out: Path) -> Path:
@@ -102,7 +103,7 @@ def write_run(
             entries.append(entry)
         document = {
             "command": command,
-            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "created": datetime.now(UTC).isoformat(timespec="seconds"),
             "settings": dataclasses.asdict(settings) if dataclasses.is_dataclass(settings) else settings,
             "members": entries,
         }

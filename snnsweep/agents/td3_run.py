@@ -7,15 +7,20 @@ results.json) through `snnsweep.agents.run_folder`.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import torch
 from rich.console import Console
 
 from snnsweep.agents.run_folder import check_run_dir, default_run_dir, summary_table, training_progress, write_run
 from snnsweep.agents.td3 import (
-    VARIANTS, TD3Member, TD3Settings, check_replay_memory, default_membrane, train_population,
+    VARIANTS,
+    TD3Member,
+    TD3Settings,
+    check_replay_memory,
+    default_membrane,
+    train_population,
 )
 from snnsweep.errors import UserError
 from snnsweep.params import AGENT, PARAMETERS, require

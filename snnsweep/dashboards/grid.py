@@ -9,7 +9,7 @@ configurations. Each builder is a pure function of a trials frame; None means no
 from __future__ import annotations
 
 from collections import namedtuple
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd

@@ -23,8 +23,8 @@ import shutil
 import subprocess
 import tempfile
 import urllib.parse
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
 
 import plotly.graph_objects as go
 import plotly.offline

@@ -9,7 +9,8 @@ a figure Optuna cannot draw yet (e.g. importance with one trial) into a note. Op
 from __future__ import annotations
 
 import warnings
-from typing import TYPE_CHECKING, Callable
+from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import plotly.graph_objects as go
 

@@ -6,9 +6,9 @@ holds only its figures' JSON and opens offline.
 from __future__ import annotations
 
 import html
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
-from typing import Sequence, Union
+from datetime import UTC, datetime
 
 import plotly.graph_objects as go
 import plotly.io as pio
@@ -28,7 +28,7 @@ class Cell:
 @dataclass
 class Table:
     columns: list[str]
-    rows: list[list[Union[Cell, str]]]
+    rows: list[list[Cell | str]]
     caption: str = ""
     note: str = ""
 
@@ -42,7 +42,7 @@ class Note:
     link: tuple[str, str] | None = None  # (label, href) appended to the text
 
 
-Block = Union[go.Figure, Table, Note, str]
+Block = go.Figure | Table | Note | str
 
 
 @dataclass
@@ -122,7 +122,7 @@ def figure_html(fig: go.Figure, div_id: str) -> str:
 def render_page(title: str, sections: Sequence[Section], *, plotly_src: str | None, subtitle: str = "",
                 links: Sequence[tuple[str, str]] = (), refresh_s: int | None = None) -> str:
     """A complete HTML document; `plotly_src` is the relative path of plotly.min.js (None: no plots)."""
-    now = datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+    now = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     head = ['<!DOCTYPE html><html lang="en"><head><meta charset="utf-8">',
             '<meta name="viewport" content="width=device-width, initial-scale=1">',
             f"<title>{esc(title)}</title><style>{CSS}</style>"]

@@ -7,8 +7,8 @@ best configurations, and the Pareto front. Every function takes the frame that
 """
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Sequence
 
 import numpy as np
 import pandas as pd

@@ -10,9 +10,9 @@ paper_values.py.
 from __future__ import annotations
 
 import fnmatch
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -21,7 +21,14 @@ import plotly.graph_objects as go
 from snnsweep.dashboards import emulator, grid, paper_values, queries, stats, style, td3
 from snnsweep.dashboards.page import PLOTLY_JS, Block, Cell, Note, Section, Table, render_page
 from snnsweep.dashboards.site import (
-    STUDIES, SWEEP_NAME, check_sweep_name, ensure_plotly_js, figures_of, fmt_duration, render_index, render_sweep,
+    STUDIES,
+    SWEEP_NAME,
+    check_sweep_name,
+    ensure_plotly_js,
+    figures_of,
+    fmt_duration,
+    render_index,
+    render_sweep,
     status_line,
 )
 from snnsweep.errors import UserError

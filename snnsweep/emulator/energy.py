@@ -18,8 +18,8 @@ Counting rules (ours; the figures don't fix them):
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 
 @dataclass(frozen=True)

@@ -155,7 +155,7 @@ class ChipEngine:
     @classmethod
     def stacked(
         cls, networks: list[list[ChipLayer]], device: torch.device | str | None = None, compile: bool = False
-    ) -> "ChipEngine":
+    ) -> ChipEngine:
         """One engine for P networks with identical layer widths; `run` takes and returns a member axis first."""
         engine = cls.__new__(cls)
         engine._setup(networks, True, device, compile)
@@ -185,7 +185,7 @@ class ChipEngine:
             fanout = [(np.asarray(net[li + 1].weights) != 0).sum(axis=1) for net in networks]
             self.layers[li].fanout = self._per_neuron(fanout)
 
-    def select(self, members: list[int]) -> "ChipEngine":
+    def select(self, members: list[int]) -> ChipEngine:
         """The stacked engine of some of its members, in the given order (same integers, fewer rows)."""
         if self.members is None:
             raise ValueError("select needs a stacked engine")

@@ -9,7 +9,7 @@ step); every other environment is one gymnasium env per member and seed.
 from __future__ import annotations
 
 import warnings
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import gymnasium as gym
 import numpy as np

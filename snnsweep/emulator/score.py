@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -58,7 +59,7 @@ class ScoreConfig:
     sizes: tuple[int, ...] | None = None  # [in, H1, ..., out]; read off the checkpoint when absent
 
     @classmethod
-    def from_dict(cls, config: dict[str, Any]) -> "ScoreConfig":
+    def from_dict(cls, config: dict[str, Any]) -> ScoreConfig:
         """Top-level keys first; a key that is absent or None there is looked up in config["settings"]
         (the agent settings the sweep worker passes along)."""
         settings = config.get("settings") or {}
@@ -195,7 +196,7 @@ class MemberNetworks(SpikingNetwork):
         self._members, self._device = list(members), device
         self._subset: tuple[tuple[int, ...], MemberNetworks] | None = None
 
-    def subset(self, index: Sequence[int]) -> "MemberNetworks":
+    def subset(self, index: Sequence[int]) -> MemberNetworks:
         """The networks of some members; the last one asked is kept (a rollout's live set only shrinks)."""
         key = tuple(index)
         if len(key) == self.num_members:

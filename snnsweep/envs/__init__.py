@@ -1,7 +1,8 @@
 """Environment factories: batched CartPole (cartpole.py); gymnasium/MuJoCo populations (gym_population.py)."""
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 from snnsweep.envs.cartpole import BatchedCartPole
 from snnsweep.envs.ids import CARTPOLE_SPECS, GYM_ENVS

@@ -10,8 +10,8 @@ by plain `reset()` calls. Finished members are reset automatically inside `step`
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 

@@ -16,8 +16,8 @@ HalfCheetah-v5 and Ant-v5.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import gymnasium as gym
 import numpy as np

@@ -33,9 +33,10 @@ import socket
 import tempfile
 import threading
 import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from sqlalchemy import Engine
@@ -291,8 +292,8 @@ def finished_count(study: Any) -> tuple[int, int, int]:
 def make_searcher(spec: OptunaSpec, storage: Any, name: str, n_existing: int, recorder: Recorder) -> Any:
     """OptunaSearch over the study already in `storage` (create_study(load_if_exists=True) inside), telling
     `recorder` of every trial end it tells the study, inside the recorder's interrupt guard."""
-    from ray.tune.search.optuna import OptunaSearch
     from optuna.trial import TrialState
+    from ray.tune.search.optuna import OptunaSearch
 
     metrics = [METRICS[o] for o in spec.objectives]
     modes = ["max" if d == "maximize" else "min" for d in spec.directions]

@@ -2,7 +2,14 @@
 from snnsweep.results.engine import DEFAULT_DB, connect, connect_readonly, resolve_url
 from snnsweep.results.export import export_sweep, load_export
 from snnsweep.results.queries import (
-    TRIAL_COLUMNS, best_configurations, crossing_counts, emulator_summary, load_sweeps, load_trials, run_query, variant_summary,
+    TRIAL_COLUMNS,
+    best_configurations,
+    crossing_counts,
+    emulator_summary,
+    load_sweeps,
+    load_trials,
+    run_query,
+    variant_summary,
 )
 from snnsweep.results.schema import SCHEMA_VERSION, Artifact, EmulatorScore, Meta, Sweep, Trial
 

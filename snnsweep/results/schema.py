@@ -19,7 +19,7 @@ SWEEP_STATUSES = ("pending", "running", "interrupted", "completed", "failed")
 
 
 def utcnow() -> dt.datetime:
-    return dt.datetime.now(dt.timezone.utc).replace(tzinfo=None)
+    return dt.datetime.now(dt.UTC).replace(tzinfo=None)
 
 
 class Base(DeclarativeBase):

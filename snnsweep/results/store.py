@@ -20,9 +20,10 @@ import math
 import os
 import socket
 import time
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 from sqlalchemy import Engine, func, select, update
 from sqlalchemy.exc import IntegrityError
@@ -31,8 +32,8 @@ from sqlalchemy.orm import Session
 from snnsweep import __version__
 from snnsweep.errors import UserError, echo
 from snnsweep.files import write_atomic
-from snnsweep.results.schema import Artifact, EmulatorScore, Sweep, Trial, utcnow
 from snnsweep.results.engine import lock_for_writing
+from snnsweep.results.schema import Artifact, EmulatorScore, Sweep, Trial, utcnow
 
 STALE_HEARTBEAT_S = 120  # a driver on another host that has not written for this long is presumed dead
 FAULT_PAUSE_ENV = "SNNSWEEP_FAULT_PAUSE_IN_WRITE"

@@ -1,8 +1,8 @@
 """Membrane parameters of a population: uniform, or randomised per neuron (the paper's Section 2.3)."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 

@@ -8,8 +8,9 @@ a result: a member depends only on its configuration and seed.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 from snnsweep.spec import GRID_OWNED_SETTINGS, SweepSpec
 from snnsweep.sweep.algorithms import Algorithm, get_algorithm

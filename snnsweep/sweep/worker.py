@@ -11,8 +11,9 @@ import socket
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from snnsweep.sweep.algorithms import get_algorithm
 from snnsweep.sweep.populations import Population
