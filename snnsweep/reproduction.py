@@ -15,7 +15,7 @@ import argparse
 import re
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +31,12 @@ EXPORTS = ROOT / "docs" / "reproduction"
 # the standard deviation, in points, of the share of 121 independent grid points that cross 195 when
 # the true share is 50% (binomial; smaller away from 50%): a difference within two of these is noise
 SHARE_SD_POINTS = 100 * (0.25 / 121) ** 0.5
-GRID_PREFIX = "cartpole-grid-reproduce"  # both halves of the grid: -reproduce (T = 3, 5), -reproduce-long (T = 7, 10)
-TD3_PREFIX = "td3-pendulum-reproduce"  # the Pendulum comparison (Fig. 5, Tables 3 and 4)
+# the exports, by sweep name: both halves of the grid with the published learning rule (T = 3, 5 and
+# T = 7, 10), the learning-rule slice (T = 5 two-neuron, bootstrapping through the time limit), and the
+# TD3 Pendulum comparison (Fig. 5, Tables 3 and 4)
+GRID_SWEEPS = ("cartpole-grid-reproduce", "cartpole-grid-reproduce-long")
+RULE_SWEEP = "cartpole-grid-reproduce-bootstrap"
+TD3_SWEEPS = ("td3-pendulum-reproduce",)
 # the ANN "has plateaued" from the first evaluation after which its seed-mean never falls below
 # its final level (mean of the last three evaluations) by more than this share of its total gain
 PLATEAU_SHARE = 0.1
@@ -44,10 +48,11 @@ class Exports:
 
     grid: pd.DataFrame
     td3: pd.DataFrame
+    rule: pd.DataFrame = field(default_factory=pd.DataFrame)  # the learning-rule slice
 
 
-def _load(prefix: str, folder: Path) -> pd.DataFrame:
-    files = sorted(folder.glob(f"{prefix}*.csv.gz"))
+def _load(sweeps: tuple[str, ...], folder: Path) -> pd.DataFrame:
+    files = [folder / f"{name}.csv.gz" for name in sweeps if (folder / f"{name}.csv.gz").exists()]
     if not files:
         return pd.DataFrame()
     return pd.concat([load_export(f) for f in files], ignore_index=True)
@@ -55,11 +60,11 @@ def _load(prefix: str, folder: Path) -> pd.DataFrame:
 
 def load_grid(folder: Path = EXPORTS) -> pd.DataFrame:
     """Every trial of the exported CartPole reproduction sweeps, one frame."""
-    return _load(GRID_PREFIX, folder)
+    return _load(GRID_SWEEPS, folder)
 
 
 def load_exports(folder: Path = EXPORTS) -> Exports:
-    return Exports(grid=_load(GRID_PREFIX, folder), td3=_load(TD3_PREFIX, folder))
+    return Exports(grid=_load(GRID_SWEEPS, folder), td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder))
 
 
 def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
@@ -283,6 +288,42 @@ def td3_emulator_block(exports: Exports) -> str:
                                     "energy / inference, nJ (est.)": "{:.0f}", "ANN MACs, nJ (est.)": "{:.0f}"})
 
 
+def learning_rule(grid: pd.DataFrame, rule: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, float]]:
+    """The same plane trained with both learning rules: per rule its share solved, mean metric and median
+    episodes to solve; and the paired count of points only one rule solved, with McNemar's exact p."""
+    keys = ["alpha", "threshold", "sim_time", "encoding"]
+    done = rule[rule["status"].isin(["completed", "failed"])]
+    plane = done[keys].drop_duplicates()
+    published = grid.merge(plane, on=keys)
+    published = published[published["status"].isin(["completed", "failed"])]
+    rows = []
+    for name, t in (("published: a cut episode is terminal", published), ("bootstrap through the time limit", done)):
+        solved = t["solved"].fillna(False).astype(bool)
+        rows.append({"learning rule": name, "points": len(t), "solved": int(solved.sum()),
+                     "solved %": 100.0 * solved.mean() if len(t) else np.nan, "mean metric": t["metric"].mean(),
+                     "episodes to solve (median, solved points)": t.loc[solved, "episodes_to_solve"].median()})
+    both = published.merge(done, on=keys, suffixes=("_pub", "_boot"))
+    a = both["solved_pub"].fillna(False).astype(bool)
+    b = both["solved_boot"].fillna(False).astype(bool)
+    only_pub, only_boot = int((a & ~b).sum()), int((~a & b).sum())
+    from scipy.stats import binomtest
+
+    p = binomtest(only_pub, only_pub + only_boot).pvalue if only_pub + only_boot else 1.0
+    return pd.DataFrame(rows), {"pairs": len(both), "both": int((a & b).sum()), "only_published": only_pub,
+                                "only_bootstrap": only_boot, "mcnemar_p": float(p)}
+
+
+def learning_rule_block(exports: Exports) -> str:
+    if exports.rule.empty or exports.grid.empty:
+        return "No exported learning-rule slice yet."
+    table, paired = learning_rule(exports.grid, exports.rule)
+    text = _md(table, {"points": "{:d}", "solved": "{:d}", "solved %": "{:.2f}", "mean metric": "{:.1f}",
+                       "episodes to solve (median, solved points)": "{:.0f}"})
+    return (f"{text}\n\nPaired over the {paired['pairs']} points: solved by both {paired['both']}, only with the "
+            f"published rule {paired['only_published']}, only when bootstrapping {paired['only_bootstrap']} "
+            f"(McNemar's exact test, two-sided p = {_p(paired['mcnemar_p'])}).")
+
+
 def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
     return lambda exports: block(exports.grid)
 
@@ -290,7 +331,7 @@ def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
 BLOCKS: dict[str, Callable[[Exports], str]] = {
     "grid-progress": _on_grid(progress_block), "table1": _on_grid(table1_block), "claims": _on_grid(claims_block),
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
-    "table4": table4_block, "td3-emulator": td3_emulator_block,
+    "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
 }
 
 

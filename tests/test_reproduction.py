@@ -118,3 +118,19 @@ def test_td3_blocks_come_from_the_trials():
     t3 = reproduction.table3_block(exports)
     assert "2 seeds" in t3 and "-305.0 vs -260.0" in t3
     assert reproduction.td3_runs_block(reproduction.Exports(pd.DataFrame(), pd.DataFrame())) == reproduction.NO_TD3
+
+
+def test_learning_rule_pairs_the_same_points_of_both_rules():
+    def point(a: float, solved: bool, metric: float, to_solve: int | None) -> dict:
+        return {"alpha": a, "threshold": 0.5, "sim_time": 5, "encoding": "two-neuron", "status": "completed",
+                "solved": solved, "metric": metric, "episodes_to_solve": to_solve}
+
+    published = pd.DataFrame([point(0.1, True, 196, 400), point(0.2, True, 197, 600), point(0.3, False, 50, None),
+                              point(0.9, True, 199, 100)])  # 0.9: not in the slice, left out
+    boot = pd.DataFrame([point(0.1, True, 198, 300), point(0.2, False, 120, None), point(0.3, True, 195, 800)])
+    table, paired = reproduction.learning_rule(published, boot)
+    assert table["points"].tolist() == [3, 3] and table["solved"].tolist() == [2, 2]
+    assert table["episodes to solve (median, solved points)"].tolist() == [500.0, 550.0]
+    assert paired == {"pairs": 3, "both": 1, "only_published": 1, "only_bootstrap": 1, "mcnemar_p": 1.0}
+    exports = reproduction.Exports(published, pd.DataFrame(), boot)
+    assert "only with the published rule 1, only when bootstrapping 1" in reproduction.learning_rule_block(exports)

@@ -110,6 +110,23 @@ def test_every_shipped_spec_and_preset_validates():
                     assert p.sigma == {"ann": None, "snn-uniform": 0.0, "snn-random": 0.1}[p.variant]
 
 
+def test_the_reproduction_presets_cover_the_paper_plane_with_the_stated_rules():
+    text = (sweeps_dir() / "cartpole-grid.toml").read_text()
+    specs = {name: parse_spec(text, "cartpole-grid", name) for name in ("reproduce", "reproduce-long", "reproduce-bootstrap")}
+    plans = {name: expand(spec) for name, spec in specs.items()}
+    point = lambda p: (p.alpha, p.threshold, p.sim_time, p.encoding)  # noqa: E731
+    assert len(plans["reproduce"]) == len(plans["reproduce-long"]) == 484 and len(plans["reproduce-bootstrap"]) == 121
+    assert {p.sim_time for p in plans["reproduce"]} == {3, 5} and {p.sim_time for p in plans["reproduce-long"]} == {7, 10}
+    # the learning-rule slice is the T = 5 two-neuron plane of `reproduce`, point for point, with the other rule
+    same_plane = {point(p) for p in plans["reproduce"] if (p.sim_time, p.encoding) == (5, "two-neuron")}
+    assert {point(p) for p in plans["reproduce-bootstrap"]} == same_plane
+    for name, rule in (("reproduce", True), ("reproduce-long", True), ("reproduce-bootstrap", False)):
+        assert specs[name].agent["truncation_as_terminal"] is rule, name
+        assert specs[name].agent.get("episodes", 1000) == 1000 and specs[name].execution.emulator_episodes == 10
+    td3 = parse_spec((sweeps_dir() / "td3-pendulum.toml").read_text(), "td3-pendulum", "reproduce")
+    assert len(expand(td3)) == 15 and td3.agent["steps"] == 20_000 and td3.agent["eval_every"] == 1_000
+
+
 def test_one_copy_of_the_specs_inside_the_package():
     assert (REPO / "sweeps").is_symlink()
     assert (REPO / "sweeps").resolve() == sweeps_dir().resolve() == (REPO / "snnsweep" / "sweeps").resolve()
