@@ -27,7 +27,7 @@ train_app = typer.Typer(
 app.add_typer(train_app, name="train")  # one command per environment: cartpole (DQN), pendulum/hopper/... (TD3)
 
 
-# --- train cartpole (DQN; snnsweep.agents.dqn, snnsweep.agents.run_folder) ---
+# --- train cartpole (DQN; snnsweep.agents.dqn, snnsweep.agents.dqn_run) ---
 @train_app.command("cartpole")
 def train_cartpole(
     alpha: float = typer.Option(0.5, help=option_help("alpha", "published notebook: 0.5")),
@@ -51,31 +51,11 @@ def train_cartpole(
     """DQN on CartPole: one membrane configuration, its seeds trained together as one population."""
     from pathlib import Path
 
-    from rich.console import Console
+    from snnsweep.agents.dqn_run import run_training
 
-    from snnsweep.agents import run_folder
-    from snnsweep.agents.dqn import DQNMember, DQNSettings, train_population
-    from snnsweep.snn import Membrane
-
-    folder = run_folder.check_run_dir(Path(out) if out else run_folder.default_run_dir())
-    seed_values = run_folder.parse_seeds(seeds, seed_list)
-    try:
-        settings = DQNSettings(env_id=env_id, episodes=episodes, network=network, sim_time=sim_time,
-                               encoding=encoding, timing=timing, matmul_dtype="bfloat16" if bf16 else "float32",
-                               compile="auto" if compile_ is None else compile_)
-        settings.validate()
-        membrane = Membrane(alpha, beta, threshold, run_folder.resolve_sigma(sigma, randomised))
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
-    members = [DQNMember(membrane if network == "snn" else None, s) for s in seed_values]
-    console = Console()
-    label = f"{network} {env_id}" + (f" a={alpha} b={beta} th={threshold} T={sim_time}" if network == "snn" else "")
-    with run_folder.training_progress(f"{label}, {len(members)} seeds (episodes)", console) as progress:
-        results = train_population(settings, members, progress=progress)
-    info = [{"seed": m.seed, "membrane": None if m.membrane is None else vars(m.membrane)} for m in members]
-    run_folder.write_run(folder, "train cartpole", settings, info, results)
-    console.print(run_folder.summary_table(label, [f"seed {s}" for s in seed_values], results))
-    console.print(f"run folder: {folder}")
+    run_training(alpha=alpha, beta=beta, threshold=threshold, sim_time=sim_time, encoding=encoding, sigma=sigma,
+                 randomised=randomised, timing=timing, seeds=seeds, seed_list=seed_list, episodes=episodes,
+                 network=network, env_id=env_id, bf16=bf16, compile_=compile_, out=Path(out) if out else None)
 
 
 # --- train pendulum | hopper | halfcheetah | ant (TD3; snnsweep.agents.td3, snnsweep.agents.td3_run) ---

@@ -18,7 +18,7 @@ import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -27,6 +27,9 @@ from rich.table import Table
 from snnsweep.agents.common import MemberResult
 from snnsweep.errors import UserError
 from snnsweep.params import PARAMETERS
+
+if TYPE_CHECKING:
+    from snnsweep.snn import Membrane
 
 
 def default_run_dir(root: str | Path = "runs") -> Path:
@@ -147,3 +150,13 @@ def resolve_sigma(sigma: float, randomised: bool) -> float:
         raise UserError(f"--randomised means --sigma {RANDOMISED_SIGMA}; got --sigma {sigma} as well")
     PARAMETERS["sigma"].require(sigma, "--sigma", UserError)  # --sigma must be >= 0
     return RANDOMISED_SIGMA if randomised else sigma
+
+
+def matmul_dtype(bf16: bool) -> str:
+    """--bf16 as the settings' matmul_dtype."""
+    return "bfloat16" if bf16 else "float32"
+
+
+def membrane_info(membrane: Membrane | None) -> dict[str, float] | None:
+    """A member's membrane as results.json records it (None for an ANN member)."""
+    return None if membrane is None else dataclasses.asdict(membrane)

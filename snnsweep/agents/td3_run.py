@@ -6,14 +6,21 @@ results.json) through `snnsweep.agents.run_folder`.
 """
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 
 import torch
 from rich.console import Console
 
-from snnsweep.agents.run_folder import check_run_dir, default_run_dir, summary_table, training_progress, write_run
+from snnsweep.agents.run_folder import (
+    check_run_dir,
+    default_run_dir,
+    matmul_dtype,
+    membrane_info,
+    summary_table,
+    training_progress,
+    write_run,
+)
 from snnsweep.agents.td3 import (
     VARIANTS,
     TD3Member,
@@ -85,7 +92,7 @@ def run_training(
     require("--eval-every", eval_every, AGENT["td3"]["eval_every"], error=UserError)  # >= 0 (0: none)
     settings = TD3Settings(env=env, steps=steps, timing=timing, sim_time=sim_time, replay_size=replay_size,
                            eval_every=eval_every, final_eval_episodes=final_eval_episodes,
-                           matmul_dtype="bfloat16" if bf16 else "float32")
+                           matmul_dtype=matmul_dtype(bf16))
     members = build_members(settings.env, parse_variants(variants), seeds, alpha, beta, threshold)
     check_replay_memory(settings, len(members))
     out = check_run_dir(out or default_run_dir())
@@ -98,8 +105,7 @@ def run_training(
     labels = [f"{m.variant} seed {m.seed}" for m in members]
     console.print(summary_table(f"TD3 {settings.env} (metric: mean return over {settings.final_eval_episodes} "
                                 f"evaluation episodes)", labels, results))
-    info = [{"variant": m.variant, "seed": m.seed,
-             "membrane": None if m.membrane is None else dataclasses.asdict(m.membrane)} for m in members]
+    info = [{"variant": m.variant, "seed": m.seed, "membrane": membrane_info(m.membrane)} for m in members]
     write_run(out, command, settings, info, results)
     console.print(f"run written to {out}")
     return out
