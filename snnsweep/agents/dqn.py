@@ -349,10 +349,12 @@ class DQNPopulation:
             self.done_episodes += self.settings.episodes - len(self.returns[m])
         best = self.best[m]
         self.results[m] = _result(
-            self.settings, self.members[m], len(self.members), self.returns[m], error, self.env.reward_threshold,
-            None if error else self.work.member_state(pos), None if error or best is None else best,
-            self.spike_totals[m], self.step_count, int(self.updates[m]), float(self.epsilon[m]),
-            time.perf_counter() - self.start, compiled=self.work.compiled, compile_s=self.work.compile_s,
+            self.settings, self.members[m], population=len(self.members), returns=self.returns[m], error=error,
+            reward_threshold=self.env.reward_threshold,
+            state=None if error else self.work.member_state(pos), best=None if error or best is None else best,
+            spikes=self.spike_totals[m], env_steps=self.step_count, updates=int(self.updates[m]),
+            epsilon=float(self.epsilon[m]), wall_time=time.perf_counter() - self.start,
+            compiled=self.work.compiled, compile_s=self.work.compile_s,
         )
 
 
@@ -376,6 +378,7 @@ def train_population(
 def _result(
     s: DQNSettings,
     member: DQNMember,
+    *,
     population: int,
     returns: list[float],
     error: str | None,
@@ -387,10 +390,11 @@ def _result(
     updates: int,
     epsilon: float,
     wall_time: float,
-    *,
     compiled: bool,
     compile_s: float | None,
 ) -> MemberResult:
+    """Member `member`'s MemberResult: `state` its final weights (None if it failed), `best` (average, episode,
+    state) of its best 100-episode window, `spikes` its hidden layers' spike totals over `env_steps` steps."""
     metric, solved, to_solve = paper_metrics(returns, reward_threshold)
     rates: list[float] = []
     if s.network == "snn":
