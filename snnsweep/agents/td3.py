@@ -29,8 +29,9 @@ from torch import nn
 
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import MemberResult, member_state, paper_metrics, state_dict_bytes
+from snnsweep.agents.memory import check_replay_memory  # /proc/meminfo: plumbing beside the algorithm
 from snnsweep.agents.raster import encode as raster_npz  # the raster.npz format lives in agents/raster.py
-from snnsweep.agents.replay import PopulationReplay, replay_bytes
+from snnsweep.agents.replay import PopulationReplay
 from snnsweep.agents.settings import TD3Settings  # noqa: F401  (re-exported)
 from snnsweep.envs.gym_population import GymPopulation, ObsNormaliser, resolve_env_id
 from snnsweep.errors import UserError
@@ -76,37 +77,6 @@ def default_membrane(env_id: str, variant: str) -> Membrane | None:
 def stream_seed(seed: int, stream: int) -> int:
     """A seed for one of a member's independent streams (weights, replay, noise, ...)."""
     return int(np.random.SeedSequence([int(seed), stream]).generate_state(1)[0])
-
-
-def available_memory_bytes() -> int:
-    """MemAvailable from /proc/meminfo (Linux); a large number where it cannot be read."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 1 << 62
-
-
-def check_replay_memory(settings: TD3Settings, num_members: int, obs_dim: int | None = None, act_dim: int | None = None) -> int:
-    """Replay capacity per member; UserError (naming --replay-size) when the buffers would not fit in memory."""
-    if obs_dim is None or act_dim is None:
-        import gymnasium as gym
-
-        env = gym.make(settings.env)
-        obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
-        env.close()
-    capacity = min(settings.replay_size, settings.steps)
-    need = replay_bytes(num_members, capacity, obs_dim, act_dim)
-    limit = int(available_memory_bytes() * settings.memory_fraction)
-    if need > limit:
-        raise UserError(
-            f"replay buffers need {need / 2**30:.1f} GiB ({num_members} members x {capacity:,} transitions) but only "
-            f"{limit / 2**30:.1f} GiB is available; lower --replay-size (or train fewer members at once)"
-        )
-    return capacity
 
 
 # ---------------------------------------------------------------------------------------------

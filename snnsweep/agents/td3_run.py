@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 from rich.console import Console
 
+from snnsweep.agents.memory import check_replay_memory
 from snnsweep.agents.run_folder import (
     check_run_dir,
     default_run_dir,
@@ -25,7 +26,6 @@ from snnsweep.agents.td3 import (
     VARIANTS,
     TD3Member,
     TD3Settings,
-    check_replay_memory,
     default_membrane,
     train_population,
 )
