@@ -484,44 +484,46 @@ def train_population(
         final = pop.evaluate(s.final_eval_episodes, raster=True)
         wall = time.perf_counter() - start
         threshold = pop.env.envs[0].spec.reward_threshold if pop.env.envs[0].spec else None
-        results = []
-        for p, m in enumerate(members):
-            returns = pop.episode_returns[p]
-            train_metric, _, to_solve = paper_metrics(returns, threshold)
-            if not pop.active[p]:
-                results.append(MemberResult(status="failed", error=pop.errors[p], episode_returns=returns,
-                                            wall_time_s=wall, env_steps=pop.env_steps))
-                continue
-            ev = final["returns"][p]
-            mean = float(ev.mean())
-            rates = final["firing_rates"][p]
-            artifacts = {}
-            if p in final["rasters"]:
-                artifacts["raster.npz"] = raster_npz(final["rasters"][p], s.sim_time)
-            membrane = pop.membranes[p]
-            results.append(MemberResult(
-                status="completed",
-                episode_returns=returns,
-                metric=mean,
-                solved=bool(threshold is not None and mean >= threshold),
-                episodes_to_solve=to_solve,
-                firing_rates=[] if m.variant == "ann" else [float(r) for r in rates],
-                wall_time_s=wall,
-                env_steps=pop.env_steps,
-                extra={
-                    "variant": m.variant,
-                    "env": s.env,
-                    "membrane": None if membrane is None else [membrane.alpha, membrane.beta, membrane.threshold, membrane.sigma],
-                    "eval_curve": pop.eval_curve[p],
-                    "final_eval_mean": mean,
-                    "final_eval_std": float(ev.std()),
-                    "final_eval_returns": [float(r) for r in ev],
-                    "train_metric": train_metric,
-                    "critic_updates": pop.critic_updates,
-                },
-                checkpoint=state_dict_bytes(pop.actor_checkpoint(p)),
-                artifacts=artifacts,
-            ))
-        return results
+        return [_result(pop, p, final, reward_threshold=threshold, wall_time=wall) for p in range(len(members))]
     finally:
         pop.close()
+
+
+def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float | None, wall_time: float) -> MemberResult:
+    """Member p's MemberResult after training; `final` is the final evaluation (`TD3Population.evaluate`, rasters on)."""
+    s, m = pop.settings, pop.members[p]
+    returns = pop.episode_returns[p]
+    train_metric, _, to_solve = paper_metrics(returns, reward_threshold)
+    if not pop.active[p]:
+        return MemberResult(status="failed", error=pop.errors[p], episode_returns=returns,
+                            wall_time_s=wall_time, env_steps=pop.env_steps)
+    ev = final["returns"][p]
+    mean = float(ev.mean())
+    rates = final["firing_rates"][p]
+    artifacts = {}
+    if p in final["rasters"]:
+        artifacts["raster.npz"] = raster_npz(final["rasters"][p], s.sim_time)
+    membrane = pop.membranes[p]
+    return MemberResult(
+        status="completed",
+        episode_returns=returns,
+        metric=mean,
+        solved=bool(reward_threshold is not None and mean >= reward_threshold),
+        episodes_to_solve=to_solve,
+        firing_rates=[] if m.variant == "ann" else [float(r) for r in rates],
+        wall_time_s=wall_time,
+        env_steps=pop.env_steps,
+        extra={
+            "variant": m.variant,
+            "env": s.env,
+            "membrane": None if membrane is None else [membrane.alpha, membrane.beta, membrane.threshold, membrane.sigma],
+            "eval_curve": pop.eval_curve[p],
+            "final_eval_mean": mean,
+            "final_eval_std": float(ev.std()),
+            "final_eval_returns": [float(r) for r in ev],
+            "train_metric": train_metric,
+            "critic_updates": pop.critic_updates,
+        },
+        checkpoint=state_dict_bytes(pop.actor_checkpoint(p)),
+        artifacts=artifacts,
+    )
