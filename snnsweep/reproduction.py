@@ -279,11 +279,14 @@ def td3_emulator_block(exports: Exports) -> str:
     for variant, g in scored.groupby("variant", sort=False):
         e = pd.DataFrame(list(g["emulator"]))
         rows.append({"variant": variant, "models": len(g), "float return": e["float_return_mean"].mean(),
+                     "float return, chip timing": e["float_same_timing_return_mean"].mean(),
                      "emulated return": e["emulated_return_mean"].mean(),
                      "retention (mean)": g["emulator_retention"].mean(), "retention (min)": g["emulator_retention"].min(),
+                     "retention vs float in chip timing": e["retention_same_timing"].mean(),
                      "energy / inference, nJ (est.)": e["energy_total_nj"].mean(),
                      "ANN MACs, nJ (est.)": e["energy_ann_nj"].mean()})
     return _md(pd.DataFrame(rows), {"models": "{:d}", "float return": "{:.1f}", "emulated return": "{:.1f}",
+                                    "float return, chip timing": "{:.1f}", "retention vs float in chip timing": "{:.3f}",
                                     "retention (mean)": "{:.3f}", "retention (min)": "{:.3f}",
                                     "energy / inference, nJ (est.)": "{:.0f}", "ANN MACs, nJ (est.)": "{:.0f}"})
 
