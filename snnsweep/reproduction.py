@@ -312,8 +312,11 @@ def learning_rule(grid: pd.DataFrame, rule: pd.DataFrame) -> tuple[pd.DataFrame,
     from scipy.stats import binomtest
 
     p = binomtest(only_pub, only_pub + only_boot).pvalue if only_pub + only_boot else 1.0
+    faster = (both["episodes_to_solve_pub"] - both["episodes_to_solve_boot"])[a & b]
     return pd.DataFrame(rows), {"pairs": len(both), "both": int((a & b).sum()), "only_published": only_pub,
-                                "only_bootstrap": only_boot, "mcnemar_p": float(p)}
+                                "only_bootstrap": only_boot, "mcnemar_p": float(p),
+                                "both_faster_median": float(faster.median()) if len(faster) else float("nan"),
+                                "both_faster_count": int((faster > 0).sum())}
 
 
 def learning_rule_block(exports: Exports) -> str:
@@ -324,7 +327,9 @@ def learning_rule_block(exports: Exports) -> str:
                        "episodes to solve (median, solved points)": "{:.0f}"})
     return (f"{text}\n\nPaired over the {paired['pairs']} points: solved by both {paired['both']}, only with the "
             f"published rule {paired['only_published']}, only when bootstrapping {paired['only_bootstrap']} "
-            f"(McNemar's exact test, two-sided p = {_p(paired['mcnemar_p'])}).")
+            f"(McNemar's exact test, two-sided p = {_p(paired['mcnemar_p'])}). Of the {paired['both']} points both "
+            f"solved, bootstrapping solved {paired['both_faster_count']} sooner; median gain "
+            f"{paired['both_faster_median']:.0f} episodes.")
 
 
 def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:

@@ -131,6 +131,7 @@ def test_learning_rule_pairs_the_same_points_of_both_rules():
     table, paired = reproduction.learning_rule(published, boot)
     assert table["points"].tolist() == [3, 3] and table["solved"].tolist() == [2, 2]
     assert table["episodes to solve (median, solved points)"].tolist() == [500.0, 550.0]
-    assert paired == {"pairs": 3, "both": 1, "only_published": 1, "only_bootstrap": 1, "mcnemar_p": 1.0}
+    assert paired == {"pairs": 3, "both": 1, "only_published": 1, "only_bootstrap": 1, "mcnemar_p": 1.0,
+                      "both_faster_median": 100.0, "both_faster_count": 1}  # point 0.1: 400 -> 300 episodes
     exports = reproduction.Exports(published, pd.DataFrame(), boot)
     assert "only with the published rule 1, only when bootstrapping 1" in reproduction.learning_rule_block(exports)
