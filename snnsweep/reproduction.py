@@ -114,30 +114,34 @@ def progress_block(trials: pd.DataFrame) -> str:
     return _md(frame, {"trials": "{:d}", "completed": "{:d}", "failed": "{:d}", "env-steps per trial (median)": "{:,.0f}"})
 
 
-def emulator_block(trials: pd.DataFrame) -> str:
-    summary = emulator_summary(trials) if not trials.empty else pd.DataFrame()
+EMULATOR_COLUMNS = {"scored": "models", "float_return": "float return",
+                    "float_same_timing_return_mean": "float return, chip timing", "emulated_return": "emulated return",
+                    "retention_mean": "retention (mean)", "retention_min": "retention (min)",
+                    "retention_same_timing": "retention vs float in chip timing",
+                    "energy_nj_est": "energy / inference, nJ (est.)", "ann_energy_nj_est": "ANN MACs, nJ (est.)"}
+
+
+def emulator_table(trials: pd.DataFrame, keys: dict[str, str], energy: str) -> str | None:
+    """The emulator's scores per `keys` (column -> its header), beside the float model run in the chip's timing
+    too: what the timing alone costs, apart from the integers. None without scores."""
+    summary = emulator_summary(trials, tuple(keys)) if not trials.empty else pd.DataFrame()
     if summary.empty:
-        return "No emulator scores in the exports yet."
-    # the float model run in the chip's timing too: what the timing alone costs, apart from the integers
+        return None
     scored = trials[trials["emulator"].notna()]
     same = pd.DataFrame([{k: (e or {}).get(k) for k in ("float_same_timing_return_mean", "retention_same_timing")}
                          for e in scored["emulator"]], index=scored.index)
-    same = pd.concat([scored[["timing", "sim_time", "encoding"]], same], axis=1).groupby(
-        ["timing", "sim_time", "encoding"], dropna=False).mean().reset_index()
-    summary = summary.merge(same, on=["timing", "sim_time", "encoding"], how="left")
-    summary = summary[["timing", "sim_time", "encoding", "scored", "float_return", "float_same_timing_return_mean",
-                       "emulated_return", "retention_mean", "retention_min", "retention_same_timing",
-                       "energy_nj_est", "ann_energy_nj_est"]]
-    summary = summary.rename(columns={"timing": "trained in", "sim_time": "T", "scored": "models", "float_return": "float return",
-                                      "float_same_timing_return_mean": "float return, chip timing",
-                                      "retention_same_timing": "retention vs float in chip timing",
-                                      "emulated_return": "emulated return", "retention_mean": "retention (mean)",
-                                      "retention_min": "retention (min)", "energy_nj_est": "energy / inference, nJ (est.)",
-                                      "ann_energy_nj_est": "ANN MACs, nJ (est.)"})
+    same = pd.concat([scored[list(keys)], same], axis=1).groupby(list(keys), dropna=False).mean().reset_index()
+    summary = summary.merge(same, on=list(keys), how="left")[[*keys, *EMULATOR_COLUMNS]]
+    summary = summary.rename(columns={**keys, **EMULATOR_COLUMNS})
     return _md(summary, {"models": "{:d}", "float return": "{:.1f}", "emulated return": "{:.1f}",
                          "float return, chip timing": "{:.1f}", "retention vs float in chip timing": "{:.3f}",
                          "retention (mean)": "{:.3f}", "retention (min)": "{:.3f}",
-                         "energy / inference, nJ (est.)": "{:.2f}", "ANN MACs, nJ (est.)": "{:.2f}"})
+                         "energy / inference, nJ (est.)": energy, "ANN MACs, nJ (est.)": energy})
+
+
+def emulator_block(trials: pd.DataFrame) -> str:
+    keys = {"timing": "trained in", "sim_time": "T", "encoding": "encoding"}
+    return emulator_table(trials, keys, "{:.2f}") or "No emulator scores in the exports yet."
 
 
 def _share(t1: pd.DataFrame, sim_time: int, encoding: str) -> float | None:
@@ -272,23 +276,8 @@ def table4_block(exports: Exports) -> str:
 
 def td3_emulator_block(exports: Exports) -> str:
     """The emulator's score of every spiking actor, per variant."""
-    scored = exports.td3[exports.td3["emulator"].notna()] if not exports.td3.empty else pd.DataFrame()
-    if scored.empty:
-        return "No emulator scores in the TD3 exports yet."
-    rows = []
-    for variant, g in scored.groupby("variant", sort=False):
-        e = pd.DataFrame(list(g["emulator"]))
-        rows.append({"variant": variant, "models": len(g), "float return": e["float_return_mean"].mean(),
-                     "float return, chip timing": e["float_same_timing_return_mean"].mean(),
-                     "emulated return": e["emulated_return_mean"].mean(),
-                     "retention (mean)": g["emulator_retention"].mean(), "retention (min)": g["emulator_retention"].min(),
-                     "retention vs float in chip timing": e["retention_same_timing"].mean(),
-                     "energy / inference, nJ (est.)": e["energy_total_nj"].mean(),
-                     "ANN MACs, nJ (est.)": e["energy_ann_nj"].mean()})
-    return _md(pd.DataFrame(rows), {"models": "{:d}", "float return": "{:.1f}", "emulated return": "{:.1f}",
-                                    "float return, chip timing": "{:.1f}", "retention vs float in chip timing": "{:.3f}",
-                                    "retention (mean)": "{:.3f}", "retention (min)": "{:.3f}",
-                                    "energy / inference, nJ (est.)": "{:.0f}", "ANN MACs, nJ (est.)": "{:.0f}"})
+    return (emulator_table(exports.td3, {"variant": "variant"}, "{:.0f}")
+            or "No emulator scores in the TD3 exports yet.")
 
 
 def learning_rule(grid: pd.DataFrame, rule: pd.DataFrame) -> tuple[pd.DataFrame, dict[str, float]]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import sqlite3
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -141,8 +141,12 @@ def variant_summary(trials: pd.DataFrame) -> pd.DataFrame:
     }).reset_index()
 
 
-def emulator_summary(trials: pd.DataFrame) -> pd.DataFrame:
-    """Emulator scores per timing x simulation time x encoding: float vs emulated return, retention, energy.
+EMULATOR_KEYS = ("timing", "sim_time", "encoding")  # a grid's shapes
+
+
+def emulator_summary(trials: pd.DataFrame, keys: Sequence[str] = EMULATOR_KEYS) -> pd.DataFrame:
+    """Emulator scores per `keys` (default timing x simulation time x encoding): float vs emulated return,
+    retention, energy.
 
     Energy figures are estimates from the per-operation table in snnsweep/emulator/energy.py.
     """
@@ -151,8 +155,8 @@ def emulator_summary(trials: pd.DataFrame) -> pd.DataFrame:
         return pd.DataFrame()
     fields = ("float_return_mean", "emulated_return_mean", "energy_total_nj", "energy_ann_nj")
     scores = pd.DataFrame([{f: (e or {}).get(f) for f in fields} for e in scored["emulator"]], index=scored.index)
-    frame = pd.concat([scored[["timing", "sim_time", "encoding", "emulator_retention"]], scores], axis=1)
-    g = frame.groupby(["timing", "sim_time", "encoding"], dropna=False)
+    frame = pd.concat([scored[[*keys, "emulator_retention"]], scores], axis=1)
+    g = frame.groupby(list(keys), dropna=False)
     return pd.DataFrame({
         "scored": g.size(),
         "float_return": g["float_return_mean"].mean(),
