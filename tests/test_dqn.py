@@ -179,3 +179,12 @@ def test_cli_writes_a_run_folder_and_rejects_bad_options(tmp_path):
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1  # one clear line
         assert bad.stderr.startswith("error: ") and message in bad.stderr
         assert not bad_dir.exists()  # nothing half-written
+
+
+def test_chip_timing_at_t3_trains_although_the_first_layer_gets_no_gradient():
+    """In the chip's timing (one step of delay per layer) T = 3 cannot carry the input to the readout within the
+    window, so the first layer's weights get no gradient at all: the population still trains (that weight stays
+    where it started), as `make demo`'s quick preset needs."""
+    settings = dataclasses.replace(SHORT, sim_time=3, timing="chip")
+    (result,) = train_population(settings, [A])
+    assert result.error is None and len(result.episode_returns) == SHORT.episodes

@@ -211,7 +211,8 @@ class WorkingSet:
             chunk_losses = self.loss_fn(self.net, {**leaves, **buffers}, {**target, **buffers}, part, s.gamma, s.encoding)
             (chunk_losses * weight).sum().backward()
             for n, leaf in leaves.items():
-                grads[n].index_add_(0, rows, leaf.grad)
+                if leaf.grad is not None:  # None: the loss does not reach it (T = 3 in the chip's timing): zero
+                    grads[n].index_add_(0, rows, leaf.grad)
             losses.index_add_(0, rows, chunk_losses.detach() * weight)
         for n, p in self.params.items():
             p.grad = grads[n]
