@@ -130,3 +130,46 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
     finally:
         dash.terminate()
         dash.wait(timeout=30)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_second_ctrl_c_while_ray_stops_still_settles_the_study_and_says_how_to_resume(tmp_path: Path) -> None:
+    """Ctrl-C once a trial has finished, again 0.5 s later: Ray takes seconds to stop, so the second press
+    lands while it stops (the first can too, when Tune has just returned). It used to escape the search's
+    bookkeeping: exit 130 with no resume hint, trials left RUNNING, the sweep released as failed."""
+    from snnsweep.results.schema import Sweep
+
+    db = tmp_path / "results.db"
+    url = f"sqlite:///{db}"
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "COLUMNS": "200"}
+    proc = subprocess.Popen(_cli("optuna", "pendulum", "--preset", "smoke", "--db", str(db), "--storage",
+                                 str(tmp_path / "storage"), "--dashboards", str(tmp_path / "d")),
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.3)
+            try:
+                if _finished(_study(url)):
+                    break
+            except Exception:  # the study or the file does not exist yet
+                continue
+        assert proc.poll() is None, f"the search ended before it could be interrupted:\n{proc.communicate()[1][-2000:]}"
+        proc.send_signal(signal.SIGINT)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "Traceback" not in err, err[-3000:]
+    assert f"resume with: snnsweep resume {STUDY}" in err, err[-3000:]
+    study = _study(url)
+    assert 1 <= len(_finished(study)) < 5
+    assert not [t.number for t in study.get_trials() if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    engine = create_engine(url)
+    with Session(engine) as s:
+        assert s.scalars(select(Sweep.status).where(Sweep.name == STUDY)).one() == "interrupted"
+        assert not s.scalars(select(Trial.id).where(Trial.status.in_(("pending", "running")))).all()
+    engine.dispose()

@@ -46,7 +46,7 @@ from snnsweep.optuna.spec import OptunaSpec, Param
 from snnsweep.results import store
 from snnsweep.results.store import TrialEnd
 from snnsweep.sweep.algorithms import get_algorithm
-from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
+from snnsweep.sweep.core import Interrupted, claimed, ctrl_c_deferred, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.grid import TrialPlan
 from snnsweep.sweep.populations import Population, settings_for
 
@@ -644,13 +644,30 @@ def _tune(spec: OptunaSpec, storage: Any, study: Any, name: str, remaining: int,
     finally:
         if recorder.reporter is not None:
             recorder.reporter.stop()
-        ray_session.shutdown()
-        shutil.rmtree(tune_dir, ignore_errors=True)
-    unfinished = fail_unfinished(study)
-    reconcile_rows(recorder.engine, recorder.sweep_id, study, unfinished)
+        unfinished = _stop(ray_session, tune_dir, study, recorder)
     done = sum(finished_count(study))
-    if unfinished or done < spec.trials:
+    if unfinished is None or unfinished or done < spec.trials:
         raise SearchInterrupted(name, done, spec.trials)
+
+
+def _stop(ray_session: Any, tune_dir: str, study: Any, recorder: Recorder) -> list[int] | None:
+    """Stop Ray, then fail what did not finish (the study's trials and our rows); the numbers failed.
+
+    A Ctrl-C in here (Ray takes seconds to stop; it may be the user's second press, or the first landing
+    just as Tune returned) waits for the end and means interrupted, so the resume hint is always said.
+    A third press stops at once: None, and the next run settles the study before it trains."""
+    unfinished = None
+    try:
+        with ctrl_c_deferred("stopping once Ray has stopped and the study is settled"):
+            try:
+                ray_session.shutdown()
+            finally:
+                shutil.rmtree(tune_dir, ignore_errors=True)
+            unfinished = fail_unfinished(study)
+            reconcile_rows(recorder.engine, recorder.sweep_id, study, unfinished)
+    except KeyboardInterrupt:
+        recorder.interrupted.set()
+    return unfinished
 
 
 class InterruptGuard:

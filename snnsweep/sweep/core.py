@@ -5,7 +5,7 @@
 - the names and the record: `default_sweep_name()`, `trial_row()` (a trial's row before it trains), `trial_records()` (a population's
   worker outcomes, or the exception it died of, as store.TrialRecord);
 - interrupts: `Interrupted` (the base of SweepInterrupted and SearchInterrupted), EXIT_INTERRUPTED,
-  `sigterm_as_interrupt()`, `report_interrupted()` (what was kept, and the resume command);
+  `sigterm_as_interrupt()`, `ctrl_c_deferred()` (sections a Ctrl-C must not cut), `report_interrupted()` (what was kept, and the resume command);
 - the commands' plumbing: `preflight()` (checks before the database is opened), `resume_hint()`,
   `show_dashboards()`.
 
@@ -18,6 +18,7 @@ import contextlib
 import shlex
 import signal
 import sys
+import threading
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -137,6 +138,40 @@ def sigterm_as_interrupt() -> None:
 
     if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
         signal.signal(signal.SIGTERM, handler)
+
+
+FORCE_PRESSES = 3  # Ctrl-C presses inside a deferred section that interrupt it at once
+
+
+@contextlib.contextmanager
+def ctrl_c_deferred(stopping: str) -> Iterator[None]:
+    """Ctrl-C inside the section is raised when the section ends; the third press raises at once.
+
+    For what must not be cut half-way: ray.init / ray.shutdown (interrupted there, Ray's core worker can
+    abort the driver in C++, "terminate called without an active exception", exit -6, no resume hint;
+    1 in 16 double Ctrl-C runs of tests/test_reliability_signals.py), and a search settling its study.
+    `stopping` says what the driver finishes first. A section inside another one leaves the outer in charge.
+    """
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield  # not ours to change (a thread, an outer section, or SIGINT ignored or handled by the caller)
+        return
+    pressed = []
+
+    def note(signum: int, frame: Any) -> None:  # noqa: ARG001
+        pressed.append(signum)
+        if len(pressed) >= FORCE_PRESSES:
+            raise KeyboardInterrupt
+        if len(pressed) == 1:
+            print(f"interrupt: {stopping} (Ctrl-C {FORCE_PRESSES - 1} more times to stop at once)", file=sys.stderr)
+
+    signal.signal(signal.SIGINT, note)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if pressed:
+        raise KeyboardInterrupt
 
 
 def resume_hint(name: str, db: str | None, storage: Path) -> str:

@@ -12,7 +12,6 @@ training is not retried (it would fail the same way) and fails the population's 
 """
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
 import signal
@@ -22,11 +21,12 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any, Protocol
 
 from snnsweep.errors import UserError, echo
 from snnsweep.sweep import reaper
+from snnsweep.sweep.core import ctrl_c_deferred
 from snnsweep.sweep.populations import Population
 from snnsweep.sweep.worker import WorkerOutcome, run_population
 
@@ -208,35 +208,7 @@ def check_device(device: str | None, local: bool) -> None:
             raise UserError(f"--device {echo(device)}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
 
 
-FORCE_PRESSES = 3  # Ctrl-C presses during Ray's start or stop that interrupt it at once
-
-
-@contextlib.contextmanager
-def _ctrl_c_deferred() -> Iterator[None]:
-    """Ctrl-C during ray.init or ray.shutdown, raised when it returns. Interrupted half-way, Ray's core worker
-    can abort the driver in C++ ("terminate called without an active exception", exit -6, no resume hint;
-    1 in 16 double Ctrl-C runs of tests/test_reliability_signals.py). The third press interrupts at once."""
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield  # not ours to change (a thread, or SIGINT ignored or handled by the caller)
-        return
-    pressed = []
-
-    def note(signum: int, frame: Any) -> None:  # noqa: ARG001
-        pressed.append(signum)
-        if len(pressed) >= FORCE_PRESSES:
-            raise KeyboardInterrupt
-        if len(pressed) == 1:
-            print(f"interrupt: stopping once Ray has started or stopped (Ctrl-C {FORCE_PRESSES - 1} more times "
-                  "to stop it at once)", file=sys.stderr)
-
-    signal.signal(signal.SIGINT, note)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    if pressed:
-        raise KeyboardInterrupt
+UNTIL_RAY_SETTLES = "stopping once Ray has started or stopped"  # what a Ctrl-C during ray.init/shutdown waits for
 
 
 def _memory_bytes() -> int:
@@ -274,7 +246,7 @@ class RayExecutor:
             os.environ.setdefault(WORKER_NICENESS_ENV, "0")
             self.watchdog = reaper.start(session_dir=self.temp_dir)  # Ray's processes die with the driver, even a SIGKILLed one
             try:
-                with _ctrl_c_deferred():
+                with ctrl_c_deferred(UNTIL_RAY_SETTLES):
                     ray.init(
                         num_cpus=workers, _memory=memory, object_store_memory=OBJECT_STORE_BYTES,
                         _temp_dir=self.temp_dir, _node_ip_address="127.0.0.1", include_dashboard=False,
@@ -289,7 +261,7 @@ class RayExecutor:
         else:
             address = check_address(address)  # bounded: ray.init alone waits for ever on an address that never answers
             try:
-                with _ctrl_c_deferred():
+                with ctrl_c_deferred(UNTIL_RAY_SETTLES):
                     ray.init(address=address, log_to_driver=False, configure_logging=False)
             except (ConnectionError, RuntimeError, ValueError) as exc:
                 raise UserError(f"cannot join the Ray cluster at {address}: {str(exc).splitlines()[0]}") from None
@@ -354,7 +326,7 @@ class RayExecutor:
 
     def shutdown(self) -> None:
         try:
-            with _ctrl_c_deferred():
+            with ctrl_c_deferred(UNTIL_RAY_SETTLES):
                 self.ray.shutdown()
         finally:
             if self.watchdog is not None:
