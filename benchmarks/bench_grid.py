@@ -12,10 +12,13 @@ The projection: every paper population is 121 members; its time is its compile t
 16 populations are scheduled longest first on the machine's cores, as the driver does. Env-steps
 per member at 1,000 episodes come from a finished full-size run when one is given (`--paper-steps`: an export such as
 docs/reproduction/cartpole-grid-reproduce.csv.gz, or a CSV with sim_time, encoding, env_steps), else
-from the default below; simulation times without data are interpolated linearly.
+by default from the reproduction's exports in docs/reproduction/, else from the
+constant below; simulation times without data are interpolated linearly.
 
     .venv/bin/python benchmarks/bench_grid.py                       # plane 11 x 11, 30 episodes
     .venv/bin/python benchmarks/bench_grid.py --plane 4 --episodes 20 --json out.json
+    .venv/bin/python benchmarks/bench_grid.py --paper-steps docs/reproduction/cartpole-grid-reproduce.csv.gz \
+        docs/reproduction/cartpole-grid-reproduce-long.csv.gz   # both halves of the full-size run
 """
 from __future__ import annotations
 
@@ -40,6 +43,8 @@ PAPER_MEMBERS = 121
 # env-steps per member over 1,000 episodes when no finished run is given: the middle of the 65-118k
 # per trial measured on full-size T = 3 and T = 10 slices of the paper grid (published learning rule)
 DEFAULT_PAPER_STEPS = 90_000
+# the reproduction's full-size grid with the published learning rule, in two halves (docs/REPRODUCTION.md)
+FULL_SIZE_RUNS = [REPO / "docs" / "reproduction" / f"cartpole-grid-{half}.csv.gz" for half in ("reproduce", "reproduce-long")]
 
 
 def spec_text(plane: int, episodes: int, compile_mode: str) -> str:
@@ -107,19 +112,13 @@ class CpuSampler:
         self._thread.join()
 
 
-def paper_steps(path: str | None) -> tuple[dict[tuple[int, str], float], str]:
-    """Mean env-steps per member at 1,000 episodes per (T, encoding), and where the numbers come from."""
-    if not path:
-        return {(t, e): DEFAULT_PAPER_STEPS for t in TIMES for e in ENCODINGS}, f"default {DEFAULT_PAPER_STEPS:,}"
-    if path.endswith(".csv.gz"):  # a `snnsweep export` of a finished full-size run
-        from snnsweep.results.export import load_export
+def population_emulator_s(scores: pd.Series) -> list[float]:
+    """Each trial's population's emulator scoring time (every scored member carries its population's wall)."""
+    return [float(e["emulator_wall_s"]) if isinstance(e, dict) and "emulator_wall_s" in e else np.nan for e in scores]
 
-        df = load_export(path)
-        df = df[df["status"] == "completed"]
-    else:
-        df = pd.read_csv(path)
-    df = df[df["env_steps"].notna()]
-    means = df.groupby(["sim_time", "encoding"])["env_steps"].mean()
+
+def interpolated(means: pd.Series, path: str) -> dict[tuple[int, str], float]:
+    """Per (T, encoding) means measured at some simulation times, interpolated linearly (held flat beyond)."""
     out = {}
     for e in ENCODINGS:
         known = {int(t): float(v) for (t, enc), v in means.items() if enc == e}
@@ -128,7 +127,36 @@ def paper_steps(path: str | None) -> tuple[dict[tuple[int, str], float], str]:
         ts = sorted(known)
         for t in TIMES:
             out[(t, e)] = float(np.interp(t, ts, [known[k] for k in ts]))
-    return out, f"{path} (measured at T = {sorted({int(t) for t, _ in means.index})}, others interpolated, held flat past the measured range)"
+    return out
+
+
+def paper_steps(paths: list[str] | None) -> tuple[dict[tuple[int, str], float], dict[tuple[int, str], float] | None, str]:
+    """Mean env-steps per member at 1,000 episodes per (T, encoding), the emulator scoring seconds per
+    population when the run scored its models (else None), and where the numbers come from."""
+    if not paths:
+        steps = {(t, e): DEFAULT_PAPER_STEPS for t in TIMES for e in ENCODINGS}
+        return steps, None, f"default {DEFAULT_PAPER_STEPS:,}"
+    from snnsweep.results.export import load_export
+
+    frames = []
+    for path in paths:
+        if path.endswith(".csv.gz"):  # a `snnsweep export` of a finished full-size run
+            df = load_export(path)
+            frames.append(df[df["status"] == "completed"])
+        else:
+            frames.append(pd.read_csv(path))
+    df = pd.concat(frames, ignore_index=True)
+    df = df[df["env_steps"].notna()]
+    means = df.groupby(["sim_time", "encoding"])["env_steps"].mean()
+    names = " + ".join(paths)
+    emulator = None
+    if "emulator" in df:
+        walls = df.assign(emulator_s=population_emulator_s(df["emulator"])).dropna(subset=["emulator_s"])
+        if len(walls):
+            emulator = interpolated(walls.groupby(["sim_time", "encoding"])["emulator_s"].max(), names)
+    measured = sorted({int(t) for t, _ in means.index})
+    return interpolated(means, names), emulator, (f"{names} (measured at T = {measured}, others interpolated, "
+                                                  "held flat past the measured range)")
 
 
 def longest_first(durations: list[float], workers: int) -> float:
@@ -146,7 +174,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="populations at once (default: all cores)")
     ap.add_argument("--compile", dest="compile_mode", choices=["auto", "on", "off"], default="auto")
     ap.add_argument("--emulator-episodes", type=int, default=None, help="override execution.emulator_episodes")
-    ap.add_argument("--paper-steps", help="CSV of a finished full-size run (sim_time, encoding, env_steps)")
+    ap.add_argument("--paper-steps", nargs="+", metavar="FILE", default=[str(p) for p in FULL_SIZE_RUNS if p.exists()],
+                    help="exports (or CSVs with sim_time, encoding, env_steps) of finished full-size runs, joined "
+                         "(default: the reproduction's, in docs/reproduction/)")
     ap.add_argument("--keep", help="keep the run's folder here instead of a temporary one")
     ap.add_argument("--json", help="also write the measurements to this file")
     args = ap.parse_args()
@@ -175,8 +205,7 @@ def main() -> None:
     done = trials[trials["status"] == "completed"]
     extra = pd.DataFrame(list(done["extra"]), index=done.index)
     done = done.assign(compile_s=extra.get("compile_s"), compiled=extra.get("compiled"),
-                       emulator_s=[(e or {}).get("scoring_time_s", np.nan) if isinstance(e, dict) else np.nan
-                                   for e in done["emulator"]])
+                       emulator_s=population_emulator_s(done["emulator"]))
     pops = []
     for (t, e), g in done.groupby(["sim_time", "encoding"]):
         pop_wall = float(g["wall_time_s"].max())  # members report their time at their own end
@@ -184,16 +213,20 @@ def main() -> None:
             "sim_time": int(t), "encoding": e, "members": len(g), "wall_s": pop_wall,
             "env_steps": int(g["env_steps"].sum()), "env_steps_per_s": float(g["env_steps"].sum()) / pop_wall,
             "compile_s": float(g["compile_s"].max()) if g["compile_s"].notna().any() else 0.0,
-            "emulator_s": float(g["emulator_s"].sum()) if g["emulator_s"].notna().any() else 0.0,
+            "emulator_s": float(g["emulator_s"].max()) if g["emulator_s"].notna().any() else 0.0,
             "compiled": bool(g["compiled"].all()) if g["compiled"].notna().all() else None,
         })
     pops_df = pd.DataFrame(pops).sort_values(["sim_time", "encoding"])
-    steps, steps_source = paper_steps(args.paper_steps)
+    steps, paper_emulator, steps_source = paper_steps(args.paper_steps)
     # env-steps/s while training, without the compile time spent inside the population's wall time
     train_rate = {(r.sim_time, r.encoding): r.env_steps / max(1e-9, r.wall_s - r.compile_s) for r in pops_df.itertuples()}
     # a population's env-steps/s at 121 members is what --plane 11 measures; smaller planes understate it
+    # plus its emulator scoring: as the full-size run measured it (models trained 1,000 episodes play longer
+    # episodes than the slice's), else the slice's own time, which then understates it
+    emulator_at = paper_emulator or {(r.sim_time, r.encoding): r.emulator_s for r in pops_df.itertuples()}
     paper_pop_s = [r.compile_s + PAPER_MEMBERS * steps[(r.sim_time, r.encoding)] / train_rate[(r.sim_time, r.encoding)]
-                   for r in pops_df.itertuples()]
+                   + emulator_at[(r.sim_time, r.encoding)] for r in pops_df.itertuples()]
+    projected_emulator = sum(emulator_at[(r.sim_time, r.encoding)] for r in pops_df.itertuples())
     projected = longest_first(paper_pop_s, args.workers)
     emulator_total = float(pops_df["emulator_s"].sum())
     result = {
@@ -209,6 +242,7 @@ def main() -> None:
         "env_steps_per_trial": {"min": int(done["env_steps"].min()), "median": float(done["env_steps"].median()),
                                 "max": int(done["env_steps"].max())},
         "paper_steps_source": steps_source, "projected_paper_grid_s": projected,
+        "projected_emulator_s": projected_emulator, "projected_emulator_share": projected_emulator / sum(paper_pop_s),
         "populations": pops_df.to_dict(orient="records"),
     }
     print(pops_df.to_string(index=False, float_format=lambda v: f"{v:,.1f}"))
@@ -219,7 +253,8 @@ def main() -> None:
           f"of {os.cpu_count()} cores; load average {load_start[0]:.2f} at start")
     print(f"projected paper grid (1,936 trials, 16 populations of {PAPER_MEMBERS}, env-steps per member: {steps_source}, "
           f"longest first on {args.workers} workers, each population at its measured env-steps/s): "
-          f"{projected / 3600:.2f} h")
+          f"{projected / 3600:.2f} h, of which emulator scoring {100 * result['projected_emulator_share']:.1f}% of the "
+          f"populations' time ({'as the full-size run measured it' if paper_emulator else 'the slice’s own, an underestimate'})")
     if args.plane < 11:
         print(f"(a {args.plane * args.plane}-member population is slower per member than the paper's 121: "
               "only --plane 11 measures the rate the projection needs)")
