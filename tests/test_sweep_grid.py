@@ -60,7 +60,7 @@ def test_td3_ann_collapses_and_members_carry_the_variant():
     assert [m.membrane.sigma for m in members] == [0.0, 0.1] and members[0].membrane.threshold == 2.0
     assert pops[1].settings.steps == 300 and pops[1].settings.env == "Hopper-v5"
     cfg = emulator_config(pops[1], 1)
-    assert (cfg["env_id"], cfg["sim_time"], cfg["encoding"], cfg["readout"]) == ("Hopper-v5", 5, "two-neuron", "integrate")
+    assert (cfg.env_id, cfg.sim_time, cfg.encoding, cfg.readout) == ("Hopper-v5", 5, "two-neuron", "integrate")
 
 
 def test_failures_become_failed_records_with_their_reason():
@@ -81,3 +81,29 @@ def test_failures_become_failed_records_with_their_reason():
         crashed = _records(pop, exc)
     assert [(r.trial_id, r.status, r.error) for r in crashed] == [
         (t, "failed", "population failed: RuntimeError: CUDA out of memory") for t in (7, 8)]
+
+
+def test_a_trial_configuration_is_stored_once_and_the_emulator_reads_the_same_from_plan_and_row():
+    """sim_time, encoding, timing and network are the row's columns only (not again in its settings JSON),
+    and `snnsweep emulate` (from the row) rebuilds the network exactly as the worker (from the plan) did."""
+    from snnsweep.emulator.trials import trial_config
+    from snnsweep.results.schema import Trial
+    from snnsweep.spec import GRID_OWNED_SETTINGS
+    from snnsweep.sweep.core import trial_row
+    from snnsweep.sweep.populations import settings_for
+
+    for name, preset in (("cartpole", "smoke"), ("hopper", "smoke")):
+        spec = load_spec(find_spec(name, "td3" if name == "hopper" else "grid"), preset)
+        plans = expand(spec)
+        pops = split_populations(spec, plans, list(range(1, len(plans) + 1)), workers=1)
+        for pop in pops:
+            for i, plan in enumerate(pop.plans):
+                row = trial_row(spec.algorithm, pop.settings, plan, index=plan.index, key=plan.key, population=pop.label)
+                assert not set(GRID_OWNED_SETTINGS) & set(row["settings"]), row["settings"]
+                assert (row["sim_time"], row["encoding"], row["timing"], row["network"]) == \
+                    (plan.sim_time, plan.encoding, plan.timing, plan.network)
+                assert settings_for(spec, plan) == pop.settings  # the settings come back from the plan
+                if plan.network == "snn":
+                    assert trial_config(Trial(**row)) == emulator_config(pop, i)
+                    # DQN's Q-values are a leaky membrane, TD3's actor integrates: as the agents train them
+                    assert emulator_config(pop, i).readout == {"dqn": "leaky", "td3": "integrate"}[spec.algorithm]

@@ -64,7 +64,7 @@ def build_q_network(settings: DQNSettings, members: Sequence[DQNMember]) -> nn.M
     if any(m.membrane is None for m in members):
         raise ValueError("every member of a spiking population needs a membrane")
     return SpikingNetwork(sizes, [m.membrane for m in members], seeds, settings.sim_time, settings.timing,
-                          readout="leaky", weight_scale=settings.weight_scale, matmul_dtype=dtype)
+                          readout=settings.readout, weight_scale=settings.weight_scale, matmul_dtype=dtype)
 
 
 def q_forward(net: nn.Module, tensors: dict[str, torch.Tensor], x: torch.Tensor, record: str | None = None):

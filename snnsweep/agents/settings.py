@@ -5,6 +5,7 @@ import them from here. Every number is checked against snnsweep.params.AGENT, th
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from snnsweep import params
 from snnsweep.agents import compiling
@@ -23,6 +24,7 @@ MEMBER_CHUNK = 16
 class DQNSettings:
     """Everything shared by the members of one population; defaults are the paper's CartPole setup."""
 
+    readout: ClassVar[str] = "leaky"  # the Q-values are the output layer's membrane (snnsweep.snn.READOUTS)
     env_id: str = "CartPole-v0"  # the paper's grid environment (200 steps, threshold 195)
     episodes: int = 1000  # paper: every grid point trains for 1,000 episodes
     network: str = "snn"  # "snn" (spiking Q-network) or "ann" (ReLU MLP baseline)
@@ -67,6 +69,7 @@ class DQNSettings:
 class TD3Settings:
     """TD3 hyperparameters; defaults are Fujimoto et al. (2018) and the paper's Section 4."""
 
+    readout: ClassVar[str] = "integrate"  # the actor's output integrates its input (alpha 0, beta 1), then tanh
     env: str = "pendulum"  # short name or gymnasium id (see snnsweep.envs.gym_population.GYM_ENVS)
     steps: int = 1_000_000  # budget in ENVIRONMENT steps per member (the paper's 1e6)
     warmup_steps: int = 1_000  # uniform random actions before learning starts
@@ -100,3 +103,15 @@ class TD3Settings:
         if self.matmul_dtype not in MATMUL_DTYPE_NAMES:
             raise UserError(f"matmul dtype must be one of {', '.join(MATMUL_DTYPE_NAMES)}, got {self.matmul_dtype!r}")
         params.check_settings("td3", self, error=UserError, dashes=True)
+
+
+# which settings class each algorithm trains with (snnsweep.sweep.algorithms adds how it is trained)
+SETTINGS_BY_ALGORITHM: dict[str, type] = {"dqn": DQNSettings, "td3": TD3Settings}
+
+
+def readout_of(algorithm: str) -> str:
+    """How `algorithm`'s spiking network is read: the one answer the agents train with and the emulator runs."""
+    try:
+        return SETTINGS_BY_ALGORITHM[algorithm].readout
+    except KeyError:
+        raise UserError(f"unknown algorithm {algorithm!r}; expected one of {', '.join(SETTINGS_BY_ALGORITHM)}") from None

@@ -121,7 +121,7 @@ class PopulationActor(nn.Module):
                 [seeds[i] for i in self.snn_rows],
                 settings.sim_time,
                 timing=settings.timing,
-                readout="integrate",
+                readout=settings.readout,
                 weight_scale=settings.weight_scale,
                 matmul_dtype=dtype,
             )
@@ -444,7 +444,7 @@ def load_actor(
     else:
         membrane = membrane or default_membrane(settings.env, variant)
         net = SpikingNetwork([encoded_size(obs_dim, settings.encoding), *settings.hidden, act_dim], [membrane], [0],
-                             settings.sim_time, timing=settings.timing, readout="integrate",
+                             settings.sim_time, timing=settings.timing, readout=settings.readout,
                              weight_scale=settings.weight_scale, matmul_dtype=dtype)
     net.load_state_dict(state)
     return net, obs_max

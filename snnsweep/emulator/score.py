@@ -33,6 +33,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from snnsweep.agents.settings import readout_of
 from snnsweep.emulator.checkpoint import check_shapes, infer_sizes
 from snnsweep.emulator.convert import ChipNetwork, bias_saturations, convert, host_current, quantise_bias
 from snnsweep.emulator.energy import ann_energy_pj, chip_energy_pj
@@ -59,14 +60,19 @@ class ScoreConfig:
     sizes: tuple[int, ...] | None = None  # [in, H1, ..., out]; read off the checkpoint when absent
 
     @classmethod
+    def for_trial(cls, algorithm: str, env_id: str, sim_time: int, timing: str, encoding: str) -> ScoreConfig:
+        """A trial's config, from its parameters: the sweep worker passes its TrialPlan's, `snnsweep emulate`
+        its stored row's (one copy of each, the row's columns); the readout is its algorithm's."""
+        return cls.from_dict({"env_id": env_id, "sim_time": sim_time, "timing": timing, "encoding": encoding,
+                              "readout": readout_of(algorithm)})
+
+    @classmethod
     def from_dict(cls, config: dict[str, Any]) -> ScoreConfig:
-        """Top-level keys first; a key that is absent or None there is looked up in config["settings"]
-        (the agent settings the sweep worker passes along)."""
-        settings = config.get("settings") or {}
+        """From JSON (`snnsweep emulate --config`): env_id (or env), sim_time; timing, readout, encoding, sizes optional."""
 
         def pick(key: str, default: Any = None) -> Any:
             value = config.get(key)
-            return settings.get(key, default) if value is None else value
+            return default if value is None else value
 
         env = pick("env_id") or pick("env")
         if not env:
@@ -139,9 +145,9 @@ class Member:
         return (self.cfg, tuple(self.sizes), self.obs_scale is None)
 
 
-def prepare_member(state: dict[str, torch.Tensor], config: dict[str, Any]) -> Member:
+def prepare_member(state: dict[str, torch.Tensor], config: ScoreConfig | dict[str, Any]) -> Member:
     """Validate one member's checkpoint against its config and environment, and convert it (UserError if unfit)."""
-    cfg = ScoreConfig.from_dict(config)
+    cfg = config if isinstance(config, ScoreConfig) else ScoreConfig.from_dict(config)
     net_state = {k: v for k, v in state.items() if k != OBS_MAX_KEY}
     obs_max = state.get(OBS_MAX_KEY)
     sizes = list(cfg.sizes) if cfg.sizes else infer_sizes(net_state)
@@ -353,7 +359,7 @@ def _stats(values: np.ndarray) -> tuple[float, float]:
 
 def score_checkpoint(
     state: dict[str, torch.Tensor],
-    config: dict[str, Any],
+    config: ScoreConfig | dict[str, Any],
     episodes: int = 10,
     timing: str | None = None,
     seed: int = 0,
@@ -365,7 +371,7 @@ def score_checkpoint(
 
 def score_members(
     states: Sequence[dict[str, torch.Tensor]],
-    configs: Sequence[dict[str, Any]],
+    configs: Sequence[ScoreConfig | dict[str, Any]],
     episodes: int = 10,
     timing: str | None = None,
     seed: int = 0,

@@ -11,20 +11,13 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from snnsweep.emulator.checkpoint import load_checkpoint
-from snnsweep.emulator.score import score_checkpoint
+from snnsweep.emulator.score import ScoreConfig, score_checkpoint
 from snnsweep.errors import UserError
 
 
-def trial_config(trial: Any) -> dict[str, Any]:
-    """score_checkpoint's config for a stored trial (a `snnsweep.results.Trial`)."""
-    return {
-        "env_id": trial.env_id,
-        "sim_time": trial.sim_time,
-        "timing": trial.timing,
-        "encoding": trial.encoding,
-        "readout": "leaky" if trial.algorithm == "dqn" else "integrate",  # DQN: Q = membrane; TD3 integrates
-        "settings": dict(trial.settings or {}),
-    }
+def trial_config(trial: Any) -> ScoreConfig:
+    """The emulator's config of a stored trial (a `snnsweep.results.Trial`), from its row's columns."""
+    return ScoreConfig.for_trial(trial.algorithm, trial.env_id, trial.sim_time, trial.timing, trial.encoding)
 
 
 def score_trial(

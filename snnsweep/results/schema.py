@@ -87,7 +87,7 @@ class Trial(Base):
     seed: Mapped[int] = mapped_column(Integer)
     budget: Mapped[int] = mapped_column(Integer)
     budget_unit: Mapped[str] = mapped_column(String(16))  # episodes | steps
-    settings: Mapped[dict[str, Any]] = mapped_column(JSON)  # the agent settings the trial trains with
+    settings: Mapped[dict[str, Any]] = mapped_column(JSON)  # agent settings; its grid point (sim_time, ...) is in the columns
     # outcome
     status: Mapped[str] = mapped_column(String(16), default="pending")
     error: Mapped[str | None] = mapped_column(Text)

@@ -1,9 +1,9 @@
-"""Which agent module trains which algorithm: settings class, member class, budget field.
+"""Which agent module trains which algorithm: member class, budget field, environment field.
 
 The sweep service knows the agents only through this table and the module contract
 (`Settings`, `Member`, `train_population`), imported lazily so that the results database works
-without loading torch-heavy code until a sweep really trains. The settings classes live in a
-torch-free module (snnsweep.agents.settings), so spec validation never loads torch.
+without loading torch-heavy code until a sweep really trains. The settings classes (and the readout
+they train with) live in a torch-free module (snnsweep.agents.settings), so spec validation never loads torch.
 """
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
 
+from snnsweep.agents.settings import SETTINGS_BY_ALGORITHM, readout_of
 from snnsweep.errors import UserError
 
 
@@ -20,13 +21,10 @@ from snnsweep.errors import UserError
 class Algorithm:
     name: str
     module: str
-    settings_class: str
     member_class: str
     budget_field: str  # the settings field that holds a member's training budget
     budget_unit: str
     env_field: str  # the settings field naming the environment
-    readout: str  # how the spiking network's output is read (snnsweep.snn.READOUTS), for the emulator
-    settings_module: str = "snnsweep.agents.settings"  # where settings_class lives: torch-free, for spec validation
 
     def load(self) -> ModuleType:
         try:
@@ -37,7 +35,11 @@ class Algorithm:
             raise
 
     def settings_type(self) -> type:
-        return getattr(importlib.import_module(self.settings_module), self.settings_class)
+        return SETTINGS_BY_ALGORITHM[self.name]  # torch-free, for spec validation
+
+    @property
+    def readout(self) -> str:  # how the spiking network's output is read (snnsweep.snn.READOUTS)
+        return readout_of(self.name)
 
     def settings_fields(self) -> dict[str, dataclasses.Field]:
         return {f.name: f for f in dataclasses.fields(self.settings_type())}
@@ -56,8 +58,8 @@ class Algorithm:
 
 
 ALGORITHMS = {
-    "dqn": Algorithm("dqn", "snnsweep.agents.dqn", "DQNSettings", "DQNMember", "episodes", "episodes", "env_id", "leaky"),
-    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Settings", "TD3Member", "steps", "steps", "env", "integrate"),
+    "dqn": Algorithm("dqn", "snnsweep.agents.dqn", "DQNMember", "episodes", "episodes", "env_id"),
+    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Member", "steps", "steps", "env"),
 }
 
 

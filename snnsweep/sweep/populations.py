@@ -46,7 +46,10 @@ def settings_for(spec: SweepSpec, plan: TrialPlan) -> Any:
 
 
 def settings_json(settings: Any) -> dict[str, Any]:
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()}
+    """A trial's settings as its row stores them: without what its grid point decides (GRID_OWNED_SETTINGS),
+    which the row holds once, in its own columns; settings_for() puts them back from the plan."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()
+            if k not in GRID_OWNED_SETTINGS}
 
 
 def budget_of(algo: Algorithm, settings: Any) -> int:

@@ -6,7 +6,6 @@ in-process (inline executor), on the local Ray instance and on a remote cluster.
 """
 from __future__ import annotations
 
-import dataclasses
 import socket
 import sys
 import time
@@ -53,19 +52,14 @@ def worker_host() -> str:
     return host
 
 
-def emulator_config(pop: Population, i: int) -> dict[str, Any]:
-    """Everything the emulator needs to rebuild member i's network besides its weights
-    (snnsweep.emulator.ScoreConfig reads env_id, sim_time, timing, readout, encoding, sizes)."""
+def emulator_config(pop: Population, i: int) -> Any:
+    """Everything the emulator needs to rebuild member i's network besides its weights: its plan's
+    parameters, as `snnsweep emulate` reads them back from the trial's row (snnsweep.emulator.ScoreConfig)."""
+    from snnsweep.emulator.score import ScoreConfig
+
     plan = pop.plans[i]
-    algo = get_algorithm(pop.algorithm)
-    settings = dataclasses.asdict(pop.settings)
-    return {
-        "algorithm": pop.algorithm,
-        "env_id": settings[algo.env_field],
-        "readout": algo.readout,
-        "settings": settings,
-        **{k: v for k, v in dataclasses.asdict(plan).items() if k != "index"},
-    }
+    env_id = getattr(pop.settings, get_algorithm(pop.algorithm).env_field)
+    return ScoreConfig.for_trial(pop.algorithm, env_id, plan.sim_time, plan.timing, plan.encoding)
 
 
 def emulator_scores(pop: Population, results: list[Any], device: str | None) -> list[dict[str, Any] | None]:
