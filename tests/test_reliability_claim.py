@@ -161,3 +161,50 @@ def test_drivers_started_together_through_the_cli_train_the_sweep_once(tmp_path)
     assert con.execute("SELECT status, attempts, count(*) FROM snn_trials GROUP BY status, attempts").fetchall() == [
         ("completed", 1, 4)]
     con.close()
+
+
+def test_the_claims_heartbeat_beats_while_held_and_stops_with_the_claim(tmp_path):
+    """A driver busy for minutes (one long Optuna trial) keeps its claim alive for other hosts: the heartbeat is
+    written from a thread, not from the driver's loop; it stops when the claim is released, also after an error."""
+    import threading
+
+    from snnsweep.results import connect
+    from snnsweep.results.schema import Sweep
+    from snnsweep.results.store import claim_sweep, create_or_verify_sweep
+    from snnsweep.sweep import core
+
+    engine = connect(f"sqlite:///{tmp_path / 'r.db'}")
+    trial = dict(index=0, key="k0", population="p", algorithm="dqn", env_id="CartPole-v0", variant="snn",
+                 network="snn", seed=0, budget=1, budget_unit="episodes", settings={})
+    sid = create_or_verify_sweep(engine, name="beat", kind="grid", algorithm="dqn", preset="", spec_path="",
+                                 spec_toml="", spec_json={}, spec_hash="0" * 64, trials=[trial])
+    claim_sweep(engine, sid)
+
+    def beat_at():
+        with engine.connect() as c:
+            return c.execute(Sweep.__table__.select().where(Sweep.id == sid)).mappings().one()["heartbeat_at"]
+
+    first = beat_at()
+    beat = core.Heartbeat(engine, sid, every_s=0.05)
+    deadline = time.monotonic() + 20
+    while beat.beats < 3:
+        assert time.monotonic() < deadline, "no heartbeat within 20 s"
+        time.sleep(0.02)
+    assert beat_at() > first
+    beat.stop()
+    stopped, at = beat.beats, beat_at()
+    time.sleep(0.3)
+    assert (beat.beats, beat_at()) == (stopped, at)  # nothing after stop()
+
+    def beating() -> list[str]:
+        return [t.name for t in threading.enumerate() if t.name.startswith("snnsweep-heartbeat-")]
+
+    with core.claimed(engine, sid, resumable=()):
+        assert beating() == [f"snnsweep-heartbeat-{sid}"]
+    assert beating() == []
+    with pytest.raises(RuntimeError), core.claimed(engine, sid, resumable=()):
+        raise RuntimeError("the body failed")
+    assert beating() == []
+    with engine.connect() as c:
+        assert c.execute(Sweep.__table__.select().where(Sweep.id == sid)).mappings().one()["status"] == "failed"
+    engine.dispose()

@@ -1,7 +1,8 @@
 """What a grid sweep (snnsweep.sweep.driver) and an Optuna search (snnsweep.optuna) share.
 
-- the claim: `claimed()` makes this process the sweep's one driver and hands the sweep back with
-  the status its run ended with (store.claim_sweep / store.release_sweep);
+- the claim: `claimed()` makes this process the sweep's one driver, keeps its `Heartbeat` beating
+  while it holds it, and hands the sweep back with the status its run ended with
+  (store.claim_sweep / store.release_sweep);
 - the names and the record: `default_sweep_name()`, `trial_row()` (a trial's row before it trains), `trial_records()` (a population's
   worker outcomes, or the exception it died of, as store.TrialRecord);
 - interrupts: `Interrupted` (the base of SweepInterrupted and SearchInterrupted), EXIT_INTERRUPTED,
@@ -9,8 +10,8 @@
 - the commands' plumbing: `preflight()` (checks before the database is opened), `resume_hint()`,
   `show_dashboards()`.
 
-The grid driver's heartbeat and its StorageError stay in snnsweep.sweep.driver: the search writes
-its trial ends as they come and has no loop of its own to beat from.
+The grid driver's StorageError stays in snnsweep.sweep.driver: the search writes its trial ends
+through Optuna's storage and Tune's callbacks, not through a loop of its own.
 """
 from __future__ import annotations
 
@@ -51,17 +52,19 @@ def claimed(
     engine: Engine, sweep_id: int, *, resumable: tuple[type[BaseException], ...],
     release_errors: tuple[type[BaseException], ...] = (), on_claimed: Callable[[], None] | None = None,
 ) -> Iterator[None]:
-    """Claim the sweep (refused while another live driver holds it), run `on_claimed`, then the body; release
-    the sweep as completed, as interrupted (the body raised one of `resumable`) or as failed (anything else).
-    A `release_errors` exception from the release itself is dropped unless the body completed: the claim is
-    left (a dead driver's claim is taken over by the next one) and the error that ended the body speaks."""
+    """Claim the sweep (refused while another live driver holds it), run `on_claimed`, then the body, with the
+    claim's heartbeat beating; release the sweep as completed, as interrupted (the body raised one of
+    `resumable`) or as failed (anything else). A `release_errors` exception from the release itself is
+    dropped unless the body completed: the claim is left (a dead driver's claim is taken over by the next
+    one) and the error that ended the body speaks."""
     from snnsweep.results import store
 
     store.claim_sweep(engine, sweep_id)
-    if on_claimed is not None:
-        on_claimed()
     status = "interrupted"
+    beat = Heartbeat(engine, sweep_id)
     try:
+        if on_claimed is not None:
+            on_claimed()
         yield
         status = "completed"
     except resumable:
@@ -71,6 +74,7 @@ def claimed(
         status = "failed"
         raise
     finally:
+        beat.stop()
         try:
             store.release_sweep(engine, sweep_id, status)
         except release_errors:
@@ -81,6 +85,36 @@ def claimed(
 def default_sweep_name(spec: Any) -> str:
     """A grid or search spec's name for its default preset, `<name>-<preset>` for the others."""
     return spec.name if spec.preset in ("", spec.default_preset) else f"{spec.name}-{spec.preset}"
+
+
+HEARTBEAT_S = 30.0  # the claim's heartbeat: a driver on another host presumes a silent one dead after 120 s
+
+
+class Heartbeat:
+    """Writes the sweep's heartbeat every HEARTBEAT_S from a thread, so that a driver that is busy for
+    minutes (one long Optuna trial, a long population) is never presumed dead by another host. A beat
+    that cannot be written is tried again at the next one: the driver's own writes report a broken database."""
+
+    def __init__(self, engine: Engine, sweep_id: int, every_s: float = HEARTBEAT_S) -> None:
+        self._stop = threading.Event()
+        self.beats = 0
+        self._thread = threading.Thread(target=self._run, args=(engine, sweep_id, every_s), daemon=True,
+                                        name=f"snnsweep-heartbeat-{sweep_id}")
+        self._thread.start()
+
+    def _run(self, engine: Engine, sweep_id: int, every_s: float) -> None:
+        from snnsweep.results import store
+
+        while not self._stop.wait(every_s):
+            try:
+                store.heartbeat(engine, sweep_id)
+                self.beats += 1
+            except Exception:  # tried again at the next beat (see the class doc)
+                continue
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
 
 
 def trial_row(algorithm: str, settings: Any, plan: TrialPlan, *, index: int, key: str, population: str) -> dict[str, Any]:

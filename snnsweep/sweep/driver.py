@@ -9,7 +9,6 @@ trains only the trials without a result.
 """
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,7 +26,6 @@ from snnsweep.sweep.grid import TrialPlan, expand
 from snnsweep.sweep.populations import Population, settings_for, split_populations
 
 WAIT_S = 1.0
-HEARTBEAT_S = 30.0  # the sweep's heartbeat: another host presumes a silent driver dead after 120 s
 
 
 class Reporter(Protocol):
@@ -144,7 +142,6 @@ def _drive(
     queue = split_populations(spec, todo_plans, list(todo.values()), ex.slots)
     in_flight: dict[str, Population] = {}
     done_now = 0
-    last_beat = time.monotonic()
 
     def report() -> None:
         if reporter is not None:
@@ -178,9 +175,6 @@ def _drive(
                         outcome.failed += 1
                         outcome.failures.append(f"trial {rec.trial_id}: {rec.error}")
             report()
-            if time.monotonic() - last_beat > HEARTBEAT_S:
-                _write(name, engine, store.heartbeat, engine, sweep_id)
-                last_beat = time.monotonic()
     except KeyboardInterrupt:
         ex.cancel()
         raise SweepInterrupted(name, outcome.completed + outcome.failed, total) from None
