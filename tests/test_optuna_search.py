@@ -137,7 +137,8 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
 def test_a_second_ctrl_c_while_ray_stops_still_settles_the_study_and_says_how_to_resume(tmp_path: Path) -> None:
     """Ctrl-C once a trial has finished, again 0.5 s later: Ray takes seconds to stop, so the second press
     lands while it stops (the first can too, when Tune has just returned). It used to escape the search's
-    bookkeeping: exit 130 with no resume hint, trials left RUNNING, the sweep released as failed."""
+    bookkeeping: exit 130 with no resume hint, trials left RUNNING, the sweep released as failed. Now only
+    a press inside Tune's fit stops at once; anywhere else it waits for Ray and the study (InterruptGuard)."""
     from snnsweep.results.schema import Sweep
 
     db = tmp_path / "results.db"

@@ -30,6 +30,7 @@ import pickle
 import shutil
 import signal
 import socket
+import sys
 import tempfile
 import threading
 import warnings
@@ -46,7 +47,7 @@ from snnsweep.optuna.spec import OptunaSpec, Param
 from snnsweep.results import store
 from snnsweep.results.store import TrialEnd
 from snnsweep.sweep.algorithms import get_algorithm
-from snnsweep.sweep.core import Interrupted, claimed, ctrl_c_deferred, default_sweep_name, trial_records, trial_row
+from snnsweep.sweep.core import FORCE_PRESSES, Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.grid import TrialPlan
 from snnsweep.sweep.populations import Population, settings_for
 
@@ -620,31 +621,37 @@ def _tune(spec: OptunaSpec, storage: Any, study: Any, name: str, remaining: int,
     else:
         scheduler = FIFOScheduler()
     searcher = make_searcher(spec, storage, name, len(study.trials), recorder)
-    ray_session = RayExecutor(address)  # the embedded local instance (or the cluster): same rules as grids
-    concurrency = spec.concurrency or ray_session.slots
-    resources: dict[str, float] = {"cpu": 1}
-    if device and device.startswith("cuda"):  # Ray hides GPUs from actors that do not ask for one
-        resources["gpu"] = 1.0 / concurrency
-    trainable = tune.with_resources(tune.with_parameters(train_trial, spec=spec, device=device), resources)
     tune_dir = tempfile.mkdtemp(prefix="snnsweep-tune-")  # Tune's own state: never restored, removed after
-    if recorder.reporter is not None:
-        recorder.reporter.start(name, spec.trials, recorder.completed + recorder.pruned + recorder.failed)
-    try:
-        tuner = tune.Tuner(
-            trainable,
-            tune_config=tune.TuneConfig(search_alg=searcher, scheduler=scheduler, num_samples=remaining,
-                                        max_concurrent_trials=concurrency, reuse_actors=True),
-            run_config=tune.RunConfig(name=name, storage_path=tune_dir, verbose=0, callbacks=[recorder.callback()],
-                                      log_to_file=False),
-        )
-        with _interrupts_raise(recorder.guard):
-            tuner.fit()
-    except KeyboardInterrupt:
-        recorder.interrupted.set()  # handled below: whatever did not finish is failed as interrupted
-    finally:
-        if recorder.reporter is not None:
-            recorder.reporter.stop()
-        unfinished = _stop(ray_session, tune_dir, study, recorder)
+    # from Ray's start to the settled study, Ctrl-C and SIGTERM go to the guard: only inside tuner.fit() does
+    # a press stop at once; anywhere else it is noted and the search stops as soon as that step is done
+    with _interrupts_raise(recorder.guard):
+        try:
+            ray_session = RayExecutor(address)  # the embedded local instance (or the cluster): same rules as grids
+        except BaseException:
+            shutil.rmtree(tune_dir, ignore_errors=True)
+            raise
+        try:
+            concurrency = spec.concurrency or ray_session.slots
+            resources: dict[str, float] = {"cpu": 1}
+            if device and device.startswith("cuda"):  # Ray hides GPUs from actors that do not ask for one
+                resources["gpu"] = 1.0 / concurrency
+            trainable = tune.with_resources(tune.with_parameters(train_trial, spec=spec, device=device), resources)
+            if recorder.reporter is not None:
+                recorder.reporter.start(name, spec.trials, recorder.completed + recorder.pruned + recorder.failed)
+            tuner = tune.Tuner(
+                trainable,
+                tune_config=tune.TuneConfig(search_alg=searcher, scheduler=scheduler, num_samples=remaining,
+                                            max_concurrent_trials=concurrency, reuse_actors=True),
+                run_config=tune.RunConfig(name=name, storage_path=tune_dir, verbose=0, callbacks=[recorder.callback()],
+                                          log_to_file=False),
+            )
+            if not recorder.interrupted.is_set():  # not pressed while Ray started
+                with recorder.guard.raising():
+                    tuner.fit()
+        except KeyboardInterrupt:
+            recorder.interrupted.set()  # handled below: whatever did not finish is failed as interrupted
+        finally:
+            unfinished = _stop(ray_session, tune_dir, study, recorder)
     done = sum(finished_count(study))
     if unfinished is None or unfinished or done < spec.trials:
         raise SearchInterrupted(name, done, spec.trials)
@@ -652,38 +659,55 @@ def _tune(spec: OptunaSpec, storage: Any, study: Any, name: str, remaining: int,
 
 def _stop(ray_session: Any, tune_dir: str, study: Any, recorder: Recorder) -> list[int] | None:
     """Stop Ray, then fail what did not finish (the study's trials and our rows); the numbers failed.
-
-    A Ctrl-C in here (Ray takes seconds to stop; it may be the user's second press, or the first landing
-    just as Tune returned) waits for the end and means interrupted, so the resume hint is always said.
-    A third press stops at once: None, and the next run settles the study before it trains."""
+    A press in here waits for the end (see InterruptGuard); the third stops at once: None, and the next
+    run settles the study before it trains."""
     unfinished = None
     try:
-        with ctrl_c_deferred("stopping once Ray has stopped and the study is settled"):
-            try:
-                ray_session.shutdown()
-            finally:
-                shutil.rmtree(tune_dir, ignore_errors=True)
-            unfinished = fail_unfinished(study)
-            reconcile_rows(recorder.engine, recorder.sweep_id, study, unfinished)
+        if recorder.reporter is not None:
+            recorder.reporter.stop()
+        try:
+            ray_session.shutdown()
+        finally:
+            shutil.rmtree(tune_dir, ignore_errors=True)
+        unfinished = fail_unfinished(study)
+        reconcile_rows(recorder.engine, recorder.sweep_id, study, unfinished)
     except KeyboardInterrupt:
         recorder.interrupted.set()
     return unfinished
 
 
 class InterruptGuard:
-    """Ctrl-C / SIGTERM in the driver: set `flag` and raise KeyboardInterrupt at once, except inside a
-    section (a trial's end written to the study and to our rows), where it waits for the section's end,
-    so that the study and our rows never disagree about a trial (one pruned, the other still running)."""
+    """Ctrl-C / SIGTERM in the driver: set `flag`; raise KeyboardInterrupt at once only inside `raising()`
+    (Tune's fit) and outside a section (a trial's end written to the study and to our rows), where it waits
+    for the section's end, so that the study and our rows never disagree about a trial (one pruned, the
+    other still running). Anywhere else (Ray starting or stopping, the study being settled: cut half-way,
+    Ray can abort the driver in C++, and the resume hint would never be said) a press is noted and waits;
+    the third press raises at once."""
 
     def __init__(self, flag: threading.Event) -> None:
-        self.flag, self.depth, self.pending = flag, 0, False
+        self.flag, self.depth, self.pending, self.armed, self.presses = flag, 0, False, False, 0
 
     def interrupt(self, signum: int = signal.SIGINT, frame: Any = None) -> None:  # noqa: ARG002
         self.flag.set()
-        if self.depth:
-            self.pending = True
-        else:
+        self.presses += 1
+        if self.presses >= FORCE_PRESSES:
             raise KeyboardInterrupt
+        if self.armed and self.presses == 1:
+            if self.depth:
+                self.pending = True
+                return
+            raise KeyboardInterrupt
+        left = FORCE_PRESSES - self.presses
+        print(f"interrupt: stopping once Ray has stopped and the study is settled (Ctrl-C {left} more "
+              f"time{'s' if left > 1 else ''} to stop at once)", file=sys.stderr)
+
+    @contextlib.contextmanager
+    def raising(self) -> Iterator[None]:
+        self.armed = True
+        try:
+            yield
+        finally:
+            self.armed = False
 
     @contextlib.contextmanager
     def section(self) -> Iterator[None]:
@@ -694,7 +718,8 @@ class InterruptGuard:
             self.depth -= 1
             if not self.depth and self.pending:
                 self.pending = False
-                raise KeyboardInterrupt
+                if self.armed:
+                    raise KeyboardInterrupt
 
 
 @contextlib.contextmanager
