@@ -48,14 +48,16 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
     common = ["--db", str(db), "--storage", str(tmp_path / "storage")]
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "COLUMNS": "200"}
 
-    # 1. start the search (5 trials) and interrupt it with SIGINT once two trials have finished
+    # 1. start the search (5 trials) and interrupt it with SIGINT once a trial has finished. Not later: pruned
+    # trials end within a second of each other, and a poll of the study can take seconds on a loaded machine,
+    # so at "two finished" the search had already finished all five in 2 of 40 loop runs (exit 0, no resume)
     first = subprocess.Popen(_cli("optuna", "pendulum", "--preset", "smoke", *common, "--dashboards", str(tmp_path / "d")),
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and first.poll() is None:
         time.sleep(0.5)
         try:
-            if len(_finished(_study(url))) >= 2:
+            if _finished(_study(url)):
                 break
         except (KeyError, Exception):  # the study or the file does not exist yet
             continue
@@ -67,7 +69,7 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
 
     study = _study(url)
     before = {t.number: (t.state, t.values, t.params, t.datetime_complete) for t in _finished(study)}
-    assert 2 <= len(before) < 5
+    assert 1 <= len(before) < 5
     assert not [t for t in study.get_trials() if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     assert all(t.user_attrs.get(INTERRUPTED) for t in study.get_trials() if t.state == TrialState.FAIL)
 
