@@ -108,6 +108,10 @@ _RUN_OPTIONS = dict(
     workers=typer.Option(None, "--workers", help="Populations trained at once (default: all CPUs)."),
     device=typer.Option(None, "--device", help="Torch device for training (default cpu; e.g. cuda)."),
     dashboards=typer.Option("dashboards", "--dashboards", help="Where the sweep's dashboards are rendered."),
+    population_size=typer.Option(None, "--population-size",
+                                 help="Members trained together per Ray task (default: the spec's execution.population_size). "
+                                      "How it runs, not what it computes: a sweep can be resumed with another size; smaller "
+                                      "populations record their results sooner, larger ones train faster per member."),
     compile_mode=typer.Option(None, "--compile/--no-compile",
                               help="torch.compile training (default: the spec's execution.compile, \"auto\": "
                                    "where a population trains longer than it compiles)."),
@@ -129,6 +133,7 @@ def _study_command(kind: str, target_help: str, metavar: str, preset_help: str, 
         address: str = _RUN_OPTIONS["address"], executor: str = _RUN_OPTIONS["executor"],
         workers: int = _RUN_OPTIONS["workers"], device: str = _RUN_OPTIONS["device"],
         dashboards: str = _RUN_OPTIONS["dashboards"], compile_mode: bool = _RUN_OPTIONS["compile_mode"],
+        population_size: int = _RUN_OPTIONS["population_size"],
     ) -> None:
         from pathlib import Path
 
@@ -136,7 +141,8 @@ def _study_command(kind: str, target_help: str, metavar: str, preset_help: str, 
 
         _run_exit(commands.run_study(kind, study, preset=preset, name=name, db=db, storage=Path(storage),
                                      address=address, executor=executor, workers=workers, device=device,
-                                     dashboards=Path(dashboards), compile_mode=compile_mode))
+                                     dashboards=Path(dashboards), compile_mode=compile_mode,
+                                     population_size=population_size))
 
     command.__doc__ = doc
     return command
@@ -161,7 +167,7 @@ def resume_command(
     db: str = _RUN_OPTIONS["db"], storage: str = _RUN_OPTIONS["storage"], address: str = _RUN_OPTIONS["address"],
     executor: str = _RUN_OPTIONS["executor"], workers: int = _RUN_OPTIONS["workers"],
     device: str = _RUN_OPTIONS["device"], dashboards: str = _RUN_OPTIONS["dashboards"],
-    compile_mode: bool = _RUN_OPTIONS["compile_mode"],
+    compile_mode: bool = _RUN_OPTIONS["compile_mode"], population_size: int = _RUN_OPTIONS["population_size"],
 ) -> None:
     """Finish an interrupted sweep from its stored spec: trains only the trials without a result."""
     from pathlib import Path
@@ -175,7 +181,7 @@ def resume_command(
         return
     _run_exit(commands.resume(sweep, db=db, storage=Path(storage), address=address, executor=executor,
                               workers=workers, device=device, dashboards=Path(dashboards), retry_failed=retry_failed,
-                              compile_mode=compile_mode))
+                              compile_mode=compile_mode, population_size=population_size))
 
 
 @app.command("sweeps")

@@ -175,7 +175,8 @@ AGENT = {
 # command-line options (and arguments) that take a number
 OPTIONS = {"--workers": _int(1, MAX_PARALLEL), "--concurrency": _int(1, MAX_PARALLEL), "--trials": OPTUNA["trials"],
            "--top": _int(1, 1_000_000), "--limit": _int(1, 10_000_000), "trial id": _int(1),
-           "--episodes": _int(1, 100_000), "--seed": SEED, "--port": _int(0, 65_535)}
+           "--episodes": _int(1, 100_000), "--seed": SEED, "--port": _int(0, 65_535),
+           "--population-size": EXECUTION["population_size"]}
 
 
 def check(where: str, value: Any, bound: Bound) -> int | float:

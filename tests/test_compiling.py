@@ -147,3 +147,27 @@ def test_compile_flag_reaches_the_workers_and_keeps_the_sweep(tmp_path):
     again = grid("--no-compile")
     assert again.returncode == 0, again.stderr[-2000:]
     assert "(0 trained now)" in again.stdout  # a hash-free choice: the finished sweep is found, nothing retrains
+
+
+@pytest.mark.slow
+def test_population_size_flag_sizes_the_populations_and_keeps_the_sweep(tmp_path):
+    """`--population-size` is how a sweep runs, not what it computes: each member of the smoke grid trains
+    alone with 1, a resume with another size finds the same sweep, and 0 is one error line."""
+    from snnsweep.results import load_trials
+
+    def cli(*args: str) -> subprocess.CompletedProcess:
+        cmd = [sys.executable, "-m", "snnsweep.cli", *args, "--executor", "inline", "--db", str(tmp_path / "r.db"),
+               "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "d")]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+
+    bad = cli("grid", "cartpole", "--preset", "smoke", "--population-size", "0")
+    assert bad.returncode == 2 and bad.stderr.strip().splitlines() == [
+        "error: --population-size 0 is out of range (allowed: an integer from 1 to 2,147,483,647)"], bad.stderr
+    assert not (tmp_path / "r.db").exists()  # refused before anything was written
+    first = cli("grid", "cartpole", "--preset", "smoke", "--population-size", "1", "--no-compile")
+    assert first.returncode == 0, first.stderr[-2000:]
+    trials = load_trials(f"sqlite:///{tmp_path / 'r.db'}", "cartpole-grid-smoke")
+    assert len(trials) == 4 and (trials["status"] == "completed").all()
+    assert [e["population_size"] for e in trials["extra"]] == [1, 1, 1, 1]  # the spec's size is 2
+    again = cli("resume", "cartpole-grid-smoke", "--population-size", "2")
+    assert again.returncode == 0 and "(0 trained now)" in again.stdout, again.stderr[-2000:]

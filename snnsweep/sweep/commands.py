@@ -33,7 +33,7 @@ out = Console(highlight=False)
 def run_study(
     kind: str, study: str, *, preset: str | None, name: str | None, db: str | None, storage: Path,
     address: str | None, executor: str, workers: int | None, device: str | None, dashboards: Path | None,
-    compile_mode: bool | None = None,
+    compile_mode: bool | None = None, population_size: int | None = None,
 ) -> int:
     """`grid <study>` / `td3 <env>`: validate the spec (nothing written if bad), then run or resume it."""
     from snnsweep.spec import find_spec, load_spec
@@ -42,12 +42,14 @@ def run_study(
     if spec.kind != kind:
         raise UserError(f"{spec.path} is a {spec.kind} spec; run it with `snnsweep {spec.kind} {study}`")
     return _run(spec, name=name, db=db, storage=storage, address=address, executor=executor, workers=workers,
-                device=device, dashboards=dashboards, retry_failed=False, compile_mode=compile_mode)
+                device=device, dashboards=dashboards, retry_failed=False, compile_mode=compile_mode,
+                population_size=population_size)
 
 
 def resume(
     sweep: str, *, db: str | None, storage: Path, address: str | None, executor: str, workers: int | None,
     device: str | None, dashboards: Path | None, retry_failed: bool, compile_mode: bool | None = None,
+    population_size: int | None = None,
 ) -> int:
     """`resume <grid or td3 sweep>` from its stored spec (the CLI sends an Optuna search to
     snnsweep.optuna.commands.resume_optuna)."""
@@ -60,23 +62,27 @@ def resume(
     finally:
         engine.dispose()
     return _run(spec, name=sweep, db=db, storage=storage, address=address, executor=executor, workers=workers,
-                device=device, dashboards=dashboards, retry_failed=retry_failed, compile_mode=compile_mode)
+                device=device, dashboards=dashboards, retry_failed=retry_failed, compile_mode=compile_mode,
+                population_size=population_size)
 
 
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, executor: str,
          workers: int | None, device: str | None, dashboards: Path | None, retry_failed: bool,
-         compile_mode: bool | None = None) -> int:
+         compile_mode: bool | None = None, population_size: int | None = None) -> int:
     from snnsweep.agents.compiling import use_cache_under
     from snnsweep.results import connect, resolve_url
     from snnsweep.sweep.driver import SweepInterrupted, run_sweep
     from snnsweep.sweep.progress import RichReporter
 
     params.check_option("--workers", workers)
+    params.check_option("--population-size", population_size)
     if executor not in EXECUTORS:
         raise UserError(f"unknown --executor {echo(executor)}; expected one of {', '.join(EXECUTORS)}")
     label, address = preflight(name, default_sweep_name(spec), address if executor == "ray" else None, device)
     if compile_mode is not None:  # --compile / --no-compile: how it runs, so the sweep's identity is unchanged
         spec = dataclasses.replace(spec, execution=dataclasses.replace(spec.execution, compile=compile_mode))
+    if population_size is not None:  # likewise (HASH_FREE_EXECUTION)
+        spec = dataclasses.replace(spec, execution=dataclasses.replace(spec.execution, population_size=population_size))
     sigterm_as_interrupt()
     engine = connect(db)
     err = Console(stderr=True, highlight=False)
