@@ -83,8 +83,12 @@ def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
 
 
 def table1(trials: pd.DataFrame) -> pd.DataFrame:
-    """Table 1: per simulation time and encoding, the share of the plane that crossed 195, beside the paper's."""
-    finished = trials[trials["status"].isin(["completed", "failed"])]
+    """Table 1: per simulation time and encoding, the share of the plane that crossed 195, beside the paper's.
+    Only whole planes: the share of a plane still training is not the paper's share (the driver trains a
+    plane in grid order, so its first finished points are one corner of it); progress_block counts those."""
+    done = trials["status"].isin(["completed", "failed"])
+    whole = done.groupby([trials["sim_time"], trials["encoding"]]).transform("all")
+    finished = trials[done & whole]
     counts = crossing_counts(finished)
     counts["paper %"] = [paper_values.table1(t, e) for t, e in zip(counts["sim_time"], counts["encoding"])]
     counts["difference (points)"] = counts["percent_solved"] - counts["paper %"]

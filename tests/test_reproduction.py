@@ -43,6 +43,21 @@ def test_table1_counts_the_plane_against_the_paper():
     assert "| 3 | one-neuron | 4 | 1 | 25.00 | 12.46 | +12.54 | 85.3 |" in block
 
 
+def test_table1_leaves_out_a_plane_still_training_and_progress_counts_it():
+    """A resumed sweep's export holds planes half trained (grid order: one corner of the plane first):
+    their share is not the paper's, so Table 1 and the claims wait for the whole plane."""
+    trials = pd.DataFrame([
+        _trial(3, "one-neuron", True, 196.0), _trial(3, "one-neuron", False, 40.0),
+        _trial(10, "one-neuron", True, 199.0), _trial(10, "one-neuron", None, None, status="pending"),
+    ])
+    trials["solved"] = trials["solved"].astype("boolean")
+    t1 = reproduction.table1(trials)
+    assert list(zip(t1["T"], t1["encoding"])) == [(3, "one-neuron")]
+    assert "| 10 | one-neuron | 2 | 1 | 0 |" in reproduction.progress_block(trials)
+    claims = reproduction.claims_block(trials)
+    assert "| one-neuron 43.49% at T = 10 |" not in claims and "T = 10:" not in claims
+
+
 def test_fill_rewrites_only_the_generated_blocks():
     doc = "intro\n<!-- generated: table1 -->\nstale\n<!-- end: table1 -->\noutro\n"
     out = reproduction.fill(doc, NONE)
