@@ -94,18 +94,35 @@ def test_ctrl_c_waits_for_the_end_of_a_guarded_section() -> None:
 
     guard = InterruptGuard(threading.Event())
     steps = []
-    with pytest.raises(KeyboardInterrupt):
-        with guard.section():
-            guard.interrupt()  # what the signal handler calls: inside a section it only takes note
-            steps.append("study told")
+    with guard.raising():  # inside Tune's fit
+        with pytest.raises(KeyboardInterrupt):
             with guard.section():
-                guard.interrupt()
-                steps.append("rows written")
-            steps.append("section ends")  # the inner end does not raise: the outer section is still open
+                guard.interrupt()  # what the signal handler calls: inside a section it only takes note
+                steps.append("study told")
+                with guard.section():
+                    steps.append("rows written")
+                steps.append("section ends")  # the inner end does not raise: the outer section is still open
     assert steps == ["study told", "rows written", "section ends"] and guard.flag.is_set()
     assert (guard.depth, guard.pending) == (0, False)
+    guard.interrupt()  # a second press (the search already stopping): noted, it waits
     with pytest.raises(KeyboardInterrupt):
-        guard.interrupt()  # outside a section: at once
+        guard.interrupt()  # the third: at once
+
+
+def test_ctrl_c_stops_at_once_only_inside_tunes_fit() -> None:
+    import threading
+
+    armed = InterruptGuard(threading.Event())
+    with armed.raising(), pytest.raises(KeyboardInterrupt):
+        armed.interrupt()  # inside fit, outside a section: at once
+    assert armed.flag.is_set() and not armed.armed
+    stopping = InterruptGuard(threading.Event())
+    stopping.interrupt()  # Ray starting or stopping, the study being settled: noted, the step finishes
+    assert stopping.flag.is_set()
+    with stopping.raising():
+        stopping.interrupt()  # the search is already stopping: a second press waits too
+    with pytest.raises(KeyboardInterrupt):
+        stopping.interrupt()  # the third stops at once
 
 
 def test_pareto_front_of_a_multi_objective_study(tmp_path) -> None:  # noqa: ANN001
