@@ -82,13 +82,17 @@ def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
     return "\n".join([head, rule, *rows])
 
 
-def table1(trials: pd.DataFrame) -> pd.DataFrame:
-    """Table 1: per simulation time and encoding, the share of the plane that crossed 195, beside the paper's.
-    Only whole planes: the share of a plane still training is not the paper's share (the driver trains a
-    plane in grid order, so its first finished points are one corner of it); progress_block counts those."""
+def whole_planes(trials: pd.DataFrame) -> pd.DataFrame:
+    """The trials of the (T, encoding) planes that have finished. The share or the mean of a plane still
+    training is not the paper's (the driver trains a plane in grid order, so its first finished points are
+    one corner of it): Table 1, its claims and Fig. 4 wait for the whole plane; progress_block counts the rest."""
     done = trials["status"].isin(["completed", "failed"])
-    whole = done.groupby([trials["sim_time"], trials["encoding"]]).transform("all")
-    finished = trials[done & whole]
+    return trials[done.groupby([trials["sim_time"], trials["encoding"]]).transform("all")]
+
+
+def table1(trials: pd.DataFrame) -> pd.DataFrame:
+    """Table 1: per simulation time and encoding, the share of the (whole) plane that crossed 195, beside the paper's."""
+    finished = whole_planes(trials)
     counts = crossing_counts(finished)
     counts["paper %"] = [paper_values.table1(t, e) for t, e in zip(counts["sim_time"], counts["encoding"])]
     counts["difference (points)"] = counts["percent_solved"] - counts["paper %"]
@@ -360,9 +364,11 @@ def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[
     wanted = {}
     trials = exports.grid
     if not trials.empty:
-        wanted = {"fig4-mean-reward.png": mean_reward_vs_sim_time(trials),
-                  "table1-vs-paper.png": table1_vs_paper_figure(trials)}
-        for t in sorted(trials["sim_time"].dropna().unique()):
+        whole = whole_planes(trials)
+        wanted = {"fig4-mean-reward.png": mean_reward_vs_sim_time(whole),
+                  "table1-vs-paper.png": table1_vs_paper_figure(whole)}
+        started = trials[trials["status"].isin(["completed", "failed"])]
+        for t in sorted(started["sim_time"].dropna().unique()):  # a surface shows a plane in progress too
             wanted[f"fig3-surfaces-T{int(t)}.png"] = reward_surfaces(trials[trials["sim_time"] == t],
                                                                      solved_level=paper_values.TABLE1_THRESHOLD)
     for env in sorted(exports.td3["env_id"].dropna().unique()) if not exports.td3.empty else []:
