@@ -1,6 +1,7 @@
 """The `snnsweep` command line: parses arguments and delegates; no logic of its own lives here."""
 from __future__ import annotations
 
+import logging
 import os
 import signal
 import sys
@@ -350,6 +351,10 @@ def serve_command(
 def main() -> None:
     """Console entry point: user errors become one line on stderr and exit code 2; Ctrl-C is exit 130."""
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    # SQLAlchemy's pool logs a connection it could not close with a traceback, through logging's
+    # last-resort handler when nothing is configured; a Ctrl-C while a command closes the database
+    # printed that traceback before exit 130. The commands report their own errors: no last resort.
+    logging.getLogger("sqlalchemy.pool").addHandler(logging.NullHandler())
     try:
         try:
             app()  # typer turns a Ctrl-C inside a command into exit 130

@@ -40,6 +40,19 @@ def _finished(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
             or (t.state == TrialState.FAIL and not t.user_attrs.get(INTERRUPTED))]
 
 
+def _wait_for_a_finished_trial(proc: subprocess.Popen, url: str, timeout: float, poll: float) -> None:
+    """Until the study has a finished trial, while `proc` (the search) still runs: it must still be running."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(poll)
+        try:
+            if _finished(_study(url)):
+                break
+        except Exception:  # the study or the file does not exist yet
+            continue
+    assert proc.poll() is None, f"the search ended before it could be interrupted:\n{proc.communicate()[1][-2000:]}"
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Path) -> None:
@@ -53,15 +66,7 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
     # so at "two finished" the search had already finished all five in 2 of 40 loop runs (exit 0, no resume)
     first = subprocess.Popen(_cli("optuna", "pendulum", "--preset", "smoke", *common, "--dashboards", str(tmp_path / "d")),
                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and first.poll() is None:
-        time.sleep(0.5)
-        try:
-            if _finished(_study(url)):
-                break
-        except (KeyError, Exception):  # the study or the file does not exist yet
-            continue
-    assert first.poll() is None, f"the search ended before it could be interrupted:\n{first.communicate()[1][-2000:]}"
+    _wait_for_a_finished_trial(first, url, timeout=300, poll=0.5)
     first.send_signal(signal.SIGINT)
     _, err = first.communicate(timeout=120)
     assert first.returncode == 130, err[-3000:]
@@ -150,15 +155,7 @@ def test_a_second_ctrl_c_while_ray_stops_still_settles_the_study_and_says_how_to
                                  str(tmp_path / "storage"), "--dashboards", str(tmp_path / "d")),
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.3)
-            try:
-                if _finished(_study(url)):
-                    break
-            except Exception:  # the study or the file does not exist yet
-                continue
-        assert proc.poll() is None, f"the search ended before it could be interrupted:\n{proc.communicate()[1][-2000:]}"
+        _wait_for_a_finished_trial(proc, url, timeout=240, poll=0.3)
         proc.send_signal(signal.SIGINT)
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
