@@ -183,8 +183,9 @@ def ctrl_c_deferred(stopping: str) -> Iterator[None]:
 
     For what must not be cut half-way: ray.init / ray.shutdown (interrupted there, Ray's core worker can
     abort the driver in C++, "terminate called without an active exception", exit -6, no resume hint;
-    1 in 16 double Ctrl-C runs of tests/test_reliability_signals.py), and a search settling its study.
-    `stopping` says what the driver finishes first. A section inside another one leaves the outer in charge.
+    1 in 16 double Ctrl-C runs of tests/test_reliability_signals.py). `stopping` says what the driver
+    finishes first. Where SIGINT already has another handler (an Optuna search's InterruptGuard), that
+    handler stays in charge.
     """
     if threading.current_thread() is not threading.main_thread() or \
             signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
