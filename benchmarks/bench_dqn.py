@@ -17,9 +17,18 @@ that fills the replay past one batch (so learning is on) and finishes any compil
   [P,64,128]x[P,128,64]) in the same dtype in the same run.
 Variants: fp32 / bf16 matmuls, eager / torch.compile (compile time reported separately).
 
+With `--project` (needs P = 121 among the sizes) it also prints the projected wall time of the
+paper's whole grid at these steady-state rates (benchmarks/projection.py): per (T, encoding) a
+121-member population takes 121 x its env-steps per member at 1,000 episodes (from the
+reproduction's exports) over the P = 121 rate (cost per member-step interpolated linearly in T
+between the measured times), times its tail inflation (the plane's members leave as they finish;
+below a working set of `member_chunk` members the per-member cost rises towards the measured
+P = 1 cost), plus compile and emulator time; 16 populations longest first on the cores.
+
     .venv/bin/python benchmarks/bench_dqn.py                      # the full grid
     .venv/bin/python benchmarks/bench_dqn.py --sizes 1,121 --times 3 --variants fp32-eager,fp32-compile
     .venv/bin/python benchmarks/bench_dqn.py --json out.json
+    .venv/bin/python benchmarks/bench_dqn.py --sizes 1,121 --times 3,5,7,10 --variants fp32-compile --project
 """
 from __future__ import annotations
 
@@ -33,6 +42,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+from projection import ENCODINGS, FULL_SIZE_RUNS, PAPER_MEMBERS, TIMES, longest_first, paper_steps, tail_inflation
 
 from snnsweep.agents.dqn import DQNMember, DQNPopulation, DQNSettings
 from snnsweep.snn import Membrane
@@ -124,6 +134,35 @@ def measure(variant: str, members: list[DQNMember], sim_time: int, steps: int, u
     )
 
 
+def project(rows: list[Row], solo_rates: dict[tuple[str, int], float], variant: str, chunk: int,
+            workers: int) -> dict | None:
+    """The paper grid's projected wall time at `variant`'s steady-state rates (module docstring);
+    `solo_rates`: the one-by-one env-steps/s per (variant, T)."""
+    full = {r.sim_time: r for r in rows if r.variant == variant and r.members == PAPER_MEMBERS}
+    if not full:
+        return None
+    times = sorted(full)
+    member_step_s = [1.0 / full[t].env_steps_per_s for t in times]  # CPU s per member-step at P = 121
+    width = chunk or PAPER_MEMBERS
+    solo_share = {t: (1.0 / solo_rates[(variant, t)]) / (width * member_step_s[i]) for i, t in enumerate(times)}
+    runs = [p for p in FULL_SIZE_RUNS if p.exists()]
+    steps, emulator, source = paper_steps(runs)
+    inflation = tail_inflation(runs, width, solo_share) if runs else {k: 1.0 for k in steps}
+    compile_s = float(np.mean([full[t].compile_s for t in times]))
+    pops = {}
+    for t in TIMES:
+        for e in ENCODINGS:
+            train = PAPER_MEMBERS * steps[(t, e)] * float(np.interp(t, times, member_step_s)) * inflation[(t, e)]
+            pops[f"T{t}-{e}"] = train + compile_s + (emulator or {}).get((t, e), 0.0)
+    wall = longest_first(list(pops.values()), workers)
+    print(f"projected paper grid at {variant}'s steady-state rates (measured at T = {times}, chunk {width}, "
+          f"{workers} workers; env-steps per member: {source}; tail inflation "
+          f"{min(inflation.values()):.2f}-{max(inflation.values()):.2f}): {wall / 3600:.2f} h", flush=True)
+    return {"variant": variant, "projected_paper_grid_s": wall, "population_s": pops,
+            "tail_inflation": {f"T{t}-{e}": v for (t, e), v in inflation.items()}, "solo_share": solo_share,
+            "paper_steps_source": source}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="1,11,121", help="population sizes, comma-separated")
@@ -135,6 +174,9 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=DQNSettings.member_chunk,
                     help="members per update call (DQNSettings.member_chunk; 0: the whole population at once)")
     ap.add_argument("--json", help="also write the rows to this file")
+    ap.add_argument("--project", action="store_true",
+                    help="also print the paper grid's projected wall time at these rates (needs P = 121)")
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="cores the projection schedules on")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     sizes = [int(x) for x in args.sizes.split(",")]
@@ -145,6 +187,7 @@ def main() -> None:
             sys.exit(f"unknown variant {v!r}; expected one of {', '.join(VARIANTS)}")
     torch.manual_seed(0)
     rows: list[Row] = []
+    solo_rates: dict[tuple[str, int], float] = {}
     peaks = {(P, dt): bmm_peak(P, dt, 30) for P in sorted({1, *sizes}) for dt in (torch.float32, torch.bfloat16)}
     for variant in variants:
         dtype = torch.bfloat16 if VARIANTS[variant][0] == "bfloat16" else torch.float32
@@ -152,7 +195,7 @@ def main() -> None:
             # the one-by-one baseline: P = 1 populations, two different members, same run
             solo = [measure(variant, population_members(1, offset=k), T, args.steps, args.update_reps,
                             peaks[(1, dtype)], args.chunk) for k in (0, 13)]
-            solo_rate = float(np.mean([r.env_steps_per_s for r in solo]))
+            solo_rate = solo_rates[(variant, T)] = float(np.mean([r.env_steps_per_s for r in solo]))
             for P in sizes:
                 row = solo[0] if P == 1 else measure(variant, population_members(P), T, args.steps,
                                                      args.update_reps, peaks[(P, dtype)], args.chunk)
@@ -166,11 +209,12 @@ def main() -> None:
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                "torch": torch.__version__, "threads": torch.get_num_threads(), "argv": sys.argv[1:],
                "loadavg_end": os.getloadavg()}
+    projections = [p for v in variants if args.project for p in [project(rows, solo_rates, v, args.chunk, args.workers)] if p]
     print(json.dumps(machine))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"machine": machine, "peaks": {f"{P}-{dt}": v for (P, dt), v in peaks.items()},
-                       "rows": [asdict(r) for r in rows]}, fh, indent=2)
+                       "rows": [asdict(r) for r in rows], "projections": projections}, fh, indent=2, default=float)
 
 
 if __name__ == "__main__":

@@ -35,16 +35,16 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-REPO = Path(__file__).resolve().parents[1]
-TIMES = list(range(3, 11))
-ENCODINGS = ["one-neuron", "two-neuron"]
-PAPER_MEMBERS = 121
-# env-steps per member over 1,000 episodes when no finished run is given: the middle of the 65-118k
-# per trial measured on full-size T = 3 and T = 10 slices of the paper grid (published learning rule)
-DEFAULT_PAPER_STEPS = 90_000
-# the reproduction's full-size grid with the published learning rule, in two halves (docs/REPRODUCTION.md)
-FULL_SIZE_RUNS = [REPO / "docs" / "reproduction" / f"cartpole-grid-{half}.csv.gz" for half in ("reproduce", "reproduce-long")]
+from projection import (  # benchmarks/projection.py: run as a script, its folder is on sys.path
+    ENCODINGS,
+    FULL_SIZE_RUNS,
+    PAPER_MEMBERS,
+    REPO,
+    TIMES,
+    longest_first,
+    paper_steps,
+    population_emulator_s,
+)
 
 
 def spec_text(plane: int, episodes: int, compile_mode: str) -> str:
@@ -110,61 +110,6 @@ class CpuSampler:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
-
-
-def population_emulator_s(scores: pd.Series) -> list[float]:
-    """Each trial's population's emulator scoring time (every scored member carries its population's wall)."""
-    return [float(e["emulator_wall_s"]) if isinstance(e, dict) and "emulator_wall_s" in e else np.nan for e in scores]
-
-
-def interpolated(means: pd.Series, path: str) -> dict[tuple[int, str], float]:
-    """Per (T, encoding) means measured at some simulation times, interpolated linearly (held flat beyond)."""
-    out = {}
-    for e in ENCODINGS:
-        known = {int(t): float(v) for (t, enc), v in means.items() if enc == e}
-        if not known:
-            raise SystemExit(f"{path}: no finished trials with encoding {e}")
-        ts = sorted(known)
-        for t in TIMES:
-            out[(t, e)] = float(np.interp(t, ts, [known[k] for k in ts]))
-    return out
-
-
-def paper_steps(paths: list[str] | None) -> tuple[dict[tuple[int, str], float], dict[tuple[int, str], float] | None, str]:
-    """Mean env-steps per member at 1,000 episodes per (T, encoding), the emulator scoring seconds per
-    population when the run scored its models (else None), and where the numbers come from."""
-    if not paths:
-        steps = {(t, e): DEFAULT_PAPER_STEPS for t in TIMES for e in ENCODINGS}
-        return steps, None, f"default {DEFAULT_PAPER_STEPS:,}"
-    from snnsweep.results.export import load_export
-
-    frames = []
-    for path in paths:
-        if path.endswith(".csv.gz"):  # a `snnsweep export` of a finished full-size run
-            df = load_export(path)
-            frames.append(df[df["status"] == "completed"])
-        else:
-            frames.append(pd.read_csv(path))
-    df = pd.concat(frames, ignore_index=True)
-    df = df[df["env_steps"].notna()]
-    means = df.groupby(["sim_time", "encoding"])["env_steps"].mean()
-    names = " + ".join(paths)
-    emulator = None
-    if "emulator" in df:
-        walls = df.assign(emulator_s=population_emulator_s(df["emulator"])).dropna(subset=["emulator_s"])
-        if len(walls):
-            emulator = interpolated(walls.groupby(["sim_time", "encoding"])["emulator_s"].max(), names)
-    measured = sorted({int(t) for t, _ in means.index})
-    return interpolated(means, names), emulator, (f"{names} (measured at T = {measured}, others interpolated, "
-                                                  "held flat past the measured range)")
-
-
-def longest_first(durations: list[float], workers: int) -> float:
-    """Makespan of the durations scheduled longest first on `workers` (the driver's order)."""
-    loads = [0.0] * workers
-    for d in sorted(durations, reverse=True):
-        loads[loads.index(min(loads))] += d
-    return max(loads)
 
 
 def main() -> None:
