@@ -4,7 +4,8 @@ Measures, in one process so the ratios share the machine's load:
   * one member (snn-uniform) alone;
   * a population of 10 (5 seeds x snn-uniform/snn-random) trained together, against the same 10
     members trained one by one (aggregate env-steps/s = 10 x steps / total time);
-  * fp32 against bf16 matmuls for the population.
+  * fp32 against bf16 matmuls for the population, eager and with both losses compiled
+    (`TD3Settings.compile`; compilation happens in the untimed steps and is reported apart).
 Each measurement runs `--warmup` steps of random actions (not timed), then times `--steps`
 learning steps (env step + actor inference + one critic update, actor/targets every 2nd).
 
@@ -29,16 +30,19 @@ from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings, train_pop
 PUBLISHED_SNN_STEPS_PER_S = 77.0  # the published code, spiking actor, Hopper-v5, on this machine (issue 4)
 
 
-def steps_per_second(members, steps: int, warmup: int, dtype: str, device: str) -> float:
+def steps_per_second(members, steps: int, warmup: int, dtype: str, device: str, compile_: bool = False,
+                     timings: dict | None = None) -> float:
     s = TD3Settings(env="hopper", steps=warmup + steps + 1, warmup_steps=warmup, eval_every=0,
-                    replay_size=warmup + steps + 1, matmul_dtype=dtype)
+                    replay_size=warmup + steps + 1, matmul_dtype=dtype, compile=compile_)
     pop = TD3Population(s, members, device=device)
-    for _ in range(warmup + 2):  # random actions, then two updates (allocations) before the clock starts
+    for _ in range(warmup + 2):  # random actions, then two updates (allocations, compilation) before the clock starts
         pop.step()
     start = time.perf_counter()
     for _ in range(steps):
         pop.step()
     elapsed = time.perf_counter() - start
+    if timings is not None:
+        timings["compile_s"] = pop.compile_s
     pop.close()
     return steps / elapsed
 
@@ -64,6 +68,7 @@ def main(argv=None) -> dict:
     p.add_argument("--device", default="cpu")
     p.add_argument("--pendulum-learning", type=int, nargs="?", const=6000, default=0,
                    help="also compare fp32/bf16 learning on Pendulum for N env steps (default 6000)")
+    p.add_argument("--no-compile", action="store_true", help="skip the compiled population measurements")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.quick:
@@ -84,6 +89,13 @@ def main(argv=None) -> dict:
         pop = steps_per_second(population, a.steps, a.warmup, dtype, a.device)
         r[f"population10_per_member_{dtype}"] = pop
         r[f"population10_aggregate_{dtype}"] = pop * len(population)
+    if not a.no_compile:
+        for dtype in ("float32", "bfloat16"):
+            timings: dict = {}
+            pop = steps_per_second(population, a.steps, a.warmup, dtype, a.device, compile_=True, timings=timings)
+            r[f"population10_aggregate_{dtype}_compiled"] = pop * len(population)
+            r[f"compile_s_{dtype}"] = timings["compile_s"]
+            r[f"speedup_{dtype}_compiled_vs_fp32_eager_population"] = pop * len(population) / r["population10_aggregate_float32"]
     r["speedup_population_vs_one_by_one_fp32"] = r["population10_aggregate_float32"] / r["ten_one_by_one_aggregate_fp32"]
     r["speedup_bf16_vs_fp32_population"] = r["population10_aggregate_bfloat16"] / r["population10_aggregate_float32"]
     r["aggregate_vs_published_77"] = r["population10_aggregate_float32"] / PUBLISHED_SNN_STEPS_PER_S

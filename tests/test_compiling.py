@@ -21,6 +21,7 @@ from snnsweep.agents.dqn import (
     build_q_network,
     member_chunks,
 )
+from snnsweep.agents.td3 import AUTO_COMPILE_MEMBER_STEPS, TD3Member, TD3Population, TD3Settings
 from snnsweep.errors import UserError
 from snnsweep.snn import Membrane
 from snnsweep.spec import find_spec, load_spec, parse_spec
@@ -124,6 +125,47 @@ def test_compiled_learning_equals_eager_learning():
         assert e.extra["updates"] > 50
         np.testing.assert_allclose(c.episode_returns, e.episode_returns)
         assert c.env_steps == e.env_steps
+
+
+def test_td3_auto_compiles_only_populations_that_train_long():
+    members = [TD3Member("ann", None, 0), TD3Member("snn-uniform", None, 1)]
+    small = dict(env="pendulum", warmup_steps=10, eval_every=0, hidden=(8, 8))
+    short = TD3Population(TD3Settings(steps=100, replay_size=100, **small), members)
+    long = TD3Population(TD3Settings(steps=AUTO_COMPILE_MEMBER_STEPS // 2, replay_size=100, **small), members)
+    off = TD3Population(TD3Settings(steps=AUTO_COMPILE_MEMBER_STEPS, replay_size=100, compile=False, **small), members)
+    try:
+        assert (short.compiled, long.compiled, off.compiled) == (False, True, False)  # long: built, compiles at its first update
+    finally:
+        for pop in (short, long, off):
+            pop.close()
+    with pytest.raises(UserError, match="compile must be"):
+        TD3Settings(compile="yes")
+
+
+@pytest.mark.slow
+def test_td3_compiled_learning_equals_eager_learning():
+    """Same seeds, both TD3 losses compiled against eager: every critic loss and the actors' weights
+    agree to float tolerance over 60 updates (30 actor steps), for an ANN and both spiking variants."""
+    members = [TD3Member("ann", None, 0), TD3Member("snn-uniform", None, 1), TD3Member("snn-random", None, 2)]
+    runs = {}
+    for compile_ in (False, True):
+        settings = TD3Settings(env="pendulum", steps=200, warmup_steps=100, eval_every=0, replay_size=200,
+                               hidden=(32, 24), compile=compile_)
+        pop = TD3Population(settings, members)
+        initial = {n: p.detach().clone() for n, p in pop.actor.named_parameters()}
+        losses = []
+        for _ in range(160):
+            pop.step()
+            losses.append(pop.last_critic_loss.clone())
+        assert pop.compiled is compile_ and pop.critic_updates == 60
+        final = {n: p.detach().clone() for n, p in pop.actor.named_parameters()}
+        assert all(not torch.equal(final[n], initial[n]) for n in final if "weight" in n)  # the actors learned
+        runs[compile_] = torch.stack(losses[101:]), final
+        pop.close()
+    (eager_losses, eager_actor), (compiled_losses, compiled_actor) = runs[False], runs[True]
+    torch.testing.assert_close(compiled_losses, eager_losses, rtol=1e-4, atol=1e-6)
+    for name, weight in eager_actor.items():
+        torch.testing.assert_close(compiled_actor[name], weight, rtol=1e-4, atol=1e-5)
 
 
 @pytest.mark.slow

@@ -94,6 +94,7 @@ class TD3Settings:
     timing: str = "reference"  # or "chip" (one-step synaptic delay per layer)
     weight_scale: float = 1.0
     matmul_dtype: str = "float32"  # or "bfloat16" (AMX matmuls; elementwise stays float32)
+    compile: bool | str = "auto"  # torch.compile the losses: true, false, or "auto" (where training outlasts compiling)
     memory_fraction: float = 0.8  # refuse a replay that needs more than this share of MemAvailable
     progress_every: int = 100  # env steps between progress callbacks
 
@@ -102,6 +103,8 @@ class TD3Settings:
         self.env = resolve_env_id(self.env)
         if self.matmul_dtype not in MATMUL_DTYPE_NAMES:
             raise UserError(f"matmul dtype must be one of {', '.join(MATMUL_DTYPE_NAMES)}, got {self.matmul_dtype!r}")
+        if not compiling.is_mode(self.compile):
+            raise UserError(f"compile must be true, false or \"auto\", got {self.compile!r}")
         params.check_settings("td3", self, error=UserError, dashes=True)
 
 

@@ -26,7 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from torch import nn
+from torch.func import functional_call
 
+from snnsweep.agents import compiling
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import MemberResult, member_state, paper_metrics, state_dict_bytes
 from snnsweep.agents.memory import check_replay_memory  # /proc/meminfo: plumbing beside the algorithm
@@ -40,6 +42,9 @@ from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
 VARIANTS = ("ann", "snn-uniform", "snn-random")
 MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}  # keys: settings.MATMUL_DTYPE_NAMES
 RANDOM_SIGMA = 0.1  # the paper's randomised membranes: sigma = 0.1 mu
+# "auto" compiles the losses when members x env steps reaches this: compiling both takes one to a few
+# minutes here, which a population of 5 makes back within ~20,000 steps (docs/BENCHMARKS.md)
+AUTO_COMPILE_MEMBER_STEPS = 100_000
 
 # The paper's Table 2: membrane parameters (alpha, beta, threshold) of the spiking actor per environment.
 TABLE2_MEMBRANES = {
@@ -213,6 +218,12 @@ class TD3Population:
         # fused Adam: one kernel per parameter instead of a dozen elementwise passes (same arithmetic)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=s.actor_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=s.critic_lr, fused=True)
+        compile_, notice = compiling.decide(s.compile, P * s.steps >= AUTO_COMPILE_MEMBER_STEPS, dev)
+        if notice:
+            compiling.notice(notice)
+        # the two losses hold nearly all of a step's arithmetic; compiled, inductor fuses the actor's LIF chain
+        self._critic_loss = compiling.CompiledOrEager(self.critic_loss, compile_)
+        self._actor_loss = compiling.CompiledOrEager(self.actor_loss, compile_)
         self.replay = PopulationReplay([stream_seed(x, STREAM_REPLAY) for x in seeds], capacity, obs_dim, act_dim, device=dev)
         self.normaliser = ObsNormaliser(P, self.env.obs_high, device=dev)
         self.explore_rngs = [np.random.default_rng(stream_seed(x, STREAM_EXPLORE)) for x in seeds]
@@ -269,6 +280,16 @@ class TD3Population:
         if self.env_steps > self.settings.warmup_steps:
             self.learn()
 
+    @property
+    def compiled(self) -> bool:
+        return self._critic_loss.active
+
+    @property
+    def compile_s(self) -> float | None:
+        """Wall time of the losses' first compiled calls (compiling or loading cached kernels, plus one run each)."""
+        firsts = [f.first_call_s for f in (self._critic_loss, self._actor_loss) if f.active and f.first_call_s is not None]
+        return sum(firsts) if firsts else None
+
     def fail(self, member: int, reason: str) -> None:
         if self.active[member]:
             self.active[member] = False
@@ -297,16 +318,18 @@ class TD3Population:
         return ((q[:P] - y) ** 2).mean(dim=1) + ((q[P:] - y) ** 2).mean(dim=1)
 
     def actor_loss(self, obs: torch.Tensor) -> torch.Tensor:
-        """Per-member actor loss [P]: -mean Q1(s, mu(s))."""
+        """Per-member actor loss [P]: -mean Q1(s, mu(s)). The critics' weights enter as constants: the
+        actor step needs no gradient for them (a compiled backward would otherwise compute it)."""
         a = self.actor(obs, self.normaliser.max_abs)[0].float()
-        return -self.critics(torch.cat([obs, a], dim=-1)).mean(dim=(1, 2))
+        fixed = {n: p.detach() for n, p in self.critics.named_parameters()}
+        return -functional_call(self.critics, fixed, (torch.cat([obs, a], dim=-1),)).mean(dim=(1, 2))
 
     def learn(self) -> None:
         """One critic update for every member; every `policy_delay` updates also the actor and the targets."""
         s = self.settings
         batch = self.replay.sample(s.batch_size)
         rows = torch.as_tensor(np.flatnonzero(self.active), device=self.device)
-        losses = self.critic_loss(batch, self.smoothing_noise())
+        losses = self._critic_loss(batch, self.smoothing_noise())
         self.critic_opt.zero_grad(set_to_none=True)
         losses[rows].sum().backward()  # failed members get no gradient; the sum keeps members independent
         self.critic_opt.step()
@@ -314,10 +337,10 @@ class TD3Population:
         self.critic_updates += 1
         self._check_finite(self.last_critic_loss, "critic loss")
         if self.critic_updates % s.policy_delay == 0:
-            a_losses = self.actor_loss(batch["obs"])
+            a_losses = self._actor_loss(batch["obs"])
             self.actor_opt.zero_grad(set_to_none=True)
             rows = torch.as_tensor(np.flatnonzero(self.active), device=self.device)
-            a_losses[rows].sum().backward(inputs=list(self.actor.parameters()))
+            a_losses[rows].sum().backward()
             self.actor_opt.step()
             self.last_actor_loss = a_losses.detach().cpu()
             self._check_finite(self.last_actor_loss, "actor loss")
@@ -523,6 +546,7 @@ def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float 
             "final_eval_returns": [float(r) for r in ev],
             "train_metric": train_metric,
             "critic_updates": pop.critic_updates,
+            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": pop.compiled, "compile_s": pop.compile_s,
         },
         checkpoint=state_dict_bytes(pop.actor_checkpoint(p)),
         artifacts=artifacts,
