@@ -113,3 +113,10 @@ class CompiledOrEager:
             self.compiled = None
             notice(f"torch.compile failed for {self.fn.__name__} ({type(exc).__name__}); training eagerly")
             return self.fn(*args, **kwargs)
+
+
+def compile_seconds(*fns: CompiledOrEager) -> float | None:
+    """Wall time of the compiled functions' first calls (compiling or loading cached kernels, plus one run
+    each); None when none of them compiled or ran yet."""
+    firsts = [f.first_call_s for f in fns if f.active and f.first_call_s is not None]
+    return sum(firsts) if firsts else None

@@ -179,9 +179,7 @@ class WorkingSet:
 
     @property
     def compile_s(self) -> float | None:
-        """Wall time of the first compiled calls (compiling or loading cached kernels, plus one run each)."""
-        firsts = [f.first_call_s for f in (self.loss_fn, self.act_fn) if f.active and f.first_call_s is not None]
-        return sum(firsts) if firsts else None
+        return compiling.compile_seconds(self.loss_fn, self.act_fn)
 
     def online(self) -> dict[str, torch.Tensor]:
         return {**self.params, **self.buffers}

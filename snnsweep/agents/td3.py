@@ -286,9 +286,7 @@ class TD3Population:
 
     @property
     def compile_s(self) -> float | None:
-        """Wall time of the losses' first compiled calls (compiling or loading cached kernels, plus one run each)."""
-        firsts = [f.first_call_s for f in (self._critic_loss, self._actor_loss) if f.active and f.first_call_s is not None]
-        return sum(firsts) if firsts else None
+        return compiling.compile_seconds(self._critic_loss, self._actor_loss)
 
     def fail(self, member: int, reason: str) -> None:
         if self.active[member]:
