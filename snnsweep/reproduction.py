@@ -182,8 +182,13 @@ def claims_block(trials: pd.DataFrame) -> str:
     rows.append(("two-neuron above one-neuron at every T",
                  ", ".join(f"T = {t}: {_share(t1, t, 'two-neuron'):.2f}% vs {one[t]:.2f}%" for t in both) or "n/a",
                  _verdict(above)))
-    for t, paper in ((3, 30.74), (5, 48.19)):
-        ours = _share(t1, t, "two-neuron")
+    two = {t: _share(t1, t, "two-neuron") for t in sorted({3, 5, *both})}  # the paper's stated ones, and every measured T
+    first, last = two.get(3), two.get(10)
+    rows.append(("two-neuron: higher at T = 10 than at T = 3 (30.74% to 48.47%)",
+                 "n/a" if None in (first, last) else f"T = 3: {first:.2f}%, T = 10: {last:.2f}%",
+                 _verdict(None if None in (first, last) else last > first)))
+    for t, ours in two.items():
+        paper = paper_values.table1(t, "two-neuron")
         rows.append((f"two-neuron {paper:.2f}% at T = {t}", "n/a" if ours is None else f"{ours:.2f}%",
                      "not measured yet" if ours is None else _distance(ours, paper)))
     two5, one10 = _share(t1, 5, "two-neuron"), _share(t1, 10, "one-neuron")

@@ -66,3 +66,23 @@ def test_members_are_seeded_on_their_own():
     assert np.all(np.abs(a) <= 0.05)
     with pytest.raises(ValueError, match="unknown CartPole version"):
         make_cartpole("CartPole-v9", [0])
+
+
+def test_fixed_start_begins_every_episode_where_the_published_reset_does():
+    """fixed_start: every episode of a member starts from gymnasium's reset(seed=seed) state, as the
+    published code's reset(seed=...) before every episode gives; by default each episode draws anew."""
+    seeds = [0, 7]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        published = np.stack([gym.make("CartPole-v0").reset(seed=s)[0] for s in seeds])
+    fixed, fresh = make_cartpole("CartPole-v0", seeds, fixed_start=True), make_cartpole("CartPole-v0", seeds)
+    starts: dict[str, list[np.ndarray]] = {"fixed": [], "fresh": []}
+    for name, env in (("fixed", fixed), ("fresh", fresh)):
+        np.testing.assert_array_equal(env.observations(), published)
+        for _ in range(300):  # always pushing right: every episode falls within a few dozen steps
+            out = env.step(np.ones(2, dtype=np.int64))
+            ended = out.terminated | out.truncated
+            starts[name].extend(out.obs[ended])
+    assert len(starts["fixed"]) >= 10 and len(starts["fresh"]) >= 10
+    assert all(any(np.array_equal(s, p) for p in published) for s in starts["fixed"])
+    assert not any(any(np.array_equal(s, p) for p in published) for s in starts["fresh"])

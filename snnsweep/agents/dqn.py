@@ -261,7 +261,7 @@ class DQNPopulation:
         self.members = list(members)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         P = len(members)
-        self.env = make_cartpole(s.env_id, [m.seed for m in members])
+        self.env = make_cartpole(s.env_id, [m.seed for m in members], s.fixed_start)
         self.replay = PopulationReplay(member_seeds(members, REPLAY_STREAM), s.replay_size,
                                        self.env.observation_size, 0, action_dtype=torch.long, device=self.device)
         self.streams = ExplorationStreams([m.seed for m in members])

@@ -43,6 +43,7 @@ class DQNSettings:
     lr: float = 1e-3  # paper: Adam, learning rate 1e-3
     replay_size: int = 40_000  # paper: replay memory of 4 * 10^4 transitions
     truncation_as_terminal: bool = False  # published code: True (no bootstrap through the time limit)
+    fixed_start: bool = False  # published code: True (env.reset(seed) before every episode: one start state)
     matmul_dtype: str = "float32"  # "bfloat16": bf16 matmuls, fp32 state and master weights
     compile: bool | str = "auto"  # torch.compile the update: true, false, or "auto" (where training outlasts compiling)
     member_chunk: int = MEMBER_CHUNK  # members per update call (0: the whole population at once)

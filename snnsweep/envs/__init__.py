@@ -17,9 +17,9 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def make_cartpole(env_id: str, seeds: Sequence[int]) -> BatchedCartPole:
-    """One CartPole per seed, stepped together."""
-    return BatchedCartPole(seeds, env_id)
+def make_cartpole(env_id: str, seeds: Sequence[int], fixed_start: bool = False) -> BatchedCartPole:
+    """One CartPole per seed, stepped together (`fixed_start`: every episode from the member's first start)."""
+    return BatchedCartPole(seeds, env_id, fixed_start)
 
 
 __all__ = ["CARTPOLE_SPECS", "GYM_ENVS", "BatchedCartPole", "GymPopulation", "make_cartpole", "make_gym_population"]

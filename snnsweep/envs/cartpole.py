@@ -47,7 +47,9 @@ class BatchedCartPole:
     observation_size = 4
     num_actions = 2
 
-    def __init__(self, seeds: Sequence[int], env_id: str = "CartPole-v0") -> None:
+    def __init__(self, seeds: Sequence[int], env_id: str = "CartPole-v0", fixed_start: bool = False) -> None:
+        """`fixed_start`: every episode of member i starts where its first did, as the published code's
+        `env.reset(seed=seed)` before every episode does (default: each episode draws a new start)."""
         if env_id not in CARTPOLE_SPECS:
             raise ValueError(f"unknown CartPole version {env_id!r}; expected one of {', '.join(CARTPOLE_SPECS)}")
         self.env_id = env_id
@@ -57,11 +59,19 @@ class BatchedCartPole:
         self.state = np.zeros((self.num_members, 4), dtype=np.float64)
         self.elapsed = np.zeros(self.num_members, dtype=np.int64)
         self._draw_initial(np.arange(self.num_members))
+        self.first_state = self.state.copy() if fixed_start else None
 
     def _draw_initial(self, rows: np.ndarray) -> None:
         for r in rows:
             self.state[r] = self.rngs[r].uniform(low=-RESET_BOUND, high=RESET_BOUND, size=(4,))
         self.elapsed[rows] = 0
+
+    def _reset(self, rows: np.ndarray) -> None:
+        if self.first_state is None:
+            self._draw_initial(rows)
+        else:
+            self.state[rows] = self.first_state[rows]
+            self.elapsed[rows] = 0
 
     def observations(self, members: np.ndarray | None = None) -> np.ndarray:
         rows = slice(None) if members is None else np.asarray(members)
@@ -94,7 +104,7 @@ class BatchedCartPole:
         next_obs = new.astype(np.float32)
         done = rows[terminated | truncated]
         if done.size:
-            self._draw_initial(done)
+            self._reset(done)
         return CartPoleStep(
             next_obs=next_obs,
             reward=np.ones(rows.size, dtype=np.float32),  # +1 every step, the terminating one included
