@@ -120,9 +120,14 @@ def test_the_reproduction_presets_cover_the_paper_plane_with_the_stated_rules():
     # the learning-rule slice is the T = 5 two-neuron plane of `reproduce`, point for point, with the other rule
     same_plane = {point(p) for p in plans["reproduce"] if (p.sim_time, p.encoding) == (5, "two-neuron")}
     assert {point(p) for p in plans["reproduce-bootstrap"]} == same_plane
+    # the start-state slice is the T = 5 planes of `reproduce`, both encodings, with one start state per member
+    fixed = parse_spec(text, "cartpole-grid", "reproduce-fixed-start")
+    assert {point(p) for p in expand(fixed)} == {point(p) for p in plans["reproduce"] if p.sim_time == 5}
+    assert fixed.agent["fixed_start"] is True and all(s.agent.get("fixed_start", False) is False for s in specs.values())
     for name, rule in (("reproduce", True), ("reproduce-long", True), ("reproduce-bootstrap", False)):
         assert specs[name].agent["truncation_as_terminal"] is rule, name
         assert specs[name].agent.get("episodes", 1000) == 1000 and specs[name].execution.emulator_episodes == 10
+    assert fixed.agent["truncation_as_terminal"] is True and fixed.execution.emulator_episodes == 10
     td3 = parse_spec((sweeps_dir() / "td3-pendulum.toml").read_text(), "td3-pendulum", "reproduce")
     assert len(expand(td3)) == 15 and td3.agent["steps"] == 20_000 and td3.agent["eval_every"] == 1_000
 
