@@ -39,6 +39,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -177,7 +178,17 @@ def main() -> None:
     ap.add_argument("--project", action="store_true",
                     help="also print the paper grid's projected wall time at these rates (needs P = 121)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="cores the projection schedules on")
+    ap.add_argument("--from-json", metavar="FILE",
+                    help="measure nothing: project from the rows an earlier --json run wrote (with --project)")
     args = ap.parse_args()
+    if args.from_json:
+        saved = json.loads(open(args.from_json).read())
+        rows = [Row(**r) for r in saved["rows"]]
+        solo = {(r.variant, r.sim_time): r.env_steps_per_s / r.speedup_vs_one_by_one for r in rows}
+        projections = [p for v in dict.fromkeys(r.variant for r in rows) for p in [project(rows, solo, v, args.chunk, args.workers)] if p]
+        if args.json:
+            Path(args.json).write_text(json.dumps({"from": args.from_json, "projections": projections}, indent=2, default=float))
+        return
     torch.set_num_threads(args.threads)
     sizes = [int(x) for x in args.sizes.split(",")]
     times = [int(x) for x in args.times.split(",")]

@@ -67,7 +67,7 @@ def paper_steps(paths: Sequence[str | Path] | None) -> tuple[dict[tuple[int, str
         return steps, None, f"default {DEFAULT_PAPER_STEPS:,}"
     df = finished_trials(paths)
     means = df.groupby(["sim_time", "encoding"])["env_steps"].mean()
-    names = " + ".join(map(str, paths))
+    names = " + ".join(_shown(p) for p in paths)
     emulator = None
     if "emulator" in df:
         walls = df.assign(emulator_s=population_emulator_s(df["emulator"])).dropna(subset=["emulator_s"])
@@ -76,6 +76,12 @@ def paper_steps(paths: Sequence[str | Path] | None) -> tuple[dict[tuple[int, str
     measured = sorted({int(t) for t, _ in means.index})
     return interpolated(means, names), emulator, (f"{names} (measured at T = {measured}, others interpolated, "
                                                   "held flat past the measured range)")
+
+
+def _shown(path: str | Path) -> str:
+    """A path as the reader typed it: relative to the repository when it lies inside it."""
+    path = Path(path).resolve()
+    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
 
 
 def shrinking_cost(member_steps: Sequence[float], full: int, solo_share: float) -> float:
@@ -107,7 +113,7 @@ def tail_inflation(paths: Sequence[str | Path], full: int, solo_share: dict[int,
     for (t, e), g in df.groupby(["sim_time", "encoding"]):
         share = float(np.interp(int(t), sorted(solo_share), [solo_share[k] for k in sorted(solo_share)]))
         known[(int(t), e)] = shrinking_cost(g["env_steps"].to_numpy(), full, share)
-    return interpolated(pd.Series(known), " + ".join(map(str, paths)))
+    return interpolated(pd.Series(known), " + ".join(_shown(p) for p in paths))
 
 
 def longest_first(durations: list[float], workers: int) -> float:
