@@ -81,6 +81,15 @@ def test_claims_say_yes_no_or_not_measured_from_the_data():
     assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | no: +44.3 points |")
     assert lines["one-neuron 20.22% at T = 5"].endswith("| 50.00% | no: +29.8 points |")
     assert lines["two-neuron at T = 5 above one-neuron at T = 10"].endswith("| n/a | not measured yet |")
+    assert lines["two-neuron: higher at T = 10 than at T = 3 (30.74% to 48.47%)"].endswith("| n/a | not measured yet |")
+    ten = pd.DataFrame([_trial(10, enc, i < 2, 196.0 if i < 2 else 50.0) for enc in ("one-neuron", "two-neuron") for i in range(4)])
+    ten["solved"] = ten["solved"].astype("boolean")
+    lines = {line.split(" | ")[0].lstrip("| "): line
+             for line in reproduction.claims_block(pd.concat([trials, ten], ignore_index=True)).splitlines()[2:]}
+    assert lines["two-neuron: higher at T = 10 than at T = 3 (30.74% to 48.47%)"].endswith(
+        "| T = 3: 75.00%, T = 10: 50.00% | no |")
+    assert lines["two-neuron 48.47% at T = 10"].endswith("| 50.00% | yes: +1.5 points |")
+    assert lines["two-neuron at T = 5 above one-neuron at T = 10"].endswith("| 25.00% vs 50.00% | no |")
 
 
 def _td3(variant: str, seed: int, metric: float, curve: list[float], l1: float = 0.05, l2: float = 0.1) -> dict:
