@@ -42,9 +42,9 @@ from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
 VARIANTS = ("ann", "snn-uniform", "snn-random")
 MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}  # keys: settings.MATMUL_DTYPE_NAMES
 RANDOM_SIGMA = 0.1  # the paper's randomised membranes: sigma = 0.1 mu
-# "auto" compiles the losses when members x env steps reaches this, e.g. the paper's 1e6-step runs:
-# compiling both takes one to five minutes here against a gain of about 1.4x per step (docs/BENCHMARKS.md),
-# so short runs (the Pendulum reproduction's 5 x 20,000 steps) stay eager
+# "auto" compiles the losses when members x env steps reaches this, e.g. the paper's 1e6-step runs; the gain
+# is 1.23x per step (fp32, population of 10 on Hopper; docs/BENCHMARKS.md) and the first compiled calls took
+# 10 s on a warm cache, so the bound is conservative until a cold compile is measured
 AUTO_COMPILE_MEMBER_STEPS = 500_000
 
 # The paper's Table 2: membrane parameters (alpha, beta, threshold) of the spiking actor per environment.
