@@ -195,7 +195,7 @@ def time_update(chunk: int, sim_time: int, dtype, reps: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--times", default="3,10", help="simulation times, comma-separated")
-    ap.add_argument("--chunks", default="16", help="members per update call, comma-separated")
+    ap.add_argument("--chunks", default="4,16", help="members per update call, comma-separated")
     ap.add_argument("--bf16", action="store_true", help="also time with bf16 matmuls")
     ap.add_argument("--reps", type=int, default=7, help="timed P = 121 updates per design (median reported)")
     ap.add_argument("--json", help="also write the results to this file")

@@ -17,9 +17,9 @@ that fills the replay past one batch (so learning is on) and finishes any compil
   [P,64,128]x[P,128,64]) in the same dtype in the same run.
 Variants: fp32 / bf16 matmuls, eager / torch.compile (compile time reported separately).
 
-With `--project` (needs P = 121 among the sizes) it also prints the projected wall time of the
-paper's whole grid at these steady-state rates (benchmarks/projection.py): per (T, encoding) a
-121-member population takes 121 x its env-steps per member at 1,000 episodes (from the
+Whenever P = 121 is among the sizes (as in `make bench`; `--no-project` turns it off) it also
+prints the projected wall time of the paper's whole grid at these steady-state rates
+(benchmarks/projection.py): per (T, encoding) a 121-member population takes 121 x its env-steps per member at 1,000 episodes (from the
 reproduction's exports) over the P = 121 rate (cost per member-step interpolated linearly in T
 between the measured times), times its tail inflation (the plane's members leave as they finish;
 below a working set of `member_chunk` members the per-member cost rises towards the measured
@@ -175,8 +175,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=DQNSettings.member_chunk,
                     help="members per update call (DQNSettings.member_chunk; 0: the whole population at once)")
     ap.add_argument("--json", help="also write the rows to this file")
-    ap.add_argument("--project", action="store_true",
-                    help="also print the paper grid's projected wall time at these rates (needs P = 121)")
+    ap.add_argument("--project", action=argparse.BooleanOptionalAction, default=True,
+                    help="also print the paper grid's projected wall time at these rates (when P = 121 is measured)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="cores the projection schedules on")
     ap.add_argument("--from-json", metavar="FILE",
                     help="measure nothing: project from the rows an earlier --json run wrote (with --project)")
