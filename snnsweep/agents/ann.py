@@ -9,6 +9,34 @@ from torch import nn
 from snnsweep.snn.network import member_generators
 
 
+class SavedOutputReLU(torch.autograd.Function):
+    """max(x, 0) cast to `dtype` (the next layer's matmul dtype; None: x's own), whose backward keeps
+    that output instead of a boolean mask.
+
+    With torch.relu, the compiled training graph saves `out <= 0` as a bool tensor for the backward,
+    and inductor's CPU kernels store bool tensors about 30x slower than float ones (docs/BENCHMARKS.md,
+    TD3). Here the one saved tensor is the output, which the next layer's weight gradient needs
+    anyway. The gradient is torch.relu's: g where the output is positive, else 0. (In bf16, a positive
+    float32 below bf16's smallest subnormal, ~9e-41, rounds to 0 and passes no gradient.)
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, dtype: torch.dtype | None) -> torch.Tensor:  # type: ignore[override]
+        out = torch.relu(x) if dtype is None else torch.relu(x).to(dtype)
+        ctx.save_for_backward(out)
+        ctx.in_dtype = x.dtype
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # type: ignore[override]
+        (out,) = ctx.saved_tensors
+        return torch.where(out > 0, grad, 0.0).to(ctx.in_dtype), None
+
+
+def relu(x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    return SavedOutputReLU.apply(x, dtype)
+
+
 class PopulationMLP(nn.Module):
     """P MLPs of sizes [in, H1, ..., out] with biases; ReLU between layers, optional tanh output.
 
@@ -53,5 +81,5 @@ class PopulationMLP(nn.Module):
             else:
                 x = torch.bmm(x.to(self.matmul_dtype), w.to(self.matmul_dtype)).to(b.dtype) + b
             if li < last:
-                x = torch.relu(x)
+                x = relu(x, self.matmul_dtype)  # bf16: already the next matmul's operand
         return torch.tanh(x) if self.output_activation == "tanh" else x

@@ -31,6 +31,7 @@ from torch.func import functional_call
 from snnsweep.agents import compiling
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import MemberResult, member_state, paper_metrics, state_dict_bytes
+from snnsweep.agents.matmul_copies import MatmulCopies
 from snnsweep.agents.memory import check_replay_memory  # /proc/meminfo: plumbing beside the algorithm
 from snnsweep.agents.raster import encode as raster_npz  # the raster.npz format lives in agents/raster.py
 from snnsweep.agents.replay import PopulationReplay
@@ -216,6 +217,12 @@ class TD3Population:
         self.critics_target = copy.deepcopy(self.critics)
         for p in (*self.actor_target.parameters(), *self.critics_target.parameters()):
             p.requires_grad_(False)
+        # bf16 matmuls: each weight matrix cast once per update instead of once per forward
+        dtype = MATMUL_DTYPES[s.matmul_dtype]
+        self.actor_w = MatmulCopies(self.actor, dtype, trainable=True)
+        self.actor_target_w = MatmulCopies(self.actor_target, dtype, trainable=False)
+        self.critics_w = MatmulCopies(self.critics, dtype, trainable=True)
+        self.critics_target_w = MatmulCopies(self.critics_target, dtype, trainable=False)
         # fused Adam: one kernel per parameter instead of a dozen elementwise passes (same arithmetic)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=s.actor_lr, fused=True)
         self.critic_opt = torch.optim.Adam(self.critics.parameters(), lr=s.critic_lr, fused=True)
@@ -223,8 +230,8 @@ class TD3Population:
         if notice:
             compiling.notice(notice)
         # the two losses hold nearly all of a step's arithmetic; compiled, inductor fuses the actor's LIF chain
-        self._critic_loss = compiling.CompiledOrEager(self.critic_loss, compile_)
-        self._actor_loss = compiling.CompiledOrEager(self.actor_loss, compile_)
+        self._critic_loss = compiling.CompiledOrEager(self.critic_loss_with, compile_)
+        self._actor_loss = compiling.CompiledOrEager(self.actor_loss_with, compile_)
         self.replay = PopulationReplay([stream_seed(x, STREAM_REPLAY) for x in seeds], capacity, obs_dim, act_dim, device=dev)
         self.normaliser = ObsNormaliser(P, self.env.obs_high, device=dev)
         self.explore_rngs = [np.random.default_rng(stream_seed(x, STREAM_EXPLORE)) for x in seeds]
@@ -250,7 +257,8 @@ class TD3Population:
             return np.stack([rng.uniform(-hi, hi, A) for rng in self.explore_rngs]).astype(np.float32)
         with torch.no_grad():
             x = torch.as_tensor(obs, device=self.device).unsqueeze(1)
-            mu = self.actor(x, self.normaliser.max_abs)[0].squeeze(1).float().cpu().numpy()
+            mu = functional_call(self.actor, self.actor_w.tensors, (x, self.normaliser.max_abs))[0]
+            mu = mu.squeeze(1).float().cpu().numpy()
         noise = np.stack([rng.normal(0.0, s.exploration_noise * hi, A) for rng in self.explore_rngs])
         return np.clip(mu + noise, -hi, hi).astype(np.float32)
 
@@ -303,44 +311,62 @@ class TD3Population:
 
     def critic_loss(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
         """Per-member critic loss [P]: MSE(Q1, y) + MSE(Q2, y) with the smoothed, twin-min target."""
+        return self._critic_loss(batch, noise, self.critics_w.tensors, self.critics_target_w.tensors,
+                                 self.actor_target_w.tensors)
+
+    def critic_loss_with(
+        self, batch: dict[str, torch.Tensor], noise: torch.Tensor, critics_w: dict[str, torch.Tensor],
+        critics_target_w: dict[str, torch.Tensor], actor_target_w: dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """`critic_loss` with the networks' bf16 weight copies passed in (`MatmulCopies.tensors`; empty in
+        float32), so that the compiled function takes them as inputs."""
         s, P = self.settings, self.num_members
         obs, act = batch["obs"], batch["action"]
         with torch.no_grad():
             nxt = batch["next_obs"]
-            a_next = self.actor_target(nxt, self.normaliser.max_abs)[0].float()
+            a_next = functional_call(self.actor_target, actor_target_w, (nxt, self.normaliser.max_abs))[0].float()
             a_next = smoothed_target_actions(a_next, noise, s, self.max_action)
             x_next = torch.cat([nxt, a_next], dim=-1)
-            q_next = self.critics_target(torch.cat([x_next, x_next])).squeeze(-1)
+            q_next = functional_call(self.critics_target, critics_target_w, (torch.cat([x_next, x_next]),)).squeeze(-1)
             y = td3_targets(batch["reward"], batch["terminated"], q_next[:P], q_next[P:], s.gamma)
         x = torch.cat([obs, act], dim=-1)
-        q = self.critics(torch.cat([x, x])).squeeze(-1)
+        q = functional_call(self.critics, critics_w, (torch.cat([x, x]),)).squeeze(-1)
         return ((q[:P] - y) ** 2).mean(dim=1) + ((q[P:] - y) ** 2).mean(dim=1)
 
     def actor_loss(self, obs: torch.Tensor) -> torch.Tensor:
         """Per-member actor loss [P]: -mean Q1(s, mu(s)). The critics' weights enter as constants: the
         actor step needs no gradient for them (a compiled backward would otherwise compute it)."""
-        a = self.actor(obs, self.normaliser.max_abs)[0].float()
-        fixed = {n: p.detach() for n, p in self.critics.named_parameters()}
-        return -functional_call(self.critics, fixed, (torch.cat([obs, a], dim=-1),)).mean(dim=(1, 2))
+        fixed = {**{n: p.detach() for n, p in self.critics.named_parameters()}, **self.critics_w.detached()}
+        return self._actor_loss(obs, self.actor_w.tensors, fixed)
+
+    def actor_loss_with(self, obs: torch.Tensor, actor_w: dict[str, torch.Tensor],
+                        critics_fixed: dict[str, torch.Tensor]) -> torch.Tensor:
+        """`actor_loss` with the actor's weight copies and the critics' constant weights passed in."""
+        a = functional_call(self.actor, actor_w, (obs, self.normaliser.max_abs))[0].float()
+        return -functional_call(self.critics, critics_fixed, (torch.cat([obs, a], dim=-1),)).mean(dim=(1, 2))
 
     def learn(self) -> None:
         """One critic update for every member; every `policy_delay` updates also the actor and the targets."""
         s = self.settings
         batch = self.replay.sample(s.batch_size)
         rows = torch.as_tensor(np.flatnonzero(self.active), device=self.device)
-        losses = self._critic_loss(batch, self.smoothing_noise())
+        losses = self.critic_loss(batch, self.smoothing_noise())
         self.critic_opt.zero_grad(set_to_none=True)
         losses[rows].sum().backward()  # failed members get no gradient; the sum keeps members independent
+        self.critics_w.grads_to_masters()
         self.critic_opt.step()
+        self.critics_w.refresh()
         self.last_critic_loss = losses.detach().cpu()
         self.critic_updates += 1
         self._check_finite(self.last_critic_loss, "critic loss")
         if self.critic_updates % s.policy_delay == 0:
-            a_losses = self._actor_loss(batch["obs"])
+            a_losses = self.actor_loss(batch["obs"])
             self.actor_opt.zero_grad(set_to_none=True)
             rows = torch.as_tensor(np.flatnonzero(self.active), device=self.device)
             a_losses[rows].sum().backward()
+            self.actor_w.grads_to_masters()
             self.actor_opt.step()
+            self.actor_w.refresh()
             self.last_actor_loss = a_losses.detach().cpu()
             self._check_finite(self.last_actor_loss, "actor loss")
             self.update_targets()
@@ -350,6 +376,8 @@ class TD3Population:
         with torch.no_grad():
             for online, target in ((self.actor, self.actor_target), (self.critics, self.critics_target)):
                 torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+        self.actor_target_w.refresh()
+        self.critics_target_w.refresh()
 
     def _check_finite(self, losses: torch.Tensor, what: str) -> None:
         for m in np.flatnonzero(self.active & ~np.isfinite(losses.numpy())):
