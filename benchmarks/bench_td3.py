@@ -19,11 +19,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import tempfile
 import sys
 import time
 
+import numpy as np
 import torch
+from scipy import stats
 
 from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings, train_population
 
@@ -47,39 +51,33 @@ def steps_per_second(members, steps: int, warmup: int, dtype: str, device: str, 
     return steps / elapsed
 
 
-def pendulum_learning(steps: int, device: str) -> dict:
-    """bf16 against fp32 matmuls: final evaluation return of snn-uniform and ann on Pendulum (seed 0, 400/300)."""
-    out = {}
-    members = [TD3Member("ann", None, 0), TD3Member("snn-uniform", None, 0)]
+def pendulum_learning(steps: int, seeds: int, device: str) -> dict:
+    """bf16 against fp32 matmuls, paired by seed: final evaluation return (10 episodes) of spiking actors
+    (snn-uniform, 400/300) on Pendulum, `seeds` members per precision trained as one compiled population."""
+    out: dict = {"steps": steps, "seeds": seeds}
+    members = [TD3Member("snn-uniform", None, k) for k in range(seeds)]
     for dtype in ("float32", "bfloat16"):
-        s = TD3Settings(env="pendulum", steps=steps, eval_every=0, final_eval_episodes=10, matmul_dtype=dtype)
+        s = TD3Settings(env="pendulum", steps=steps, eval_every=0, final_eval_episodes=10, matmul_dtype=dtype,
+                        compile=True)
         start = time.perf_counter()
         res = train_population(s, members, device=device)
-        out[dtype] = {"ann": res[0].metric, "snn-uniform": res[1].metric, "wall_s": time.perf_counter() - start}
+        out[dtype] = {"metrics": [r.metric for r in res], "wall_s": time.perf_counter() - start}
+    diff = np.asarray(out["bfloat16"]["metrics"]) - np.asarray(out["float32"]["metrics"])
+    out["paired_difference_mean"] = float(diff.mean())
+    if seeds > 1:
+        half = float(stats.t.ppf(0.975, seeds - 1) * diff.std(ddof=1) / np.sqrt(seeds))
+        out["paired_difference_ci95"] = [float(diff.mean()) - half, float(diff.mean()) + half]
+        out["paired_t_p"] = float(stats.ttest_rel(out["bfloat16"]["metrics"], out["float32"]["metrics"]).pvalue)
+        out["wilcoxon_p"] = float(stats.wilcoxon(diff).pvalue)
     return out
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=200, help="timed learning steps per measurement")
-    p.add_argument("--warmup", type=int, default=200, help="untimed random-action steps before (>= batch size)")
-    p.add_argument("--quick", action="store_true", help="smoke run: 20 timed steps")
-    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--pendulum-learning", type=int, nargs="?", const=6000, default=0,
-                   help="also compare fp32/bf16 learning on Pendulum for N env steps (default 6000)")
-    p.add_argument("--no-compile", action="store_true", help="skip the compiled population measurements")
-    p.add_argument("--json", default=None)
-    a = p.parse_args(argv)
-    if a.quick:
-        a.steps, a.warmup = 20, 120
-    if a.threads:
-        torch.set_num_threads(a.threads)
+def throughput(a: argparse.Namespace) -> dict:
+    """The env-steps/s measurements (module docstring)."""
     seeds = range(5)
     population = [TD3Member(v, None, s) for v in ("snn-uniform", "snn-random") for s in seeds]
     r = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, "
                     f"{torch.get_num_threads()} threads",
-         "command": "python benchmarks/bench_td3.py " + " ".join(sys.argv[1:] if argv is None else argv),
          "steps_timed": a.steps}
     one = steps_per_second([population[0]], a.steps, a.warmup, "float32", a.device)
     r["one_member_fp32"] = one
@@ -99,8 +97,37 @@ def main(argv=None) -> dict:
     r["speedup_population_vs_one_by_one_fp32"] = r["population10_aggregate_float32"] / r["ten_one_by_one_aggregate_fp32"]
     r["speedup_bf16_vs_fp32_population"] = r["population10_aggregate_bfloat16"] / r["population10_aggregate_float32"]
     r["aggregate_vs_published_77"] = r["population10_aggregate_float32"] / PUBLISHED_SNN_STEPS_PER_S
-    if a.pendulum_learning:
-        r["pendulum_learning"] = pendulum_learning(a.pendulum_learning, a.device)
+    r["loadavg_end"] = os.getloadavg()
+    return r
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=200, help="timed learning steps per measurement")
+    p.add_argument("--warmup", type=int, default=200, help="untimed random-action steps before (>= batch size)")
+    p.add_argument("--quick", action="store_true", help="smoke run: 20 timed steps")
+    p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--pendulum-learning", type=int, nargs="?", const=6000, default=0,
+                   help="also compare fp32/bf16 learning on Pendulum for N env steps (default 6000)")
+    p.add_argument("--pendulum-seeds", type=int, default=10, help="paired seeds of the Pendulum comparison")
+    p.add_argument("--pendulum-only", action="store_true", help="run only the Pendulum comparison")
+    p.add_argument("--cold-cache", action="store_true",
+                   help="compile against an empty inductor cache (a fresh temp folder): the first-call times are cold")
+    p.add_argument("--no-compile", action="store_true", help="skip the compiled population measurements")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    if a.quick:
+        a.steps, a.warmup = 20, 120
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    if a.cold_cache:
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench-td3-inductor-")
+    r = {"command": "python benchmarks/bench_td3.py " + " ".join(sys.argv[1:] if argv is None else argv)}
+    if not a.pendulum_only:
+        r.update(throughput(a))
+    if a.pendulum_learning or a.pendulum_only:
+        r["pendulum_learning"] = pendulum_learning(a.pendulum_learning or 6000, a.pendulum_seeds, a.device)
     text = json.dumps(r, indent=2)
     print(text)
     if a.json:
