@@ -2,8 +2,8 @@
 
 The training path (`snnsweep.agents.dqn.td_losses` + `backward()`, compiled) simulates the network
 update by update: every update runs the layer's matmul on one [C, B, H] slice and then its LIF
-step, and autograd saves what the backward needs. The alternative measured here is the fused
-design issue 12 suggests: each layer's whole time loop at once (in the reference timing a layer's
+step, and autograd saves what the backward needs. The alternative measured here is a fused
+time loop: each layer's whole time loop at once (in the reference timing a layer's
 spikes do not depend on the layers after it), so every weight product covers all T - 1 updates in
 one [C, (T-1) B, H] matmul, each layer's LIF recurrence is one pointwise chain that inductor fuses
 into one kernel, and the backward is written by hand (no autograd graph at all): the reverse
