@@ -21,8 +21,8 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 import sys
+import tempfile
 import time
 
 import numpy as np
