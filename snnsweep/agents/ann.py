@@ -16,8 +16,8 @@ class SavedOutputReLU(torch.autograd.Function):
     With torch.relu, the compiled training graph saves `out <= 0` as a bool tensor for the backward,
     and inductor's CPU kernels store bool tensors about 30x slower than float ones (docs/BENCHMARKS.md,
     TD3). Here the one saved tensor is the output, which the next layer's weight gradient needs
-    anyway. The gradient is torch.relu's: g where the output is positive, else 0. (In bf16, a positive
-    float32 below bf16's smallest subnormal, ~9e-41, rounds to 0 and passes no gradient.)
+    anyway. The gradient is torch.relu's: g where the output is positive, else 0 (for finite g). (In
+    bf16, a positive float32 below bf16's smallest subnormal, ~9e-41, rounds to 0 and passes no gradient.)
     """
 
     @staticmethod
@@ -30,7 +30,9 @@ class SavedOutputReLU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # type: ignore[override]
         (out,) = ctx.saved_tensors
-        return torch.where(out > 0, grad, 0.0).to(ctx.in_dtype), None
+        # sign(out) is 1 where out > 0, else 0; unlike a comparison, it gives the partitioner no bool
+        # tensor to move into the forward and save (it did so where the output itself was not needed)
+        return (grad * torch.sign(out)).to(ctx.in_dtype), None
 
 
 def relu(x: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:

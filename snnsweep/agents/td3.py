@@ -44,8 +44,8 @@ VARIANTS = ("ann", "snn-uniform", "snn-random")
 MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}  # keys: settings.MATMUL_DTYPE_NAMES
 RANDOM_SIGMA = 0.1  # the paper's randomised membranes: sigma = 0.1 mu
 # "auto" compiles the losses when members x env steps reaches this. Measured on Hopper, population of 10
-# (docs/BENCHMARKS.md): compiling took 10-11 s on an empty cache and saves 20-60 ms per population step
-# (1.28x fp32, 2.0x bf16), so it pays back within ~500 population steps; the bound leaves a 10x margin
+# (docs/BENCHMARKS.md): compiling took 10-11 s on an empty cache and saves 30-60 ms per population step
+# (1.6x fp32, 2.4x bf16 over eager fp32), so it pays back within ~500 population steps; 10x margin here
 AUTO_COMPILE_MEMBER_STEPS = 50_000
 
 # The paper's Table 2: membrane parameters (alpha, beta, threshold) of the spiking actor per environment.
