@@ -19,8 +19,8 @@ Variants: fp32 / bf16 matmuls, eager / torch.compile (compile time reported sepa
 
 Whenever P = 121 is among the sizes (as in `make bench`; `--no-project` turns it off) it also
 prints the projected wall time of the paper's whole grid at these steady-state rates
-(benchmarks/projection.py): per (T, encoding) a 121-member population takes 121 x its env-steps per member at 1,000 episodes (from the
-reproduction's exports) over the P = 121 rate (cost per member-step interpolated linearly in T
+(benchmarks/projection.py): per (T, encoding) a 121-member population takes 121 x its env-steps
+per member at 1,000 episodes (from the reproduction's exports) over the P = 121 rate (cost per member-step interpolated linearly in T
 between the measured times), times its tail inflation (the plane's members leave as they finish;
 below a working set of `member_chunk` members the per-member cost rises towards the measured
 P = 1 cost), plus compile and emulator time; 16 populations longest first on the cores.
@@ -164,6 +164,12 @@ def project(rows: list[Row], solo_rates: dict[tuple[str, int], float], variant: 
             "paper_steps_source": source}
 
 
+def project_variants(rows: list[Row], solo_rates: dict[tuple[str, int], float], variants: list[str],
+                     args: argparse.Namespace) -> list[dict]:
+    """`project` for each variant that measured P = 121."""
+    return [p for v in variants for p in [project(rows, solo_rates, v, args.chunk, args.workers)] if p]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", default="1,11,121", help="population sizes, comma-separated")
@@ -185,7 +191,7 @@ def main() -> None:
         saved = json.loads(open(args.from_json).read())
         rows = [Row(**r) for r in saved["rows"]]
         solo = {(r.variant, r.sim_time): r.env_steps_per_s / r.speedup_vs_one_by_one for r in rows}
-        projections = [p for v in dict.fromkeys(r.variant for r in rows) for p in [project(rows, solo, v, args.chunk, args.workers)] if p]
+        projections = project_variants(rows, solo, list(dict.fromkeys(r.variant for r in rows)), args)
         if args.json:
             Path(args.json).write_text(json.dumps({"from": args.from_json, "projections": projections}, indent=2, default=float))
         return
@@ -220,7 +226,7 @@ def main() -> None:
     machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                "torch": torch.__version__, "threads": torch.get_num_threads(), "argv": sys.argv[1:],
                "loadavg_end": os.getloadavg()}
-    projections = [p for v in variants if args.project for p in [project(rows, solo_rates, v, args.chunk, args.workers)] if p]
+    projections = project_variants(rows, solo_rates, variants, args) if args.project else []
     print(json.dumps(machine))
     if args.json:
         with open(args.json, "w") as fh:

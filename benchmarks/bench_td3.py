@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 import torch
-from scipy import stats
+from compare_bf16 import paired
 
 from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings, train_population
 
@@ -62,13 +62,9 @@ def pendulum_learning(steps: int, seeds: int, device: str) -> dict:
         start = time.perf_counter()
         res = train_population(s, members, device=device)
         out[dtype] = {"metrics": [r.metric for r in res], "wall_s": time.perf_counter() - start}
-    diff = np.asarray(out["bfloat16"]["metrics"]) - np.asarray(out["float32"]["metrics"])
-    out["paired_difference_mean"] = float(diff.mean())
-    if seeds > 1:
-        half = float(stats.t.ppf(0.975, seeds - 1) * diff.std(ddof=1) / np.sqrt(seeds))
-        out["paired_difference_ci95"] = [float(diff.mean()) - half, float(diff.mean()) + half]
-        out["paired_t_p"] = float(stats.ttest_rel(out["bfloat16"]["metrics"], out["float32"]["metrics"]).pvalue)
-        out["wilcoxon_p"] = float(stats.wilcoxon(diff).pvalue)
+    fp32, bf16 = (np.array([np.nan if m is None else m for m in out[d]["metrics"]], dtype=float)
+                  for d in ("float32", "bfloat16"))
+    out["paired"] = paired(fp32, bf16)  # bf16 - fp32 over the seeds where both members completed
     return out
 
 
