@@ -16,7 +16,10 @@ from snnsweep.agents.dqn import DQNMember, DQNSettings, WorkingSet, build_q_netw
 from snnsweep.snn import Membrane
 
 SHORT = DQNSettings(episodes=12)
-LEARN_EPISODES = 200  # the published configuration averages 90-170 over episodes 100-200 (4 seeds)
+# the published configuration's best 100-episode mean over 200 episodes: 34-171 per seed, 108-111 on
+# average over seeds 0-47 (two float-level variants of the same arithmetic; such a change reshuffles
+# which seeds learn, so the test asks for a population that learns, not for particular seeds)
+LEARN_EPISODES = 200
 A = DQNMember(Membrane(0.5, 0.5, 0.2), seed=3)
 OTHERS = [DQNMember(Membrane(0.8, 0.3, 0.5), seed=11), DQNMember(Membrane(0.5, 0.6, 0.3, sigma=0.1), seed=12)]
 
@@ -141,7 +144,8 @@ def test_published_configuration_learns_as_one_population():
     results = train_population(DQNSettings(episodes=LEARN_EPISODES), members)
     best = [r.metric for r in results]
     assert all(r.status == "completed" for r in results)
-    assert np.mean(best) > 100 and min(best) > 50, best  # a random policy averages ~22
+    # a random policy averages ~22; four seeds' mean has a spread of ~17 around ~110
+    assert np.mean(best) > 70 and sum(b > 50 for b in best) >= 3, best
     for r in results:  # the weights of the best 100-episode window travel as an artifact
         assert r.extra["best_checkpoint_episode"] >= 100 and "best.pt" in r.artifacts
 

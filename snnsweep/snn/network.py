@@ -5,7 +5,7 @@ updates; the first hidden layer receives the weighted observation as a constant 
 (alpha = 0 there); in `reference` timing a spike reaches the next layer in the same update, in
 `chip` timing one update later (the synaptic delay of neuromorphic hardware); hidden neurons
 hard-reset to 0; the readout layer never spikes and its membrane after the last update is the
-output.
+output (taken in closed form: one product of the gain-weighted spikes, `readout_gains`).
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from torch import nn
 
 from snnsweep.params import PARAMETERS, TIMINGS
 from snnsweep.snn.membrane import Membrane, stack_layers
-from snnsweep.snn.neurons import lif_update
+from snnsweep.snn.neurons import lif_update, readout_gains
 
 READOUTS = ("leaky", "integrate")  # leaky: member's alpha/beta (DQN); integrate: alpha 0, beta 1 (TD3)
 RECORDINGS = (None, "counts", "raster")
@@ -112,10 +112,8 @@ class SpikingNetwork(nn.Module):
         return getattr(self, f"alpha_{layer}"), getattr(self, f"beta_{layer}"), getattr(self, f"theta_{layer}")
 
     def _matmul(self, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        """x @ w; with a matmul dtype, `w` is already cast (once per forward, see `forward`)."""
-        if self.matmul_dtype is None:
-            return torch.bmm(x, w)
-        return torch.bmm(x.to(self.matmul_dtype), w).to(x.dtype)
+        """x @ w in w's dtype (the forward casts the weights once per inference), returned in x's dtype."""
+        return torch.bmm(x.to(w.dtype), w).to(x.dtype)
 
     def forward(self, x: torch.Tensor, record: str | None = None) -> tuple[torch.Tensor, SpikeRecord | None]:
         """x: encoded observations [P, B, in] -> (readout membrane [P, B, out], spikes or None)."""
@@ -123,16 +121,20 @@ class SpikingNetwork(nn.Module):
             raise ValueError(f"unknown recording {record!r}")
         n_hidden = len(self.sizes) - 2
         P, B = x.shape[0], x.shape[1]
-        zeros = [x.new_zeros(P, B, n) for n in self.sizes[1:]]
-        syn, mem = list(zeros), list(zeros)
-        spikes: list[torch.Tensor] = [x.new_zeros(P, B, n) for n in self.sizes[1:-1]]
+        syn = [x.new_zeros(P, B, n) for n in self.sizes[1:-1]]
+        mem = list(syn)
+        spikes: list[torch.Tensor] = list(syn)
         # cast the weights once per inference, not once per update (a cast costs as much as a bf16 matmul)
         weights = [w if self.matmul_dtype is None else w.to(self.matmul_dtype) for w in self.weights]
         injected = self._matmul(x, weights[0])  # constant current: computed once per inference
         counts = [x.new_zeros(P, B) for _ in range(n_hidden)] if record else None
         raster: list[list[torch.Tensor]] | None = [[] for _ in range(n_hidden)] if record == "raster" else None
         chip = self.timing == "chip"
-        for _ in range(1, self.sim_time):
+        # the readout is linear: sum its inputs, each update's spikes weighted by their gain into the
+        # last membrane, and take one product per inference instead of one narrow product per update
+        gains = readout_gains(self.readout_alpha, self.readout_beta, self.sim_time - 1)
+        readout_input = x.new_zeros(P, B, self.sizes[-2])
+        for gain in gains:
             # chip timing: every layer sees the spikes its source emitted in the previous update
             sources = list(spikes) if chip else spikes
             for li in range(n_hidden):
@@ -147,14 +149,16 @@ class SpikingNetwork(nn.Module):
                     counts[li] = counts[li] + spk.sum(dim=-1)
                 if raster is not None:
                     raster[li].append(spk.detach())
-            current = self._matmul(sources[-1], weights[-1])
-            syn[-1], mem[-1], _ = lif_update(syn[-1], mem[-1], current, self.readout_alpha, self.readout_beta, None)
+            readout_input = readout_input + gain * sources[-1]
+        # float32 product: the gain-weighted sum is not binary, so a bf16 operand would round it
+        # (the weight keeps its matmul-dtype rounding, as every other product's does)
+        readout = self._matmul(readout_input, weights[-1].to(readout_input.dtype))
         if counts is None:
-            return mem[-1], None
+            return readout, None
         rec = SpikeRecord(
             counts=[c.detach() for c in counts],
             raster=[torch.stack(r) for r in raster] if raster is not None else None,
             widths=self.hidden_widths,
             sim_time=self.sim_time,
         )
-        return mem[-1], rec
+        return readout, rec

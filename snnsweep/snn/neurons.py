@@ -1,7 +1,9 @@
 """The LIF neuron: the spike nonlinearity with its surrogate gradient, and one membrane update.
 
-Everything that simulates a LIF layer (both timing modes, training, recording) calls
-`lif_update`, so the arithmetic lives in exactly one place.
+Everything that simulates a spiking LIF layer (both timing modes, training, recording) calls
+`lif_update`, so the arithmetic lives in exactly one place. The readout never spikes, so its
+membrane after the last update is linear in its input currents: `readout_gains` gives the weight
+of each update's current, and the network takes the readout's product once per inference.
 """
 from __future__ import annotations
 
@@ -52,3 +54,18 @@ def lif_update(
     spikes = spike_fn(over)
     mem = mem.masked_fill(over > 0, 0.0)
     return syn, mem, spikes
+
+
+def readout_gains(alpha: torch.Tensor, beta: torch.Tensor, updates: int) -> list[torch.Tensor]:
+    """Weights g_1 .. g_U with mem_U = sum_u g_u * I_u for a readout that never spikes.
+
+    With syn_u = alpha * syn_{u-1} + I_u, mem_u = beta * mem_{u-1} + syn_u (both zero at u = 0),
+    I_u reaches mem_U with gain g_u = k(U - u), where k(0) = 1 and k(d) = beta * k(d-1) + alpha^d.
+    alpha 0, beta 1 (the integrating readout) gives g_u = 1. Returned in update order (g_1 first).
+    """
+    gains = [torch.ones_like(alpha * beta)]
+    alpha_pow = torch.ones_like(alpha)
+    for _ in range(updates - 1):
+        alpha_pow = alpha_pow * alpha
+        gains.append(beta * gains[-1] + alpha_pow)
+    return gains[::-1]
