@@ -6,6 +6,7 @@ import torch
 
 from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size, spike_fn
 from snnsweep.snn.membrane import draw_layer
+from snnsweep.snn.neurons import readout_gains
 
 # A [2, 2, 2, 1] network, T = 4 (three updates), alpha = beta = theta = 0.5, input x = (1, 0.5).
 W1 = [[0.6, 0.1], [0.2, -0.4]]  # injected current x W1 = (0.7, -0.1)
@@ -57,6 +58,38 @@ def test_recording_off_gives_same_output():
     net = hand_network("reference")
     q, rec = net(torch.tensor([[[1.0, 0.5]]]))
     assert rec is None and q.item() == pytest.approx(REFERENCE["q"], abs=1e-6)
+
+
+@pytest.mark.parametrize("alpha,beta", [(0.0, 1.0), (0.5, 0.5), (0.9, 0.2), (1.0, 1.0), (0.0, 0.0)])
+def test_readout_gains_equal_the_step_by_step_readout(alpha, beta):
+    U = 6
+    currents = torch.randn(U, 3, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    syn = mem = torch.zeros(3, dtype=torch.float64)
+    for current in currents:
+        syn = alpha * syn + current
+        mem = beta * mem + syn
+    gains = readout_gains(torch.tensor(alpha, dtype=torch.float64), torch.tensor(beta, dtype=torch.float64), U)
+    closed = sum(g * c for g, c in zip(gains, currents))
+    torch.testing.assert_close(closed, mem, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("timing", ["reference", "chip"])
+@pytest.mark.parametrize("readout", ["leaky", "integrate"])
+def test_network_readout_equals_the_recursion_over_its_recorded_spikes(timing, readout):
+    """Per-member alpha/beta, both timings: the closed-form readout against syn/mem stepped over the
+    last hidden layer's recorded spikes (what reaches the readout in each update)."""
+    mems = [Membrane(0.3, 0.8, 0.2), Membrane(0.9, 0.4, 0.1), Membrane(0.6, 0.6, 0.3)]
+    net = SpikingNetwork([4, 16, 12, 3], mems, [0, 1, 2], sim_time=7, timing=timing, readout=readout)
+    x = torch.rand(3, 5, 4, generator=torch.Generator().manual_seed(1)) * 2
+    q, rec = net(x, record="raster")
+    spikes = rec.raster[-1]  # [U, P, B, 12]
+    assert 0 < spikes.mean() < 1
+    seen = torch.cat([torch.zeros_like(spikes[:1]), spikes[:-1]]) if timing == "chip" else spikes
+    syn = mem = torch.zeros_like(q)
+    for s in seen:
+        syn = net.readout_alpha * syn + torch.bmm(s, net.weights[-1].detach())
+        mem = net.readout_beta * mem + syn
+    torch.testing.assert_close(q.detach(), mem, rtol=1e-5, atol=1e-6)
 
 
 def test_surrogate_gradient_is_superspike():
