@@ -23,7 +23,9 @@ prints the projected wall time of the paper's whole grid at these steady-state r
 per member at 1,000 episodes (from the reproduction's exports) over the P = 121 rate (cost per member-step interpolated linearly in T
 between the measured times), times its tail inflation (the plane's members leave as they finish;
 below a working set of `member_chunk` members the per-member cost rises towards the measured
-P = 1 cost), plus compile and emulator time; 16 populations longest first on the cores.
+P = 1 cost), plus compile and emulator time; 16 populations longest first on the cores. Beside it,
+a floor no implementation of this update can beat on this machine: the grid's matmul work alone
+(every member's updates, one per 4 env-steps, at `update_flops`) at the bmm peak measured here.
 
     .venv/bin/python benchmarks/bench_dqn.py                      # the full grid
     .venv/bin/python benchmarks/bench_dqn.py --sizes 1,121 --times 3 --variants fp32-eager,fp32-compile
@@ -56,9 +58,11 @@ VARIANTS = {"fp32-eager": ("float32", False), "fp32-compile": ("float32", True),
 def update_flops(sim_time: int) -> int:
     """Matmul FLOPs of one member's update: online forward + target forward + online backward."""
     h1, h2 = HIDDEN
-    inner = h1 * h2 + h2 * ACTIONS  # per simulation update: layer 2 and readout products
-    forward = 2 * BATCH * (OBS * h1 + (sim_time - 1) * inner)  # the injected current is computed once
-    backward = 2 * BATCH * OBS * h1 + (sim_time - 1) * 2 * (2 * BATCH * inner)  # dW everywhere, dX past layer 1
+    updates = sim_time - 1
+    # the injected current and the closed-form readout are one product per inference, layer 2 one per update
+    forward = 2 * BATCH * (OBS * h1 + updates * h1 * h2 + h2 * ACTIONS)
+    # dW everywhere, dX past layer 1
+    backward = 2 * BATCH * OBS * h1 + updates * 2 * (2 * BATCH * h1 * h2) + 2 * (2 * BATCH * h2 * ACTIONS)
     return 2 * forward + backward
 
 
@@ -156,10 +160,15 @@ def project(rows: list[Row], solo_rates: dict[tuple[str, int], float], variant: 
             train = PAPER_MEMBERS * steps[(t, e)] * float(np.interp(t, times, member_step_s)) * inflation[(t, e)]
             pops[f"T{t}-{e}"] = train + compile_s + (emulator or {}).get((t, e), 0.0)
     wall = longest_first(list(pops.values()), workers)
+    # a floor no design of this update can beat: its matmul work alone, at the bmm peak measured at its shapes
+    peak = full[times[0]].peak_gflops * 1e9
+    floor = longest_first([PAPER_MEMBERS * steps[(t, e)] / DQNSettings.learn_every * update_flops(t) / peak
+                           for t in TIMES for e in ENCODINGS], workers)
     print(f"projected paper grid at {variant}'s steady-state rates (measured at T = {times}, chunk {width}, "
           f"{workers} workers; env-steps per member: {source}; tail inflation "
-          f"{min(inflation.values()):.2f}-{max(inflation.values()):.2f}): {wall / 3600:.2f} h", flush=True)
-    return {"variant": variant, "projected_paper_grid_s": wall, "population_s": pops,
+          f"{min(inflation.values()):.2f}-{max(inflation.values()):.2f}): {wall / 3600:.2f} h; "
+          f"its matmul work alone at the bmm peak ({peak / 1e9:.0f} GFLOP/s): {floor / 3600:.2f} h", flush=True)
+    return {"variant": variant, "projected_paper_grid_s": wall, "matmul_floor_s": floor, "population_s": pops,
             "tail_inflation": {f"T{t}-{e}": v for (t, e), v in inflation.items()}, "solo_share": solo_share,
             "paper_steps_source": source}
 
@@ -168,6 +177,17 @@ def project_variants(rows: list[Row], solo_rates: dict[tuple[str, int], float], 
                      args: argparse.Namespace) -> list[dict]:
     """`project` for each variant that measured P = 121."""
     return [p for v in variants for p in [project(rows, solo_rates, v, args.chunk, args.workers)] if p]
+
+
+def fastest_rows(rows: list[Row]) -> list[Row]:
+    """One row per (variant, P, T): the fastest of the runs. Noise between processes here only slows a
+    run (10-40% from one process to the next), so the best run is the closest to the machine's rate."""
+    best: dict[tuple[str, int, int], Row] = {}
+    for r in rows:
+        key = (r.variant, r.members, r.sim_time)
+        if key not in best or r.env_steps_per_s > best[key].env_steps_per_s:
+            best[key] = r
+    return list(best.values())
 
 
 def main() -> None:
@@ -184,12 +204,12 @@ def main() -> None:
     ap.add_argument("--project", action=argparse.BooleanOptionalAction, default=True,
                     help="also print the paper grid's projected wall time at these rates (when P = 121 is measured)")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="cores the projection schedules on")
-    ap.add_argument("--from-json", metavar="FILE",
-                    help="measure nothing: project from the rows an earlier --json run wrote (with --project)")
+    ap.add_argument("--from-json", metavar="FILE", nargs="+",
+                    help="measure nothing: project from the rows earlier --json runs wrote (with --project); "
+                         "with several files, each (variant, P, T) row from the run where it was fastest")
     args = ap.parse_args()
     if args.from_json:
-        saved = json.loads(open(args.from_json).read())
-        rows = [Row(**r) for r in saved["rows"]]
+        rows = fastest_rows([Row(**r) for f in args.from_json for r in json.loads(Path(f).read_text())["rows"]])
         solo = {(r.variant, r.sim_time): r.env_steps_per_s / r.speedup_vs_one_by_one for r in rows}
         projections = project_variants(rows, solo, list(dict.fromkeys(r.variant for r in rows)), args)
         if args.json:
