@@ -32,6 +32,7 @@ import torch
 
 from snnsweep.agents.dqn import td_losses
 from snnsweep.snn import SURROGATE_SCALE, Membrane, SpikingNetwork, encode
+from snnsweep.snn.neurons import readout_gains
 
 BATCH, HIDDEN, GAMMA, POPULATION = 128, (64, 64), 0.99, 121
 
@@ -66,11 +67,7 @@ def layer_forward(x, weights, membranes, ra, rb, updates, chip, dtype):
         source = delayed(torch.stack(spikes, 1), chip).reshape(C, updates * B, -1)
         saved.append((source, torch.stack(margins, 1)))
     current = product(source, weights[-1], dtype).view(C, updates, B, -1)
-    syn = mem = torch.zeros_like(current[:, 0])
-    for t in range(updates):
-        syn = ra * syn + current[:, t]
-        mem = rb * mem + syn
-    return mem, saved
+    return sum(g * current[:, t] for t, g in enumerate(readout_gains(ra, rb, updates))), saved
 
 
 def handwritten_update(x, x_next, action, reward, terminated, weight, weights, target, membranes, ra, rb,
@@ -82,11 +79,7 @@ def handwritten_update(x, x_next, action, reward, terminated, weight, weights, t
     q, saved = layer_forward(x, weights, membranes, ra, rb, U, chip, dtype)
     err = q.gather(-1, action.unsqueeze(-1)).squeeze(-1) - y
     g_q = torch.zeros_like(q).scatter(-1, action.unsqueeze(-1), ((2.0 / B) * err * weight.view(-1, 1)).unsqueeze(-1))
-    g_mem, g_syn, per_update = g_q, torch.zeros_like(g_q), [None] * U
-    for t in reversed(range(U)):  # the readout is linear: its reverse recurrence
-        g_syn = g_mem + ra * g_syn
-        per_update[t] = g_syn
-        g_mem = rb * g_mem
+    per_update = [g * g_q for g in readout_gains(ra, rb, U)]  # the readout is linear: each update's gain
     g_current = torch.stack(per_update, 1).view(C, U * B, -1)
     grads = [None] * len(weights)
     for li in reversed(range(len(membranes))):
