@@ -47,6 +47,8 @@ def train_cartpole(
     bf16: bool = typer.Option(False, "--bf16", help="bfloat16 matmuls (fp32 state and master weights)."),
     compile_: bool = typer.Option(None, "--compile/--no-compile",
                                   help="torch.compile the update (default: when the training outlasts compiling)."),
+    native: bool = typer.Option(True, "--native/--no-native",
+                                help="The spiking update in native code on a CPU (fp32; default); --no-native: torch's."),
     out: str = typer.Option(None, "--out", help="Run folder (default runs/<timestamp>)."),
 ) -> None:
     """DQN on CartPole: one membrane configuration, its seeds trained together as one population."""
@@ -56,7 +58,8 @@ def train_cartpole(
 
     run_training(alpha=alpha, beta=beta, threshold=threshold, sim_time=sim_time, encoding=encoding, sigma=sigma,
                  randomised=randomised, timing=timing, seeds=seeds, seed_list=seed_list, episodes=episodes,
-                 network=network, env_id=env_id, bf16=bf16, compile_=compile_, out=Path(out) if out else None)
+                 network=network, env_id=env_id, bf16=bf16, compile_=compile_, native=native,
+                 out=Path(out) if out else None)
 
 
 # --- train pendulum | hopper | halfcheetah | ant (TD3; snnsweep.agents.td3, snnsweep.agents.td3_run) ---

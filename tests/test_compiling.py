@@ -47,7 +47,7 @@ def test_member_chunks_count_every_member_once(count, size, pad):
 
 def test_chunked_update_is_bit_identical_to_one_call():
     """Chunks of 2 (with the padded last chunk a compiled update uses) against the whole population at once."""
-    base = dataclasses.replace(DQNSettings(batch_size=32), member_chunk=0)
+    base = dataclasses.replace(DQNSettings(batch_size=32, native_update=False), member_chunk=0)
     whole = WorkingSet(build_q_network(base, MEMBERS), base, torch.device("cpu"))
     chunked_settings = dataclasses.replace(base, member_chunk=2)
     chunked = WorkingSet(build_q_network(chunked_settings, MEMBERS), chunked_settings, torch.device("cpu"))
@@ -81,7 +81,8 @@ def test_no_cxx_compiler_trains_eagerly_after_one_notice(tmp_path):
         config.cpp.cxx = ("/nonexistent/c++",)
         from snnsweep.agents.dqn import DQNMember, DQNSettings, train_population
         from snnsweep.snn import Membrane
-        (r,) = train_population(DQNSettings(episodes=3, compile=True), [DQNMember(Membrane(0.5, 0.5, 0.2), 0)])
+        (r,) = train_population(DQNSettings(episodes=3, compile=True, native_update=False),
+                                [DQNMember(Membrane(0.5, 0.5, 0.2), 0)])
         print("RESULT", r.status, r.extra["compiled"], len(r.episode_returns))
     """)
     env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
@@ -111,7 +112,7 @@ def test_execution_compile_is_validated_and_not_part_of_the_sweep_identity():
 @pytest.mark.slow
 def test_compiled_learning_equals_eager_learning():
     """Same seeds, compiled against eager: the same episodes (returns) and weights to float tolerance."""
-    settings = DQNSettings(episodes=25, sim_time=3, batch_size=32, member_chunk=2)
+    settings = DQNSettings(episodes=25, sim_time=3, batch_size=32, member_chunk=2, native_update=False)
     members = MEMBERS[:3]
     eager = DQNPopulation(dataclasses.replace(settings, compile=False), members)
     compiled = DQNPopulation(dataclasses.replace(settings, compile=True), members)

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from snnsweep.agents import compiling
+from snnsweep.agents import compiling, native_update
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import METRIC_WINDOW, MemberResult, paper_metrics, state_dict_bytes
 from snnsweep.agents.replay import PopulationReplay
@@ -165,7 +165,9 @@ class WorkingSet:
         self.optimizer = adam(self.params.values(), settings.lr)
         if compile_:  # one long-lived worker compiles for many population shapes: do not fall back to eager
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
-        self.loss_fn = compiling.CompiledOrEager(td_losses, compile_)
+        self.native = settings.native_update and native_update.usable(net, device)
+        # the native update replaces the loss's graph: only action selection is left to compile
+        self.loss_fn = compiling.CompiledOrEager(td_losses, compile_ and not self.native)
         # action selection takes every working member at once; torch's automatic dynamic shapes make
         # the first member leaving recompile once with a symbolic member axis, later departures reuse it
         self.act_fn = compiling.CompiledOrEager(greedy_actions, compile_)
@@ -175,7 +177,7 @@ class WorkingSet:
 
     @property
     def compiled(self) -> bool:
-        return self.loss_fn.active
+        return self.loss_fn.active or self.act_fn.active
 
     @property
     def compile_s(self) -> float | None:
@@ -197,6 +199,13 @@ class WorkingSet:
         when it finishes (`DQNPopulation._finish`), which spares a pass over all weights at every update.
         """
         s = self.settings
+        if self.native:
+            losses, weight_grads = native_update.td_update(self.net, self.params, self.target, self.buffers, batch,
+                                                           s.gamma, s.encoding)
+            for i, g in enumerate(weight_grads):
+                self.params[f"weights.{i}"].grad = g
+            self.optimizer.step()
+            return losses.isfinite().numpy()
         device = next(iter(self.params.values())).device
         grads = {n: torch.zeros_like(p) for n, p in self.params.items()}
         losses = torch.zeros(self.rows.size, device=device)
@@ -243,7 +252,7 @@ class WorkingSet:
                     "exp_avg_sq": st["exp_avg_sq"][idx].clone(),
                 }
         self.rows = self.rows[positions]
-        self._chunks = member_chunks(self.rows.size, self.chunk, pad=self.compiled)
+        self._chunks = member_chunks(self.rows.size, self.chunk, pad=self.loss_fn.active)
 
 
 def member_seeds(members: Sequence[DQNMember], stream: int) -> list[int]:
@@ -353,7 +362,7 @@ class DQNPopulation:
             state=None if error else self.work.member_state(pos), best=None if error or best is None else best,
             spikes=self.spike_totals[m], env_steps=self.step_count, updates=int(self.updates[m]),
             epsilon=float(self.epsilon[m]), wall_time=time.perf_counter() - self.start,
-            compiled=self.work.compiled, compile_s=self.work.compile_s,
+            compiled=self.work.compiled, compile_s=self.work.compile_s, native=self.work.native,
         )
 
 
@@ -391,6 +400,7 @@ def _result(
     wall_time: float,
     compiled: bool,
     compile_s: float | None,
+    native: bool = False,
 ) -> MemberResult:
     """Member `member`'s MemberResult: `state` its final weights (None if it failed), `best` (average, episode,
     state) of its best 100-episode window, `spikes` its hidden layers' spike totals over `env_steps` steps."""
@@ -413,7 +423,8 @@ def _result(
             "network": s.network, "env_id": s.env_id, "seed": member.seed,
             "membrane": asdict(member.membrane) if member.membrane is not None else None,
             "sim_time": s.sim_time, "encoding": s.encoding, "timing": s.timing,
-            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": compiled, "compile_s": compile_s, "population_size": population,
+            "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": compiled, "compile_s": compile_s,
+            "update": "native" if native else "torch", "population_size": population,
             "updates": updates, "final_epsilon": epsilon,
             "best_checkpoint_episode": best[1] if best is not None else None,
         },

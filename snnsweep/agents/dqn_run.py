@@ -45,6 +45,7 @@ def run_training(
     bf16: bool,
     compile_: bool | None,
     out: Path | None,
+    native: bool = True,
     command: str = "train cartpole",
     console: Console | None = None,
 ) -> Path:
@@ -54,7 +55,7 @@ def run_training(
     try:
         settings = DQNSettings(env_id=env_id, episodes=episodes, network=network, sim_time=sim_time,
                                encoding=encoding, timing=timing, matmul_dtype=matmul_dtype(bf16),
-                               compile="auto" if compile_ is None else compile_)
+                               compile="auto" if compile_ is None else compile_, native_update=native)
         settings.validate()
         membrane = Membrane(alpha, beta, threshold, resolve_sigma(sigma, randomised))
     except ValueError as exc:

@@ -47,6 +47,9 @@ class DQNSettings:
     matmul_dtype: str = "float32"  # "bfloat16": bf16 matmuls, fp32 state and master weights
     compile: bool | str = "auto"  # torch.compile the update: true, false, or "auto" (where training outlasts compiling)
     member_chunk: int = MEMBER_CHUNK  # members per update call (0: the whole population at once)
+    # CPU float32 spiking networks: the update in native code (snnsweep.agents.native_update), which
+    # needs no compile; false, or where it cannot build: the torch path (compiled per `compile`)
+    native_update: bool = True
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad field; every number against snnsweep.params.AGENT["dqn"]."""

@@ -1,0 +1,181 @@
+"""The spiking DQN update in native code: TD losses and weight gradients, one batch row at a time.
+
+`td_losses` + autograd (the torch path) moves the LIF state of a whole chunk of members through
+memory at every update and multiplies binary spikes as dense matrices. The native kernel
+(`native/spiking_td.cpp`) runs each batch row's target forward, online forward and backward while
+its state sits in L1, and a product with spikes adds the weight rows of the neurons that fired.
+Same arithmetic (the kernel's sums run in index order, so results equal the torch path's up to
+float rounding), for CPU float32 spiking networks; every other case keeps the torch path.
+
+The shared library is built on first use with the system C++ compiler (a few seconds) and
+cached under the compile cache (`snnsweep.agents.compiling`), keyed by the source, the compiler
+flags and the CPU, so every Ray worker on a machine loads the same build.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import torch
+
+from snnsweep.agents.compiling import CACHE_ENV
+from snnsweep.snn import SURROGATE_SCALE, SpikingNetwork
+from snnsweep.snn.neurons import readout_gains
+
+SOURCE = Path(__file__).with_name("native") / "spiking_td.cpp"
+FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-shared", "-fPIC", "-std=c++17")
+_F = ctypes.POINTER(ctypes.c_float)
+_FF = ctypes.POINTER(_F)
+
+
+class NativeUnavailable(RuntimeError):
+    """The kernel cannot be built or loaded here (no compiler, a failed build): use the torch path."""
+
+
+def _cpu_key() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return line
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get(CACHE_ENV) or os.path.join(tempfile.gettempdir(), "snnsweep-native")
+    return Path(base) / "native"
+
+
+_built_here = False  # whether this process compiled the library (rather than loading a cached build)
+
+
+def built_now() -> bool:
+    return _built_here
+
+
+@functools.cache
+def library() -> ctypes.CDLL:
+    """The built kernel (built once per source, flags and CPU; raises NativeUnavailable)."""
+    compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if compiler is None:
+        raise NativeUnavailable("no C++ compiler found")
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join((compiler, *FLAGS, _cpu_key())).encode()).hexdigest()[:16]
+    target = _cache_dir() / f"spiking_td-{key}.so"
+    if not target.exists():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        # build beside the target and rename: a concurrent worker never loads a half-written file
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+        os.close(fd)
+        try:
+            try:
+                done = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
+            except OSError as exc:  # the compiler named is not there or cannot run
+                raise NativeUnavailable(f"the C++ compiler {compiler} cannot run: {exc.strerror or exc}") from None
+            if done.returncode != 0:
+                first = (done.stderr.strip().splitlines() or ["(no message)"])[0]
+                raise NativeUnavailable(f"building the native update failed: {first[:200]}")
+            os.replace(tmp, target)
+            global _built_here
+            _built_here = True
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    lib = ctypes.CDLL(str(target))
+    fn = lib.snn_td_update
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.c_int, ctypes.c_int,
+                   _FF, _FF, _FF, _FF, _FF, _F, _F, _F, ctypes.POINTER(ctypes.c_int64), _F, _F, _F,
+                   ctypes.c_float, ctypes.c_float, _F, _FF]
+    return lib
+
+
+def unavailable_reason() -> str | None:
+    try:
+        library()
+    except (NativeUnavailable, OSError) as exc:
+        return str(exc)
+    return None
+
+
+def applies(net: torch.nn.Module, device: torch.device | str) -> bool:
+    """Whether the native update computes this population's update: CPU float32 spiking networks."""
+    return isinstance(net, SpikingNetwork) and net.matmul_dtype is None and torch.device(device).type == "cpu"
+
+
+def usable(net: torch.nn.Module, device: torch.device | str) -> bool:
+    """`applies` and the kernel builds here; where it applies but cannot build, one notice line
+    (once per process) and False: the population trains on the torch path."""
+    if not applies(net, device):
+        return False
+    reason = unavailable_reason()
+    if reason is not None:
+        _notice_once(reason)
+        return False
+    return True
+
+
+@functools.cache
+def _notice_once(reason: str) -> None:
+    from snnsweep.agents.compiling import notice
+
+    notice(f"the native update cannot run here ({reason}); training on the torch path")
+
+
+def _ptr(t: torch.Tensor) -> _F:
+    return ctypes.cast(t.data_ptr(), _F)
+
+
+def _ptrs(ts: list[torch.Tensor]) -> _FF:
+    return (_F * len(ts))(*[_ptr(t) for t in ts])
+
+
+def _f32(t: torch.Tensor) -> torch.Tensor:
+    return t.detach().to(torch.float32).contiguous()
+
+
+def td_update(
+    net: SpikingNetwork,
+    online: dict[str, torch.Tensor],
+    target: dict[str, torch.Tensor],
+    buffers: dict[str, torch.Tensor],
+    batch: dict[str, torch.Tensor],
+    gamma: float,
+    encoding: str,
+) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """(per-member TD losses [M], d(sum of losses)/d weights.l [M, in, out] per layer), as
+    `td_losses(...).sum().backward()` computes them; online/target hold the weights by state-dict name."""
+    from snnsweep.snn import encode
+
+    layers = len(net.sizes) - 1
+    hidden = layers - 1
+    w_on = [_f32(online[f"weights.{i}"]) for i in range(layers)]
+    w_tg = [_f32(target[f"weights.{i}"]) for i in range(layers)]
+    members, rows = w_on[0].shape[0], batch["reward"].shape[1]
+    per_neuron = [[_f32(buffers[f"{k}_{li}"].reshape(members, -1)) for li in range(hidden)] for k in ("alpha", "beta", "theta")]
+    gains = torch.stack(readout_gains(buffers["readout_alpha"], buffers["readout_beta"], net.sim_time - 1), dim=1)
+    gains = _f32(gains.reshape(members, net.sim_time - 1))
+    x, x_next = _f32(encode(batch["obs"], encoding)), _f32(encode(batch["next_obs"], encoding))
+    action = batch["action"].detach().to(torch.int64).contiguous()
+    reward, terminated = _f32(batch["reward"]), _f32(batch["terminated"])
+    weight = torch.ones(members)
+    losses = torch.empty(members)
+    grads = [torch.empty_like(w) for w in w_on]
+    width = (ctypes.c_int * len(net.sizes))(*net.sizes)
+    status = library().snn_td_update(
+        members, rows, hidden, width, net.sim_time - 1, int(net.timing == "chip"),
+        _ptrs(w_on), _ptrs(w_tg), *(_ptrs(p) for p in per_neuron), _ptr(gains), _ptr(x), _ptr(x_next),
+        ctypes.cast(action.data_ptr(), ctypes.POINTER(ctypes.c_int64)), _ptr(reward), _ptr(terminated),
+        _ptr(weight), float(gamma), float(SURROGATE_SCALE), _ptr(losses), _ptrs(grads))
+    if status != 0:
+        raise ValueError("an action index is outside the network's outputs")
+    return losses, grads
