@@ -15,7 +15,8 @@ that fills the replay past one batch (so learning is on) and finishes any compil
   target forward, online backward) over the update's time, against the best batched-matmul
   rate measured at the update's own shapes ([P,128,64]x[P,64,64] and the weight-gradient
   [P,64,128]x[P,128,64]) in the same dtype in the same run.
-Variants: fp32 / bf16 matmuls, eager / torch.compile (compile time reported separately).
+Variants: the native update (`snnsweep.agents.native_update`, the default for fp32 on a CPU), and
+the torch path's fp32 / bf16 matmuls, eager / torch.compile (compile time reported separately).
 
 Whenever P = 121 is among the sizes (as in `make bench`; `--no-project` turns it off) it also
 prints the projected wall time of the paper's whole grid at these steady-state rates
@@ -37,7 +38,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -45,14 +45,26 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from projection import ENCODINGS, FULL_SIZE_RUNS, PAPER_MEMBERS, TIMES, longest_first, paper_steps, tail_inflation
+from projection import (
+    ENCODINGS,
+    FULL_SIZE_RUNS,
+    PAPER_MEMBERS,
+    TIMES,
+    cpu_model,
+    longest_first,
+    paper_steps,
+    tail_inflation,
+)
 
 from snnsweep.agents.dqn import DQNMember, DQNPopulation, DQNSettings
 from snnsweep.snn import Membrane
 
 BATCH, HIDDEN, OBS, ACTIONS = 128, (64, 64), 4, 2  # the paper's CartPole DQN shapes
-VARIANTS = {"fp32-eager": ("float32", False), "fp32-compile": ("float32", True),
-            "bf16-eager": ("bfloat16", False), "bf16-compile": ("bfloat16", True)}
+# name -> (matmul dtype, compile, native update); "fp32-native" is the default path (the native
+# update, action selection compiled), the others the torch path's update
+VARIANTS = {"fp32-native": ("float32", True, True),
+            "fp32-eager": ("float32", False, False), "fp32-compile": ("float32", True, False),
+            "bf16-eager": ("bfloat16", False, False), "bf16-compile": ("bfloat16", True, False)}
 
 
 def update_flops(sim_time: int) -> int:
@@ -107,18 +119,24 @@ class Row:
     peak_gflops: float
     compile_s: float
     speedup_vs_one_by_one: float | None = None
+    # hidden spikes per neuron per simulation step over the timed steps' action selections: the
+    # native update's work grows with it, the dense products' does not
+    firing_rate: float | None = None
 
 
 def measure(variant: str, members: list[DQNMember], sim_time: int, steps: int, update_reps: int,
             peak: float, chunk: int) -> Row:
-    dtype, compiled = VARIANTS[variant]
-    settings = DQNSettings(episodes=10**9, sim_time=sim_time, matmul_dtype=dtype, compile=compiled, member_chunk=chunk)
+    dtype, compiled, native = VARIANTS[variant]
+    settings = DQNSettings(episodes=10**9, sim_time=sim_time, matmul_dtype=dtype, compile=compiled, member_chunk=chunk,
+                           native_update=native)
     pop = DQNPopulation(settings, members)
+    assert pop.work.native == native, f"{variant}: the native update did not build here"
     t = time.perf_counter()
     while pop.updates[0] < 3:  # replay past one batch (the published start condition), first updates compiled
         pop.step()
     warm, warm_steps = time.perf_counter() - t, pop.step_count
     start_updates = int(pop.updates[0])
+    start_spikes = float(pop.spike_totals.sum())
     t, c = time.perf_counter(), cpu_time()
     for _ in range(steps):
         pop.step()
@@ -136,6 +154,7 @@ def measure(variant: str, members: list[DQNMember], sim_time: int, steps: int, u
         env_steps_per_s=P * steps / loop_cpu, member_updates_per_s=P * n_updates / loop_cpu,
         update_ms=update_s * 1e3, update_gflops=P * update_flops(sim_time) / update_s / 1e9, peak_gflops=peak,
         compile_s=max(0.0, warm - loop / steps * warm_steps) if compiled else 0.0,
+        firing_rate=(float(pop.spike_totals.sum()) - start_spikes) / (P * steps * sum(HIDDEN) * sim_time),
     )
 
 
@@ -242,8 +261,9 @@ def main() -> None:
                       f"{row.member_updates_per_s:8.0f} member-updates/s  x{row.speedup_vs_one_by_one:5.1f} "
                       f"vs one-by-one  update {row.update_ms:7.2f} ms = {row.update_gflops:6.1f} GFLOP/s "
                       f"({100 * row.update_gflops / row.peak_gflops:4.1f}% of bmm peak {row.peak_gflops:.0f})"
+                      + f"  firing {row.firing_rate:.2f}"
                       + (f"  compile {row.compile_s:.0f} s" if row.compile_s else ""), flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+    machine = {"cpu": cpu_model(), "cores": os.cpu_count(),
                "torch": torch.__version__, "threads": torch.get_num_threads(), "argv": sys.argv[1:],
                "loadavg_end": os.getloadavg()}
     projections = project_variants(rows, solo_rates, variants, args) if args.project else []

@@ -41,13 +41,14 @@ from projection import (  # benchmarks/projection.py: run as a script, its folde
     PAPER_MEMBERS,
     REPO,
     TIMES,
+    cpu_model,
     longest_first,
     paper_steps,
     population_emulator_s,
 )
 
 
-def spec_text(plane: int, episodes: int, compile_mode: str) -> str:
+def spec_text(plane: int, episodes: int, compile_mode: str, native: bool = True) -> str:
     values = [round(float(v), 3) for v in np.linspace(0.0, 1.0, plane)] if plane > 1 else [0.5]
     compile_value = {"auto": '"auto"', "on": "true", "off": "false"}[compile_mode]
     return f"""
@@ -62,6 +63,7 @@ default_preset = "bench"
 env_id = "CartPole-v0"
 episodes = {episodes}
 truncation_as_terminal = true
+native_update = {str(native).lower()}
 
 [grid]
 alpha = {values}
@@ -118,6 +120,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=30, help="episodes per trial")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="populations at once (default: all cores)")
     ap.add_argument("--compile", dest="compile_mode", choices=["auto", "on", "off"], default="auto")
+    ap.add_argument("--native", action=argparse.BooleanOptionalAction, default=True,
+                    help="the native DQN update (the default path); --no-native: the torch path's update")
     ap.add_argument("--emulator-episodes", type=int, default=None, help="override execution.emulator_episodes")
     ap.add_argument("--paper-steps", nargs="+", metavar="FILE", default=[str(p) for p in FULL_SIZE_RUNS if p.exists()],
                     help="exports (or CSVs with sim_time, encoding, env_steps) of finished full-size runs, joined "
@@ -129,7 +133,7 @@ def main() -> None:
     folder = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench-grid-"))
     folder.mkdir(parents=True, exist_ok=True)
     spec = folder / "bench-grid.toml"
-    text = spec_text(args.plane, args.episodes, args.compile_mode)
+    text = spec_text(args.plane, args.episodes, args.compile_mode, args.native)
     if args.emulator_episodes is not None:
         text = text.replace("compile =", f"emulator_episodes = {args.emulator_episodes}\ncompile =", 1)
     spec.write_text(text)
@@ -175,10 +179,10 @@ def main() -> None:
     projected = longest_first(paper_pop_s, args.workers)
     emulator_total = float(pops_df["emulator_s"].sum())
     result = {
-        "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+        "machine": {"cpu": cpu_model(), "cores": os.cpu_count(),
                     "python": platform.python_version(), "loadavg_start": load_start, "loadavg_end": os.getloadavg()},
         "command": " ".join(["benchmarks/bench_grid.py", *sys.argv[1:]]),
-        "plane": args.plane, "episodes": args.episodes, "workers": args.workers, "compile": args.compile_mode,
+        "plane": args.plane, "episodes": args.episodes, "workers": args.workers, "compile": args.compile_mode, "native": args.native,
         "wall_s": wall, "trials": len(trials), "completed": len(done), "env_steps": int(done["env_steps"].sum()),
         "env_steps_per_s": float(done["env_steps"].sum()) / wall,
         "cpu_utilisation_mean": float(np.mean(cpu.samples)) if cpu.samples else None,

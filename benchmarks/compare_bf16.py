@@ -1,8 +1,10 @@
-"""Do bf16 matmuls change DQN learning outcomes beyond seed noise? (not a throughput benchmark)
+"""Do bf16 matmuls, or the native update, change DQN learning outcomes beyond seed noise? (not a throughput benchmark)
 
-For each configuration, trains the same seeds twice as one population each, fp32 and bf16 matmuls
-(fp32 state, master weights and optimiser), on the default training path (`compile = "auto"`:
-compiled at these sizes), and compares per seed (paired): the paper's metric (max 100-episode
+For each configuration, trains the same seeds twice as one population each, and compares the two
+arms per seed. `--arms precision` (the default): fp32 against bf16 matmuls (fp32 state, master
+weights and optimiser), each on its default path (fp32: the native update; bf16: the torch path,
+compiled at these sizes). `--arms update`: the torch path (`native_update = false`, compiled)
+against the native update, both fp32. Per seed (paired): the paper's metric (max 100-episode
 average), solved or not, and episodes to solve. Reports the mean paired difference with its 95%
 confidence interval (what the comparison can exclude), a paired t-test, a Wilcoxon signed-rank
 test, the effect size (Cohen's d of the paired differences) and an exact McNemar test on
@@ -10,6 +12,7 @@ solved / not solved.
 
     .venv/bin/python benchmarks/compare_bf16.py                      # 20 seeds x 2 configurations x 300 episodes
     .venv/bin/python benchmarks/compare_bf16.py --seeds 6 --episodes 200 --configs published
+    .venv/bin/python benchmarks/compare_bf16.py --arms update         # torch path against the native update
 """
 from __future__ import annotations
 
@@ -28,6 +31,11 @@ from snnsweep.snn import Membrane
 CONFIGS = {
     "published": (Membrane(0.5, 0.5, 0.2), 3, "one-neuron"),  # the published notebook's configuration
     "two-neuron-t5": (Membrane(0.7, 0.7, 0.3), 5, "two-neuron"),  # a longer, two-neuron grid point
+}
+# arms -> (name a, settings a), (name b, settings b): the paired difference is b - a
+ARMS = {
+    "precision": (("float32", {"matmul_dtype": "float32"}), ("bfloat16", {"matmul_dtype": "bfloat16"})),
+    "update": (("torch", {"native_update": False}), ("native", {"native_update": True})),
 }
 
 
@@ -61,18 +69,20 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--configs", default=",".join(CONFIGS), help=f"of {', '.join(CONFIGS)}")
+    ap.add_argument("--arms", choices=tuple(ARMS), default="precision")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", help="also write the results to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    report = {"seeds": args.seeds, "episodes": args.episodes, "configs": {}}
+    report = {"seeds": args.seeds, "episodes": args.episodes, "arms": args.arms, "configs": {}}
+    arms = ARMS[args.arms]
     for name in args.configs.split(","):
         membrane, sim_time, encoding = CONFIGS[name]
         members = [DQNMember(membrane, seed=s) for s in range(args.seeds)]
         runs = {}
-        for dtype in ("float32", "bfloat16"):
+        for dtype, choice in arms:
             t = time.perf_counter()
-            settings = DQNSettings(episodes=args.episodes, sim_time=sim_time, encoding=encoding, matmul_dtype=dtype)
+            settings = DQNSettings(episodes=args.episodes, sim_time=sim_time, encoding=encoding, **choice)
             results = train_population(settings, members)
             runs[dtype] = {
                 "metric": np.array([np.nan if r.metric is None else r.metric for r in results]),
@@ -80,10 +90,12 @@ def main() -> None:
                 "to_solve": np.array([np.nan if r.episodes_to_solve is None else r.episodes_to_solve for r in results],
                                      dtype=float),
                 "wall_s": time.perf_counter() - t, "compiled": all(r.extra["compiled"] for r in results),
+                "update": results[0].extra["update"],
             }
             print(f"{name} {dtype}: metric {np.round(runs[dtype]['metric'], 1).tolist()} "
-                  f"({runs[dtype]['wall_s']:.0f} s, compiled {runs[dtype]['compiled']})", flush=True)
-        a, b = runs["float32"], runs["bfloat16"]
+                  f"({runs[dtype]['wall_s']:.0f} s, compiled {runs[dtype]['compiled']}, update {runs[dtype]['update']})",
+                  flush=True)
+        a, b = runs[arms[0][0]], runs[arms[1][0]]
         report["configs"][name] = {
             "membrane": vars(membrane), "sim_time": sim_time, "encoding": encoding,
             "metric": paired(a["metric"], b["metric"]), "episodes_to_solve": paired(a["to_solve"], b["to_solve"]),
@@ -91,6 +103,7 @@ def main() -> None:
             "per_seed": {dt: {k: np.asarray(v).tolist() for k, v in r.items() if k in ("metric", "to_solve", "solved")}
                          for dt, r in runs.items()},
             "wall_s": {dt: r["wall_s"] for dt, r in runs.items()}, "compiled": {dt: r["compiled"] for dt, r in runs.items()},
+            "update": {dt: r["update"] for dt, r in runs.items()},
         }
         print(json.dumps({k: v for k, v in report["configs"][name].items() if k != "per_seed"}), flush=True)
     if args.json:
