@@ -150,3 +150,13 @@ def test_a_spec_selects_the_torch_path_and_a_bad_value_is_one_clear_error():
     assert pop.settings.native_update is False and load_spec(path, "smoke").spec_hash != off.spec_hash
     with pytest.raises(UserError, match=r"native_update: expected bool"):
         parse_spec(text.replace("[agent]", "[agent]\nnative_update = \"no\"\n#", 1), str(path), "smoke")
+
+
+def test_a_diverged_member_reads_unhealthy_as_on_the_torch_path():
+    """Weights blown up by a huge learning rate: the float32 loss overflows to inf on both paths."""
+    net, params, buffers, target, batch = problem(3, "reference", "one-neuron")
+    params = {n: p.detach() * (1e19 if n.startswith("weights.2") else 1.0) for n, p in params.items()}
+    params["weights.2"][1:] = params["weights.2"][1:] / 1e19  # only member 0 diverged
+    losses, _ = native_update.td_update(net, params, target, buffers, batch, GAMMA, "one-neuron")
+    ref, _ = autograd_update(net, params, target, buffers, batch, "one-neuron")
+    assert losses.isfinite().tolist() == ref.isfinite().tolist() == [False, True, True, True]

@@ -349,7 +349,8 @@ int snn_td_update(int P, int B, int hidden, const int* width, int updates, int c
     prepare(sh, p, target, alpha, beta, theta, false, tg);
     on.gains = tg.gains = gains + static_cast<size_t>(p) * updates;
     for (int l = 0; l <= L; ++l) g[l].assign(on.w[l].size(), 0.0f);
-    double loss = 0.0;
+    // float, as torch's mean: a diverged member's loss overflows to inf and marks it unhealthy
+    float loss = 0.0f;
     for (int r = 0; r < B; ++r) {
       const size_t row = static_cast<size_t>(p) * B + r;
       const int64_t act = action[row];
@@ -360,12 +361,12 @@ int snn_td_update(int P, int B, int hidden, const int* width, int updates, int c
       const float y = reward[row] + gamma * best * (1.0f - terminated[row]);
       forward_row(sh, on, x + row * n0, s);
       const float err = s.q[act] - y;
-      loss += static_cast<double>(err) * err;
+      loss += err * err;
       std::fill(g_q.begin(), g_q.end(), 0.0f);
       g_q[act] = 2.0f / B * err * weight[p];
       backward_row(sh, on, x + row * n0, g_q.data(), s, g);
     }
-    losses[p] = static_cast<float>(loss / B);
+    losses[p] = loss / static_cast<float>(B);
     for (int l = 0; l <= L; ++l) {  // unpad into the caller's [in, out] rows
       const int rows = width[l], cols = width[l + 1], st = sh.stride[l + 1];
       float* dst = grad[l] + static_cast<size_t>(p) * rows * cols;
