@@ -151,7 +151,7 @@ inline void sum_rows(const float* base, int st, const int* idx, const float* coe
 }
 
 // The indices k < m with v[k] > 0 (positive margins: the neurons that fired) into active, which
-// has room for m + 16; returns their count. m is a multiple of 16. Branch-free: a branch per
+// has room for m + V; returns their count. m is a multiple of V. Branch-free: a branch per
 // neuron would mispredict at every irregular spike.
 inline int fired(const float* __restrict v, int m, int* __restrict active) {
   int count = 0;
@@ -163,6 +163,21 @@ inline int fired(const float* __restrict v, int m, int* __restrict active) {
     _mm512_storeu_si512(active + count, _mm512_maskz_compress_epi32(mask, idx));
     count += __builtin_popcount(mask);
     idx = _mm512_add_epi32(idx, step);
+  }
+#elif defined(__AVX2__)
+  // 8 lanes: the mask picks one of 256 precomputed orders that put the firing lanes first
+  static const auto orders = [] {
+    std::array<std::array<int32_t, 8>, 256> o{};
+    for (int mask = 0; mask < 256; ++mask)
+      for (int lane = 0, n = 0; lane < 8; ++lane)
+        if (mask >> lane & 1) o[mask][n++] = lane;
+    return o;
+  }();
+  for (int k = 0; k < m; k += 8) {
+    const int mask = _mm256_movemask_ps(_mm256_cmp_ps(_mm256_loadu_ps(v + k), _mm256_setzero_ps(), _CMP_GT_OQ));
+    const __m256i order = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(orders[mask].data()));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(active + count), _mm256_add_epi32(order, _mm256_set1_epi32(k)));
+    count += __builtin_popcount(mask);
   }
 #else
   for (int k = 0; k < m; ++k) {
