@@ -23,12 +23,14 @@
 
 namespace {
 
-// GCC/Clang vectors of one machine register: 16 floats with AVX-512, 8 otherwise (a wider vector
+// GCC/Clang vectors of one machine register: 16 floats with AVX-512, 8 with AVX, else 4 (a wider vector
 // type than the registers is lowered through memory, several times slower)
 #if defined(__AVX512F__)
 constexpr int V = 16;
-#else
+#elif defined(__AVX__)
 constexpr int V = 8;
+#else
+constexpr int V = 4;  // SSE, NEON
 #endif
 typedef float v16 __attribute__((vector_size(V * sizeof(float))));
 inline v16 load(const float* p) { v16 v; std::memcpy(&v, p, sizeof v); return v; }
