@@ -198,14 +198,20 @@ class WorkingSet:
         non-finite make the member's next loss non-finite; a member's weights are checked once more
         when it finishes (`DQNPopulation._finish`), which spares a pass over all weights at every update.
         """
-        s = self.settings
         if self.native:
             losses, weight_grads = native_update.td_update(self.net, self.params, self.target, self.buffers, batch,
-                                                           s.gamma, s.encoding)
-            for i, g in enumerate(weight_grads):
-                self.params[f"weights.{i}"].grad = g
-            self.optimizer.step()
-            return losses.isfinite().numpy()
+                                                           self.settings.gamma, self.settings.encoding)
+            grads = {f"weights.{i}": g for i, g in enumerate(weight_grads)}
+        else:
+            losses, grads = self._chunked_losses_and_grads(batch)
+        for n, p in self.params.items():
+            p.grad = grads[n]
+        self.optimizer.step()
+        return losses.isfinite().cpu().numpy()
+
+    def _chunked_losses_and_grads(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The torch path: per-member losses [M] and gradients by parameter name, chunk by chunk."""
+        s = self.settings
         device = next(iter(self.params.values())).device
         grads = {n: torch.zeros_like(p) for n, p in self.params.items()}
         losses = torch.zeros(self.rows.size, device=device)
@@ -221,10 +227,7 @@ class WorkingSet:
                 if leaf.grad is not None:  # None: the loss does not reach it (T = 3 in the chip's timing): zero
                     grads[n].index_add_(0, rows, leaf.grad)
             losses.index_add_(0, rows, chunk_losses.detach() * weight)
-        for n, p in self.params.items():
-            p.grad = grads[n]
-        self.optimizer.step()
-        return losses.isfinite().cpu().numpy()
+        return losses, grads
 
     def copy_target(self) -> None:
         with torch.no_grad():

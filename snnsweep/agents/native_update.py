@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 from snnsweep.agents.compiling import CACHE_ENV
-from snnsweep.snn import SURROGATE_SCALE, SpikingNetwork
+from snnsweep.snn import SURROGATE_SCALE, SpikingNetwork, encode
 from snnsweep.snn.neurons import readout_gains
 
 SOURCE = Path(__file__).with_name("native") / "spiking_td.cpp"
@@ -99,7 +99,10 @@ def library() -> ctypes.CDLL:
     return lib
 
 
+@functools.cache
 def unavailable_reason() -> str | None:
+    """Why the kernel cannot run here, or None; asked once per process, so a compiler that fails
+    is not run again for every population."""
     try:
         library()
     except (NativeUnavailable, OSError) as exc:
@@ -154,8 +157,6 @@ def td_update(
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """(per-member TD losses [M], d(sum of losses)/d weights.l [M, in, out] per layer), as
     `td_losses(...).sum().backward()` computes them; online/target hold the weights by state-dict name."""
-    from snnsweep.snn import encode
-
     layers = len(net.sizes) - 1
     hidden = layers - 1
     w_on = [_f32(online[f"weights.{i}"]) for i in range(layers)]

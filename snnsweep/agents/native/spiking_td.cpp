@@ -7,8 +7,8 @@
 // neurons that fired. Sums run in a fixed order, so results equal the batched matmuls' up to
 // float rounding. No torch headers: plain pointers, called through ctypes.
 //
-// Hidden widths are padded to multiples of 16 floats inside (zero weights, threshold 1: padded
-// neurons never fire and carry no gradient), so every loop runs on whole 16-float vectors, and
+// Hidden widths are padded to whole vectors of V floats inside (zero weights, threshold 1: padded
+// neurons never fire and carry no gradient), so every loop runs on whole vectors, and
 // products keep their accumulators in registers (a loop over memory accumulators is bound by
 // store-to-load forwarding, about 4x slower here).
 #include <algorithm>
@@ -32,10 +32,10 @@ constexpr int V = 8;
 #else
 constexpr int V = 4;  // SSE, NEON
 #endif
-typedef float v16 __attribute__((vector_size(V * sizeof(float))));
-inline v16 load(const float* p) { v16 v; std::memcpy(&v, p, sizeof v); return v; }
-inline void store(float* p, v16 v) { std::memcpy(p, &v, sizeof v); }
-inline v16 splat(float x) { return v16{} + x; }
+typedef float vec __attribute__((vector_size(V * sizeof(float))));
+inline vec load(const float* p) { vec v; std::memcpy(&v, p, sizeof v); return v; }
+inline void store(float* p, vec v) { std::memcpy(p, &v, sizeof v); }
+inline vec splat(float x) { return vec{} + x; }
 constexpr int kBlock = 4;  // vectors per register-blocked pass of sum_rows (2 x 4 accumulators)
 inline int padded(int n) { return (n + V - 1) / V * V; }
 
@@ -92,7 +92,7 @@ void prepare(const Shape& sh, int p, const float* const* weights, const float* c
 // Per-row scratch, reused across rows and members (all hidden arrays padded).
 struct Scratch {
   std::vector<std::vector<float>> syn, mem, spk;       // per hidden layer [stride]
-  std::vector<std::vector<int>> act, nact;              // per hidden layer: [U, stride + 16] who fired, [U] how many
+  std::vector<std::vector<int>> act, nact;              // per hidden layer: [U, stride + V] who fired, [U] how many
   std::vector<std::vector<float>> over;                  // per hidden layer [U * stride]: margins mem - theta
   std::vector<std::vector<float>> g_spk;                 // per hidden layer [U * stride]: dL/d spikes
   std::vector<float> inj, cur, readin, q, g_readin, g_in, g_mem, g_syn, g_sum;
@@ -115,8 +115,8 @@ struct Scratch {
 };
 
 // out[0:n] = sum_i coef[i] * row(i) over `count` rows, row(i) = base + (idx ? idx[i] : i) * st
-// (coef null: all ones), accumulated in registers 64 floats at a time, in two interleaved partial
-// sums (even and odd i) so that two chains of vector adds run at once; n is a multiple of 16.
+// (coef null: all ones), accumulated in registers kBlock vectors at a time, in two interleaved
+// partial sums (even and odd i) so that two chains of vector adds run at once; n is a multiple of V.
 template <bool kCoef>
 inline void sum_rows(const float* base, int st, const int* idx, const float* coef, int count, int n,
                      float* __restrict out) {
@@ -124,12 +124,12 @@ inline void sum_rows(const float* base, int st, const int* idx, const float* coe
   auto c = [&](int i) { return kCoef ? splat(coef[i]) : splat(1.0f); };
   int j = 0;
   for (; j + kBlock * V <= n; j += kBlock * V) {
-    v16 a[kBlock] = {}, b[kBlock] = {};
+    vec a[kBlock] = {}, b[kBlock] = {};
     int i = 0;
     for (; i + 2 <= count; i += 2) {
       const float* r = row(i) + j;
       const float* q = row(i + 1) + j;
-      const v16 ci = c(i), cq = c(i + 1);
+      const vec ci = c(i), cq = c(i + 1);
 #pragma GCC unroll 8
       for (int k = 0; k < kBlock; ++k) {
         a[k] += kCoef ? ci * load(r + k * V) : load(r + k * V);
@@ -138,7 +138,7 @@ inline void sum_rows(const float* base, int st, const int* idx, const float* coe
     }
     if (i < count) {
       const float* r = row(i) + j;
-      const v16 ci = c(i);
+      const vec ci = c(i);
 #pragma GCC unroll 8
       for (int k = 0; k < kBlock; ++k) a[k] += ci * load(r + k * V);
     }
@@ -146,7 +146,7 @@ inline void sum_rows(const float* base, int st, const int* idx, const float* coe
     for (int k = 0; k < kBlock; ++k) store(out + j + k * V, a[k] + b[k]);
   }
   for (; j < n; j += V) {
-    v16 a{};
+    vec a{};
     for (int i = 0; i < count; ++i) a += c(i) * load(row(i) + j);
     store(out + j, a);
   }
@@ -193,11 +193,11 @@ inline int fired(const float* __restrict v, int m, int* __restrict active) {
 // One LIF update of n neurons (a null: the current is injected, syn = current); writes the margins.
 inline void lif(int n, const float* a, const float* current, const float* b, const float* th,
                 float* syn, float* mem, float* spk, float* over) {
-  const v16 zero{}, one = splat(1.0f);
+  const vec zero{}, one = splat(1.0f);
   for (int j = 0; j < n; j += V) {
-    const v16 sy = a == nullptr ? load(current + j) : load(a + j) * load(syn + j) + load(current + j);
-    const v16 me = load(b + j) * load(mem + j) + sy;
-    const v16 o = me - load(th + j);
+    const vec sy = a == nullptr ? load(current + j) : load(a + j) * load(syn + j) + load(current + j);
+    const vec me = load(b + j) * load(mem + j) + sy;
+    const vec o = me - load(th + j);
     const auto fire = o > zero;
     store(syn + j, sy);
     store(over + j, o);
@@ -239,14 +239,14 @@ void forward_row(const Shape& sh, const Member& m, const float* x, Scratch& s) {
     // the readout input: update t's spikes with gain g_t (chip: they arrive one update later, g_{t+1})
     const int gain_t = sh.chip ? t + 1 : t;
     if (gain_t < U) {
-      const v16 g = splat(m.gains[gain_t]);
+      const vec g = splat(m.gains[gain_t]);
       const float* spk = s.spk[L - 1].data();
       for (int j = 0; j < last; j += V) store(s.readin.data() + j, load(s.readin.data() + j) + g * load(spk + j));
     }
   }
   for (int a = 0; a < sh.width[L + 1]; ++a) {
     const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
-    v16 acc{};
+    vec acc{};
     for (int j = 0; j < last; j += V) acc += load(s.readin.data() + j) * load(row + j);
     float q = 0.0f;
     for (int k = 0; k < V; ++k) q += acc[k];
@@ -261,7 +261,7 @@ void backward_row(const Shape& sh, const Member& m, const float* x, const float*
   // readout: q = readin @ W_L (W_L^T and its gradient in rows [out, last])
   std::fill(s.g_readin.begin(), s.g_readin.end(), 0.0f);
   for (int a = 0; a < out; ++a) {
-    const v16 ga = splat(g_q[a]);
+    const vec ga = splat(g_q[a]);
     const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
     float* grow = grad[L].data() + static_cast<size_t>(a) * last;
     for (int j = 0; j < last; j += V) {
@@ -272,11 +272,11 @@ void backward_row(const Shape& sh, const Member& m, const float* x, const float*
   // the last hidden layer's spikes of update t reach the readout with gain g_t (chip: g_{t+1})
   for (int t = 0; t < U; ++t) {
     const int src_t = sh.chip ? t + 1 : t;
-    const v16 g = splat(src_t < U ? m.gains[src_t] : 0.0f);
+    const vec g = splat(src_t < U ? m.gains[src_t] : 0.0f);
     float* gl = s.g_spk[L - 1].data() + static_cast<size_t>(t) * last;
     for (int j = 0; j < last; j += V) store(gl + j, g * load(s.g_readin.data() + j));
   }
-  const v16 zero{}, one = splat(1.0f), scale = splat(sh.surrogate);
+  const vec zero{}, one = splat(1.0f), scale = splat(sh.surrogate);
   for (int l = L - 1; l >= 0; --l) {
     const int n = sh.stride[l + 1];
     const float* a = m.alpha[l].data();
@@ -291,15 +291,15 @@ void backward_row(const Shape& sh, const Member& m, const float* x, const float*
       const float* gst = s.g_spk[l].data() + static_cast<size_t>(t) * n;
       float* git = g_in + static_cast<size_t>(t) * n;
       for (int j = 0; j < n; j += V) {
-        const v16 o = load(over + j);
-        const v16 d = scale * (o > zero ? o : -o) + one;  // SuperSpike: 1 / (scale |x| + 1)^2
+        const vec o = load(over + j);
+        const vec d = scale * (o > zero ? o : -o) + one;  // SuperSpike: 1 / (scale |x| + 1)^2
         // reset: no gradient through a reset membrane
-        const v16 pre = (o > zero ? zero : load(g_mem + j)) + load(gst + j) / (d * d);
+        const vec pre = (o > zero ? zero : load(g_mem + j)) + load(gst + j) / (d * d);
         store(g_mem + j, load(b + j) * pre);
         if (l == 0) {
           store(git + j, pre);
         } else {
-          const v16 sy = pre + load(a + j) * load(g_syn + j);
+          const vec sy = pre + load(a + j) * load(g_syn + j);
           store(git + j, sy);
           store(g_syn + j, sy);
         }
@@ -312,7 +312,7 @@ void backward_row(const Shape& sh, const Member& m, const float* x, const float*
         for (int j = 0; j < n; j += V) store(sum + j, load(sum + j) + load(g_in + static_cast<size_t>(t) * n + j));
       for (int i = 0; i < sh.width[0]; ++i) {
         float* grow = grad[0].data() + static_cast<size_t>(i) * n;
-        const v16 xi = splat(x[i]);
+        const vec xi = splat(x[i]);
         for (int j = 0; j < n; j += V) store(grow + j, load(grow + j) + xi * load(sum + j));
       }
       continue;
