@@ -37,25 +37,26 @@ def autograd_update(net, params, target, buffers, batch, encoding, dtype=torch.f
     return losses.detach(), [torch.zeros_like(leaves[f"weights.{i}"]) if g is None else g for i, g in enumerate(grads)]
 
 
-def problem(sim_time, timing, encoding, hidden=(64, 64)):
+def problem(sim_time, timing, encoding, hidden=(64, 64), batch=32):
     settings = DQNSettings(sim_time=sim_time, timing=timing, encoding=encoding, hidden=hidden)
     net = build_q_network(settings, MEMBERS)
     params = dict(net.named_parameters())
     buffers = dict(net.named_buffers())
     target = {n: p.detach() * 1.1 for n, p in params.items()}
-    return net, params, buffers, target, random_batch(len(MEMBERS), seed=sim_time, batch=32)
+    return net, params, buffers, target, random_batch(len(MEMBERS), seed=sim_time, batch=batch)
 
 
 @pytest.mark.parametrize("timing", ["reference", "chip"])
-@pytest.mark.parametrize("sim_time,encoding,hidden", [
-    (2, "one-neuron", (64, 64)),  # one update: chip timing's readout sees no spike
-    (3, "two-neuron", (64, 64)),  # chip: the first layer gets no gradient
-    (5, "one-neuron", (32, 48, 17)),  # three hidden layers, widths that are no multiple of the vector width
-    (10, "two-neuron", (64, 64)),
+@pytest.mark.parametrize("sim_time,encoding,hidden,rows", [
+    (2, "one-neuron", (64, 64), 32),  # one update: chip timing's readout sees no spike
+    (3, "two-neuron", (64, 64), 32),  # chip: the first layer gets no gradient
+    (5, "one-neuron", (32, 48, 17), 13),  # three hidden layers, odd widths; a batch no multiple of the row block
+    (10, "two-neuron", (64, 64), 32),
+    (4, "one-neuron", (150, 64), 5),  # a layer wider than one pass of register accumulators; one short block
 ])
-def test_native_losses_and_gradients_equal_autograd_to_float_rounding(timing, sim_time, encoding, hidden):
+def test_native_losses_and_gradients_equal_autograd_to_float_rounding(timing, sim_time, encoding, hidden, rows):
     """Against float64 autograd, the native kernel's float32 error is of the torch path's float32 size."""
-    net, params, buffers, target, batch = problem(sim_time, timing, encoding, hidden)
+    net, params, buffers, target, batch = problem(sim_time, timing, encoding, hidden, rows)
     losses, grads = native_update.td_update(net, params, target, buffers, batch, GAMMA, encoding)
     ref_losses, ref_grads = autograd_update(net, params, target, buffers, batch, encoding, torch.float64)
     f32_losses, f32_grads = autograd_update(net, params, target, buffers, batch, encoding)

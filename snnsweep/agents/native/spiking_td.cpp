@@ -1,11 +1,14 @@
-// The spiking DQN update, batch row by batch row: TD losses and their weight gradients.
+// The spiking DQN update, a block of batch rows at a time: TD losses and their weight gradients.
 //
 // Same arithmetic as snnsweep.agents.dqn.td_losses + autograd through snnsweep.snn (LIF update,
-// hard reset by masked fill, SuperSpike surrogate, readout in closed form, both timings), but
-// each batch row runs its whole forward (target and online) and backward while its state is a
-// few kilobytes in L1, and a product with binary spikes is a sum of the weight rows of the
-// neurons that fired. Sums run in a fixed order, so results equal the batched matmuls' up to
-// float rounding. No torch headers: plain pointers, called through ctypes.
+// hard reset by masked fill, SuperSpike surrogate, readout in closed form, both timings). Each
+// block of kRows batch rows runs phase by phase: target forward, online forward, then the backward
+// layer by layer. A product with binary spikes is a sum of the weight rows of the neurons that
+// fired; the weight gradient, grouped by source neuron, reads and writes each gradient row once per
+// block; the dense product of the backward (input gradients through W^T) is a register-blocked
+// product over all of the block's rows and updates, each weight vector loaded once for six rows.
+// Sums run in a fixed order, so results equal the batched matmuls' up to float rounding. No torch
+// headers: plain pointers, called through ctypes.
 //
 // Hidden widths are padded to whole vectors of V floats inside (zero weights, threshold 1: padded
 // neurons never fire and carry no gradient), so every loop runs on whole vectors, and
@@ -16,12 +19,27 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <new>
 #include <vector>
 #if defined(__AVX2__) || defined(__AVX512F__)
 #include <immintrin.h>
 #endif
 
 namespace {
+
+// 64-byte aligned storage: a vector load that straddles two cache lines costs two loads
+template <typename T>
+struct Aligned {
+  using value_type = T;
+  Aligned() = default;
+  template <typename U> Aligned(const Aligned<U>&) {}
+  T* allocate(size_t n) { return static_cast<T*>(::operator new(n * sizeof(T), std::align_val_t(64))); }
+  void deallocate(T* p, size_t) { ::operator delete(p, std::align_val_t(64)); }
+  template <typename U> bool operator==(const Aligned<U>&) const { return true; }
+  template <typename U> bool operator!=(const Aligned<U>&) const { return false; }
+};
+using floats = std::vector<float, Aligned<float>>;
+using ints = std::vector<int, Aligned<int>>;
 
 // GCC/Clang vectors of one machine register: 16 floats with AVX-512, 8 with AVX, else 4 (a wider vector
 // type than the registers is lowered through memory, several times slower)
@@ -36,7 +54,6 @@ typedef float vec __attribute__((vector_size(V * sizeof(float))));
 inline vec load(const float* p) { vec v; std::memcpy(&v, p, sizeof v); return v; }
 inline void store(float* p, vec v) { std::memcpy(p, &v, sizeof v); }
 inline vec splat(float x) { return vec{} + x; }
-constexpr int kBlock = 4;  // vectors per register-blocked pass of sum_rows (2 x 4 accumulators)
 inline int padded(int n) { return (n + V - 1) / V * V; }
 
 struct Shape {
@@ -52,7 +69,7 @@ struct Shape {
 // readout w[L] is W_L^T [out, stride[L]]; wt[l] (1 <= l < L) is W_l^T [width[l+1], stride[l]] for
 // the source gradients; membranes [stride[l+1]].
 struct Member {
-  std::vector<std::vector<float>> w, wt, alpha, beta, theta;
+  std::vector<floats> w, wt, alpha, beta, theta;
   const float* gains = nullptr;  // [U]
 };
 
@@ -89,66 +106,78 @@ void prepare(const Shape& sh, int p, const float* const* weights, const float* c
   }
 }
 
-// Per-row scratch, reused across rows and members (all hidden arrays padded).
-struct Scratch {
-  std::vector<std::vector<float>> syn, mem, spk;       // per hidden layer [stride]
-  std::vector<std::vector<int>> act, nact;              // per hidden layer: [U, stride + V] who fired, [U] how many
-  std::vector<std::vector<float>> over;                  // per hidden layer [U * stride]: margins mem - theta
-  std::vector<std::vector<float>> g_spk;                 // per hidden layer [U * stride]: dL/d spikes
-  std::vector<float> inj, cur, readin, q, g_readin, g_in, g_mem, g_syn, g_sum;
+// Batch rows per block: the backward's dense product covers kRows x (T - 1) rows at once, and the
+// weight gradient's rows are written once per block. Each phase works on one weight matrix, and
+// consecutive operations belong to different rows (independent chains for the out-of-order core).
+constexpr int kRows = 8;
 
-  explicit Scratch(const Shape& sh) {
-    const int L = sh.hidden, U = sh.updates;
+// The block's state: per hidden layer, slot r's arrays at [r * stride] (syn, mem, spk, cur) or
+// per update at [(r * U + t) * stride] (margins mem - theta, dL/d spikes), who fired at
+// [(r * U + t) * (stride + V)] with counts at [r * U + t]. All hidden arrays padded.
+struct Block {
+  int U;
+  std::vector<int> stride;
+  std::vector<floats> syn, mem, spk, cur, over, g_spk;
+  std::vector<ints> act, nact;
+  floats inj, readin, q, g_readin, g_in, g_mem, g_syn, g_sum;
+  ints by_source, source_count;  // per source neuron: the (row, update) pairs r * U + t where it fired
+  std::vector<const float*> rows_in;
+  std::vector<float*> rows_out;
+
+  explicit Block(const Shape& sh) : U(sh.updates), stride(sh.stride) {
+    const int L = sh.hidden;
     int widest = 0;
     for (int l = 1; l <= L; ++l) widest = std::max(widest, sh.stride[l]);
     for (int l = 0; l < L; ++l) {
-      const int n = sh.stride[l + 1];
-      syn.emplace_back(n); mem.emplace_back(n); spk.emplace_back(n);
-      act.emplace_back(static_cast<size_t>(U) * (n + V)); nact.emplace_back(U);
-      over.emplace_back(static_cast<size_t>(U) * n);
-      g_spk.emplace_back(static_cast<size_t>(U) * n);
+      const size_t n = sh.stride[l + 1];
+      syn.emplace_back(kRows * n); mem.emplace_back(kRows * n); spk.emplace_back(kRows * n); cur.emplace_back(kRows * n);
+      over.emplace_back(kRows * U * n); g_spk.emplace_back(kRows * U * n);
+      act.emplace_back(kRows * U * (n + V)); nact.emplace_back(kRows * U);
     }
-    inj.resize(sh.stride[1]); cur.resize(widest); readin.resize(sh.stride[L]); q.resize(sh.width[L + 1]);
-    g_readin.resize(sh.stride[L]); g_in.resize(static_cast<size_t>(U) * widest);
+    inj.resize(kRows * sh.stride[1]); readin.resize(kRows * sh.stride[L]); q.resize(kRows * sh.width[L + 1]);
+    g_readin.resize(kRows * sh.stride[L]); g_in.resize(static_cast<size_t>(kRows) * U * widest);
     g_mem.resize(widest); g_syn.resize(widest); g_sum.resize(widest);
+    rows_in.resize(kRows * U); rows_out.resize(kRows * U);
+    by_source.resize(static_cast<size_t>(widest) * kRows * U); source_count.assign(widest, 0);
   }
+  float* at(std::vector<floats>& a, int l, int r, int t) {
+    return a[l].data() + static_cast<size_t>(r * U + t) * stride[l + 1];
+  }
+  int* fired_at(int l, int r, int t) { return act[l].data() + static_cast<size_t>(r * U + t) * (stride[l + 1] + V); }
+  int& count_at(int l, int r, int t) { return nact[l][r * U + t]; }
 };
 
-// out[0:n] = sum_i coef[i] * row(i) over `count` rows, row(i) = base + (idx ? idx[i] : i) * st
-// (coef null: all ones), accumulated in registers kBlock vectors at a time, in two interleaved
-// partial sums (even and odd i) so that two chains of vector adds run at once; n is a multiple of V.
-template <bool kCoef>
-inline void sum_rows(const float* base, int st, const int* idx, const float* coef, int count, int n,
-                     float* __restrict out) {
-  auto row = [&](int i) { return base + static_cast<size_t>(idx ? idx[i] : i) * st; };
-  auto c = [&](int i) { return kCoef ? splat(coef[i]) : splat(1.0f); };
-  int j = 0;
-  for (; j + kBlock * V <= n; j += kBlock * V) {
-    vec a[kBlock] = {}, b[kBlock] = {};
-    int i = 0;
-    for (; i + 2 <= count; i += 2) {
-      const float* r = row(i) + j;
-      const float* q = row(i + 1) + j;
-      const vec ci = c(i), cq = c(i + 1);
-#pragma GCC unroll 8
-      for (int k = 0; k < kBlock; ++k) {
-        a[k] += kCoef ? ci * load(r + k * V) : load(r + k * V);
-        b[k] += kCoef ? cq * load(q + k * V) : load(q + k * V);
-      }
-    }
-    if (i < count) {
-      const float* r = row(i) + j;
-      const vec ci = c(i);
-#pragma GCC unroll 8
-      for (int k = 0; k < kBlock; ++k) a[k] += ci * load(r + k * V);
-    }
-#pragma GCC unroll 8
-    for (int k = 0; k < kBlock; ++k) store(out + j + k * V, a[k] + b[k]);
+// out[0:NV V] (+)= the sum of rows base + idx[i] * st, i < count: NV accumulators in registers
+// (at most 8: half the AVX2 registers), each row's vectors added straight from memory.
+template <int NV, bool kAdd>
+inline void add_rows(const float* base, int st, const int* idx, int count, float* __restrict out) {
+  vec a[NV];
+#pragma GCC unroll 16
+  for (int k = 0; k < NV; ++k) a[k] = kAdd ? load(out + k * V) : vec{};
+  for (int i = 0; i < count; ++i) {
+    const float* r = base + static_cast<size_t>(idx[i]) * st;
+#pragma GCC unroll 16
+    for (int k = 0; k < NV; ++k) a[k] += load(r + k * V);
   }
-  for (; j < n; j += V) {
-    vec a{};
-    for (int i = 0; i < count; ++i) a += c(i) * load(row(i) + j);
-    store(out + j, a);
+#pragma GCC unroll 16
+  for (int k = 0; k < NV; ++k) store(out + k * V, a[k]);
+}
+
+// out[0:n] (+)= the sum of the rows idx[0:count) of [., st] rows at base; n a multiple of V,
+// taken 8 vectors per pass.
+template <bool kAdd>
+inline void add_rows(const float* base, int st, const int* idx, int count, int n, float* __restrict out) {
+  int j = 0;
+  for (; j + 8 * V <= n; j += 8 * V) add_rows<8, kAdd>(base + j, st, idx, count, out + j);
+  switch ((n - j) / V) {
+    case 7: add_rows<7, kAdd>(base + j, st, idx, count, out + j); break;
+    case 6: add_rows<6, kAdd>(base + j, st, idx, count, out + j); break;
+    case 5: add_rows<5, kAdd>(base + j, st, idx, count, out + j); break;
+    case 4: add_rows<4, kAdd>(base + j, st, idx, count, out + j); break;
+    case 3: add_rows<3, kAdd>(base + j, st, idx, count, out + j); break;
+    case 2: add_rows<2, kAdd>(base + j, st, idx, count, out + j); break;
+    case 1: add_rows<1, kAdd>(base + j, st, idx, count, out + j); break;
+    default: break;
   }
 }
 
@@ -206,135 +235,217 @@ inline void lif(int n, const float* a, const float* current, const float* b, con
   }
 }
 
-// One row's forward pass: the readout membrane into s.q; the margins and who fired into s.
-void forward_row(const Shape& sh, const Member& m, const float* x, Scratch& s) {
-  const int L = sh.hidden, U = sh.updates;
-  // the observation is a constant current into the first hidden layer: one product per inference
-  sum_rows<true>(m.w[0].data(), sh.stride[1], nullptr, x, sh.width[0], sh.stride[1], s.inj.data());
-  for (int l = 0; l < L; ++l) {
-    std::fill(s.syn[l].begin(), s.syn[l].end(), 0.0f);
-    std::fill(s.mem[l].begin(), s.mem[l].end(), 0.0f);
+// out[k][0:ms] = sum_j in[k][j] * wt[j][0:ms] for KR rows k at once: each weight vector loaded
+// feeds KR rows (2 x KR accumulators in registers; a row at a time is bound by the loads).
+template <int KR>
+inline void rows_times_block(const float* wt, int ms, int nj, const float* const* in, float* const* out) {
+  int c = 0;
+  for (; c + 2 * V <= ms; c += 2 * V) {
+    vec s0[KR] = {}, s1[KR] = {};
+    for (int j = 0; j < nj; ++j) {
+      const vec w0 = load(wt + static_cast<size_t>(j) * ms + c), w1 = load(wt + static_cast<size_t>(j) * ms + c + V);
+#pragma GCC unroll 8
+      for (int k = 0; k < KR; ++k) {
+        const vec a = splat(in[k][j]);
+        s0[k] += a * w0;
+        s1[k] += a * w1;
+      }
+    }
+#pragma GCC unroll 8
+    for (int k = 0; k < KR; ++k) { store(out[k] + c, s0[k]); store(out[k] + c + V, s1[k]); }
   }
-  std::fill(s.readin.begin(), s.readin.end(), 0.0f);
-  const int last = sh.stride[L];
+  for (; c < ms; c += V) {
+    vec s0[KR] = {};
+    for (int j = 0; j < nj; ++j) {
+      const vec w0 = load(wt + static_cast<size_t>(j) * ms + c);
+#pragma GCC unroll 8
+      for (int k = 0; k < KR; ++k) s0[k] += splat(in[k][j]) * w0;
+    }
+#pragma GCC unroll 8
+    for (int k = 0; k < KR; ++k) store(out[k] + c, s0[k]);
+  }
+}
+
+// rows_times_block over `count` rows, six at a time (12 accumulators + 2 weights + 1 broadcast: the
+// 16 AVX2 registers), the remainder in one smaller block.
+void rows_times(const float* wt, int ms, int nj, const float* const* in, float* const* out, int count) {
+  int k = 0;
+  for (; k + 6 <= count; k += 6) rows_times_block<6>(wt, ms, nj, in + k, out + k);
+  switch (count - k) {
+    case 5: rows_times_block<5>(wt, ms, nj, in + k, out + k); break;
+    case 4: rows_times_block<4>(wt, ms, nj, in + k, out + k); break;
+    case 3: rows_times_block<3>(wt, ms, nj, in + k, out + k); break;
+    case 2: rows_times_block<2>(wt, ms, nj, in + k, out + k); break;
+    case 1: rows_times_block<1>(wt, ms, nj, in + k, out + k); break;
+    default: break;
+  }
+}
+
+// The forward pass of R <= kRows rows x [R, width[0]]: readout membranes into b.q [R, out]; margins
+// and who fired into b. Update by update, layer by layer, row by row.
+void forward_block(const Shape& sh, const Member& m, const float* x, int R, Block& b) {
+  const int L = sh.hidden, U = sh.updates, n0 = sh.width[0], n1 = sh.stride[1], last = sh.stride[L];
+  const int out = sh.width[L + 1];
+  // the observation is a constant current into the first hidden layer: one product per inference
+  for (int r = 0; r < R; ++r) {
+    b.rows_in[r] = x + static_cast<size_t>(r) * n0;
+    b.rows_out[r] = b.inj.data() + r * n1;
+  }
+  rows_times(m.w[0].data(), n1, n0, b.rows_in.data(), b.rows_out.data(), R);
+  for (int l = 0; l < L; ++l) {
+    std::fill(b.syn[l].begin(), b.syn[l].end(), 0.0f);
+    std::fill(b.mem[l].begin(), b.mem[l].end(), 0.0f);
+  }
+  std::fill(b.readin.begin(), b.readin.end(), 0.0f);
   for (int t = 0; t < U; ++t) {
     for (int l = 0; l < L; ++l) {
       const int n = sh.stride[l + 1];
-      float* over = s.over[l].data() + static_cast<size_t>(t) * n;
-      if (l == 0) {
-        lif(n, nullptr, s.inj.data(), m.beta[0].data(), m.theta[0].data(), s.syn[0].data(), s.mem[0].data(),
-            s.spk[0].data(), over);
-      } else {
-        // the current from binary spikes: the weight rows of the sources that fired (chip: one update ago)
-        const int src_t = sh.chip ? t - 1 : t, ms = sh.stride[l];
-        const int count = src_t < 0 ? 0 : s.nact[l - 1][src_t];
-        const int* idx = s.act[l - 1].data() + static_cast<size_t>(std::max(src_t, 0)) * (ms + V);
-        sum_rows<false>(m.w[l].data(), n, idx, nullptr, count, n, s.cur.data());
-        lif(n, m.alpha[l].data(), s.cur.data(), m.beta[l].data(), m.theta[l].data(), s.syn[l].data(),
-            s.mem[l].data(), s.spk[l].data(), over);
+      for (int r = 0; r < R; ++r) {
+        float* over = b.at(b.over, l, r, t);
+        float* syn = b.syn[l].data() + r * n;
+        float* mem = b.mem[l].data() + r * n;
+        float* spk = b.spk[l].data() + r * n;
+        if (l == 0) {
+          lif(n, nullptr, b.inj.data() + r * n1, m.beta[0].data(), m.theta[0].data(), syn, mem, spk, over);
+        } else {
+          // the current from binary spikes: the weight rows of the sources that fired (chip: one update ago)
+          const int src_t = sh.chip ? t - 1 : t;
+          const int count = src_t < 0 ? 0 : b.count_at(l - 1, r, src_t);
+          float* cur = b.cur[l].data() + r * n;
+          add_rows<false>(m.w[l].data(), n, b.fired_at(l - 1, r, std::max(src_t, 0)), count, n, cur);
+          lif(n, m.alpha[l].data(), cur, m.beta[l].data(), m.theta[l].data(), syn, mem, spk, over);
+        }
+        // who fired feeds the next hidden layer (the readout takes the dense spikes)
+        if (l + 1 < L) b.count_at(l, r, t) = fired(over, n, b.fired_at(l, r, t));
       }
-      // who fired feeds the next hidden layer (the readout takes the dense spikes)
-      if (l + 1 < L) s.nact[l][t] = fired(over, n, s.act[l].data() + static_cast<size_t>(t) * (n + V));
     }
     // the readout input: update t's spikes with gain g_t (chip: they arrive one update later, g_{t+1})
     const int gain_t = sh.chip ? t + 1 : t;
     if (gain_t < U) {
       const vec g = splat(m.gains[gain_t]);
-      const float* spk = s.spk[L - 1].data();
-      for (int j = 0; j < last; j += V) store(s.readin.data() + j, load(s.readin.data() + j) + g * load(spk + j));
+      for (int r = 0; r < R; ++r) {
+        float* readin = b.readin.data() + r * last;
+        const float* spk = b.spk[L - 1].data() + r * last;
+        for (int j = 0; j < last; j += V) store(readin + j, load(readin + j) + g * load(spk + j));
+      }
     }
   }
-  for (int a = 0; a < sh.width[L + 1]; ++a) {
-    const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
-    vec acc{};
-    for (int j = 0; j < last; j += V) acc += load(s.readin.data() + j) * load(row + j);
-    float q = 0.0f;
-    for (int k = 0; k < V; ++k) q += acc[k];
-    s.q[a] = q;
+  for (int r = 0; r < R; ++r) {
+    const float* readin = b.readin.data() + r * last;
+    for (int a = 0; a < out; ++a) {
+      const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
+      vec acc{};
+      for (int j = 0; j < last; j += V) acc += load(readin + j) * load(row + j);
+      float q = 0.0f;
+      for (int k = 0; k < V; ++k) q += acc[k];
+      b.q[r * out + a] = q;
+    }
   }
 }
 
-// One row's backward pass from dL/dq (g_q [out]); adds its weight gradients into grad[l] (padded like m.w).
-void backward_row(const Shape& sh, const Member& m, const float* x, const float* g_q, Scratch& s,
-                  std::vector<std::vector<float>>& grad) {
-  const int L = sh.hidden, U = sh.updates, out = sh.width[L + 1], last = sh.stride[L];
+// The backward pass of the block's R rows from dL/dq (g_q [R, out]); adds their weight gradients
+// into grad[l] (padded like m.w).
+void backward_block(const Shape& sh, const Member& m, const float* x, const float* g_q, int R, Block& b,
+                    std::vector<floats>& grad) {
+  const int L = sh.hidden, U = sh.updates, out = sh.width[L + 1], last = sh.stride[L], n0 = sh.width[0];
   // readout: q = readin @ W_L (W_L^T and its gradient in rows [out, last])
-  std::fill(s.g_readin.begin(), s.g_readin.end(), 0.0f);
-  for (int a = 0; a < out; ++a) {
-    const vec ga = splat(g_q[a]);
-    const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
-    float* grow = grad[L].data() + static_cast<size_t>(a) * last;
-    for (int j = 0; j < last; j += V) {
-      store(s.g_readin.data() + j, load(s.g_readin.data() + j) + ga * load(row + j));
-      store(grow + j, load(grow + j) + ga * load(s.readin.data() + j));
+  std::fill(b.g_readin.begin(), b.g_readin.end(), 0.0f);
+  for (int r = 0; r < R; ++r) {
+    float* g_readin = b.g_readin.data() + r * last;
+    const float* readin = b.readin.data() + r * last;
+    for (int a = 0; a < out; ++a) {
+      const vec ga = splat(g_q[r * out + a]);
+      const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
+      float* grow = grad[L].data() + static_cast<size_t>(a) * last;
+      for (int j = 0; j < last; j += V) {
+        store(g_readin + j, load(g_readin + j) + ga * load(row + j));
+        store(grow + j, load(grow + j) + ga * load(readin + j));
+      }
     }
-  }
-  // the last hidden layer's spikes of update t reach the readout with gain g_t (chip: g_{t+1})
-  for (int t = 0; t < U; ++t) {
-    const int src_t = sh.chip ? t + 1 : t;
-    const vec g = splat(src_t < U ? m.gains[src_t] : 0.0f);
-    float* gl = s.g_spk[L - 1].data() + static_cast<size_t>(t) * last;
-    for (int j = 0; j < last; j += V) store(gl + j, g * load(s.g_readin.data() + j));
+    // the last hidden layer's spikes of update t reach the readout with gain g_t (chip: g_{t+1})
+    for (int t = 0; t < U; ++t) {
+      const int src_t = sh.chip ? t + 1 : t;
+      const vec g = splat(src_t < U ? m.gains[src_t] : 0.0f);
+      float* gl = b.at(b.g_spk, L - 1, r, t);
+      for (int j = 0; j < last; j += V) store(gl + j, g * load(g_readin + j));
+    }
   }
   const vec zero{}, one = splat(1.0f), scale = splat(sh.surrogate);
   for (int l = L - 1; l >= 0; --l) {
     const int n = sh.stride[l + 1];
     const float* a = m.alpha[l].data();
-    const float* b = m.beta[l].data();
-    float* g_mem = s.g_mem.data();
-    float* g_syn = s.g_syn.data();
-    float* g_in = s.g_in.data();  // [U, n]: dL/d(input current) per update
-    std::fill(g_mem, g_mem + n, 0.0f);
-    std::fill(g_syn, g_syn + n, 0.0f);
-    for (int t = U - 1; t >= 0; --t) {
-      const float* over = s.over[l].data() + static_cast<size_t>(t) * n;
-      const float* gst = s.g_spk[l].data() + static_cast<size_t>(t) * n;
-      float* git = g_in + static_cast<size_t>(t) * n;
-      for (int j = 0; j < n; j += V) {
-        const vec o = load(over + j);
-        const vec d = scale * (o > zero ? o : -o) + one;  // SuperSpike: 1 / (scale |x| + 1)^2
-        // reset: no gradient through a reset membrane
-        const vec pre = (o > zero ? zero : load(g_mem + j)) + load(gst + j) / (d * d);
-        store(g_mem + j, load(b + j) * pre);
-        if (l == 0) {
-          store(git + j, pre);
-        } else {
-          const vec sy = pre + load(a + j) * load(g_syn + j);
-          store(git + j, sy);
-          store(g_syn + j, sy);
+    const float* be = m.beta[l].data();
+    float* g_mem = b.g_mem.data();
+    float* g_syn = b.g_syn.data();
+    // dL/d(input current) per row and update: g_in [(r * U + t) * n]
+    auto g_in = [&](int r, int t) { return b.g_in.data() + static_cast<size_t>(r * U + t) * n; };
+    for (int r = 0; r < R; ++r) {
+      std::fill(g_mem, g_mem + n, 0.0f);
+      std::fill(g_syn, g_syn + n, 0.0f);
+      for (int t = U - 1; t >= 0; --t) {
+        const float* over = b.at(b.over, l, r, t);
+        const float* gst = b.at(b.g_spk, l, r, t);
+        float* git = g_in(r, t);
+        for (int j = 0; j < n; j += V) {
+          const vec o = load(over + j);
+          const vec d = scale * (o > zero ? o : -o) + one;  // SuperSpike: 1 / (scale |x| + 1)^2
+          // reset: no gradient through a reset membrane
+          const vec pre = (o > zero ? zero : load(g_mem + j)) + load(gst + j) / (d * d);
+          store(g_mem + j, load(be + j) * pre);
+          if (l == 0) {
+            store(git + j, pre);
+          } else {
+            const vec sy = pre + load(a + j) * load(g_syn + j);
+            store(git + j, sy);
+            store(g_syn + j, sy);
+          }
         }
       }
     }
     if (l == 0) {  // constant current: x @ W_0 feeds every update
-      float* sum = s.g_sum.data();
-      std::fill(sum, sum + n, 0.0f);
-      for (int t = 0; t < U; ++t)
-        for (int j = 0; j < n; j += V) store(sum + j, load(sum + j) + load(g_in + static_cast<size_t>(t) * n + j));
-      for (int i = 0; i < sh.width[0]; ++i) {
-        float* grow = grad[0].data() + static_cast<size_t>(i) * n;
-        const vec xi = splat(x[i]);
-        for (int j = 0; j < n; j += V) store(grow + j, load(grow + j) + xi * load(sum + j));
+      float* sum = b.g_sum.data();
+      for (int r = 0; r < R; ++r) {
+        std::fill(sum, sum + n, 0.0f);
+        for (int t = 0; t < U; ++t)
+          for (int j = 0; j < n; j += V) store(sum + j, load(sum + j) + load(g_in(r, t) + j));
+        const float* xr = x + static_cast<size_t>(r) * n0;
+        for (int i = 0; i < n0; ++i) {
+          float* grow = grad[0].data() + static_cast<size_t>(i) * n;
+          const vec xi = splat(xr[i]);
+          for (int j = 0; j < n; j += V) store(grow + j, load(grow + j) + xi * load(sum + j));
+        }
       }
       continue;
     }
     // the input of layer l: spikes of layer l-1 (at update t; chip: t - 1) through W_l
     const int ms = sh.stride[l];
-    std::fill(s.g_spk[l - 1].begin(), s.g_spk[l - 1].end(), 0.0f);
-    for (int t = 0; t < U; ++t) {
-      const int src_t = sh.chip ? t - 1 : t;
-      if (src_t < 0) continue;  // chip: the first update sees no spikes
-      const float* git = g_in + static_cast<size_t>(t) * n;
-      // weight gradient: the rows of the sources that fired collect the input gradient
-      const int count = s.nact[l - 1][src_t];
-      const int* idx = s.act[l - 1].data() + static_cast<size_t>(src_t) * (ms + V);
-      for (int i = 0; i < count; ++i) {
-        float* grow = grad[l].data() + static_cast<size_t>(idx[i]) * n;
-        for (int j = 0; j < n; j += V) store(grow + j, load(grow + j) + load(git + j));
+    int rows = 0;
+    for (int r = 0; r < R; ++r) {
+      for (int t = 0; t < U; ++t) {
+        const int src_t = sh.chip ? t - 1 : t;
+        if (src_t < 0) continue;  // chip: the first update sees no spikes
+        const float* git = g_in(r, t);
+        const int count = b.count_at(l - 1, r, src_t);
+        const int* idx = b.fired_at(l - 1, r, src_t);
+        for (int i = 0; i < count; ++i) b.by_source[idx[i] * kRows * U + b.source_count[idx[i]]++] = r * U + t;
+        b.rows_in[rows] = git;
+        b.rows_out[rows++] = b.at(b.g_spk, l - 1, r, src_t);
       }
-      // source gradient: g_src = W_l git = sum_j git[j] W_l^T[j]
-      sum_rows<true>(m.wt[l].data(), ms, nullptr, git, sh.width[l + 1], ms,
-                     s.g_spk[l - 1].data() + static_cast<size_t>(src_t) * ms);
+      if (sh.chip) {  // no later input reads the last update's spikes
+        float* g = b.at(b.g_spk, l - 1, r, U - 1);
+        std::fill(g, g + ms, 0.0f);
+      }
     }
+    // weight gradient: row i collects the input gradients of every (row, update) where source i fired;
+    // grouped by source, each gradient row is read and written once per block
+    for (int i = 0; i < sh.width[l]; ++i) {
+      if (b.source_count[i] == 0) continue;
+      add_rows<true>(b.g_in.data(), n, b.by_source.data() + i * kRows * U, b.source_count[i], n,
+                     grad[l].data() + static_cast<size_t>(i) * n);
+      b.source_count[i] = 0;
+    }
+    // source gradient: g_src = W_l git = sum_j git[j] W_l^T[j], as one product over the block's rows
+    rows_times(m.wt[l].data(), ms, sh.width[l + 1], b.rows_in.data(), b.rows_out.data(), rows);
   }
 }
 
@@ -357,31 +468,40 @@ int snn_td_update(int P, int B, int hidden, const int* width, int updates, int c
   Shape sh{hidden, std::vector<int>(width, width + hidden + 2), {}, updates, chip != 0, surrogate};
   const int L = hidden, n0 = width[0], out = width[L + 1];
   for (int l = 0; l < L + 2; ++l) sh.stride.push_back(l == 0 || l == L + 1 ? width[l] : padded(width[l]));
-  Scratch s(sh);
+  Block blk(sh);
   Member on, tg;
-  std::vector<std::vector<float>> g(L + 1);
-  std::vector<float> g_q(out);
+  std::vector<floats> g(L + 1);
+  floats g_q(static_cast<size_t>(kRows) * out);
   for (int p = 0; p < P; ++p) {
     prepare(sh, p, online, alpha, beta, theta, true, on);
     prepare(sh, p, target, alpha, beta, theta, false, tg);
     on.gains = tg.gains = gains + static_cast<size_t>(p) * updates;
     for (int l = 0; l <= L; ++l) g[l].assign(on.w[l].size(), 0.0f);
+    for (int r = 0; r < B; ++r) {
+      const int64_t act = action[static_cast<size_t>(p) * B + r];
+      if (act < 0 || act >= out) return 1;
+    }
     // float, as torch's mean: a diverged member's loss overflows to inf and marks it unhealthy
     float loss = 0.0f;
-    for (int r = 0; r < B; ++r) {
-      const size_t row = static_cast<size_t>(p) * B + r;
-      const int64_t act = action[row];
-      if (act < 0 || act >= out) return 1;
-      forward_row(sh, tg, x_next + row * n0, s);
-      float best = s.q[0];
-      for (int a = 1; a < out; ++a) best = std::max(best, s.q[a]);
-      const float y = reward[row] + gamma * best * (1.0f - terminated[row]);
-      forward_row(sh, on, x + row * n0, s);
-      const float err = s.q[act] - y;
-      loss += err * err;
+    for (int r0 = 0; r0 < B; r0 += kRows) {
+      const int R = std::min(kRows, B - r0);
+      const size_t row = static_cast<size_t>(p) * B + r0;
+      forward_block(sh, tg, x_next + row * n0, R, blk);
+      float y[kRows];
+      for (int r = 0; r < R; ++r) {
+        float best = blk.q[r * out];
+        for (int a = 1; a < out; ++a) best = std::max(best, blk.q[r * out + a]);
+        y[r] = reward[row + r] + gamma * best * (1.0f - terminated[row + r]);
+      }
+      forward_block(sh, on, x + row * n0, R, blk);
       std::fill(g_q.begin(), g_q.end(), 0.0f);
-      g_q[act] = 2.0f / B * err * weight[p];
-      backward_row(sh, on, x + row * n0, g_q.data(), s, g);
+      for (int r = 0; r < R; ++r) {
+        const int64_t act = action[row + r];
+        const float err = blk.q[r * out + act] - y[r];
+        loss += err * err;
+        g_q[r * out + act] = 2.0f / B * err * weight[p];
+      }
+      backward_block(sh, on, x + row * n0, g_q.data(), R, blk, g);
     }
     losses[p] = loss / static_cast<float>(B);
     for (int l = 0; l <= L; ++l) {  // unpad into the caller's [in, out] rows
