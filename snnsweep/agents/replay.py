@@ -14,12 +14,21 @@ FLOAT_BYTES = 4
 
 
 def replay_bytes(members: int, capacity: int, obs_dim: int, act_dim: int) -> int:
-    """Memory the buffers take: obs and next_obs, action, reward and done flag, float32."""
-    return members * capacity * (2 * obs_dim + act_dim + 2) * FLOAT_BYTES
+    """Memory the buffers take: obs and next_obs, action (one column for a discrete action), reward and
+    done flag, float32."""
+    return members * capacity * (2 * obs_dim + max(act_dim, 1) + 2) * FLOAT_BYTES
 
 
 class PopulationReplay:
-    """P ring buffers of `capacity` transitions (obs, action, reward, next_obs, terminated)."""
+    """P ring buffers of `capacity` transitions (obs, action, reward, next_obs, terminated).
+
+    All fields sit side by side in one float32 tensor [P, C, 2 obs + act + 2], so a minibatch of
+    the whole population is one gather; sampled indices come from blocks of each member's uniform
+    draws, so drawing them is one vectorised step for all members (a Generator call per member and
+    update cost as much as the gathers).
+    """
+
+    BLOCK = 64  # minibatches of uniform draws taken from a member's stream at a time
 
     def __init__(
         self,
@@ -34,14 +43,37 @@ class PopulationReplay:
         self.capacity = int(capacity)
         P, C = self.num_members, self.capacity
         self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.obs = torch.zeros(P, C, obs_dim, device=self.device)
-        self.next_obs = torch.zeros(P, C, obs_dim, device=self.device)
-        self.action = torch.zeros((P, C, act_dim) if act_dim else (P, C), dtype=action_dtype, device=self.device)
-        self.reward = torch.zeros(P, C, device=self.device)
-        self.terminated = torch.zeros(P, C, device=self.device)
+        self.obs_dim, self.act_dim, self.action_dtype = obs_dim, act_dim, action_dtype
+        self.width = max(act_dim, 1)
+        # columns: obs, next_obs, action (width columns), reward, terminated
+        self.data = torch.zeros(P, C, 2 * obs_dim + self.width + 2, device=self.device)
         self.position = np.zeros(P, dtype=np.int64)
         self.size = np.zeros(P, dtype=np.int64)
         self.rngs = [np.random.default_rng(int(s)) for s in seeds]
+        self._draws: np.ndarray | None = None  # [P, BLOCK * batch] uniform draws in [0, 1)
+        self._drawn = np.zeros(P, dtype=np.int64)  # draws consumed from each member's block
+
+    # the stored fields as views [P, C, ...] (for inspection; writes go through `add`)
+    @property
+    def obs(self) -> torch.Tensor:
+        return self.data[..., : self.obs_dim]
+
+    @property
+    def next_obs(self) -> torch.Tensor:
+        return self.data[..., self.obs_dim : 2 * self.obs_dim]
+
+    @property
+    def action(self) -> torch.Tensor:
+        a = self.data[..., 2 * self.obs_dim : 2 * self.obs_dim + self.width]
+        return a.squeeze(-1) if self.act_dim == 0 else a
+
+    @property
+    def reward(self) -> torch.Tensor:
+        return self.data[..., 2 * self.obs_dim + self.width]
+
+    @property
+    def terminated(self) -> torch.Tensor:
+        return self.data[..., 2 * self.obs_dim + self.width + 1]
 
     def add(
         self,
@@ -57,29 +89,46 @@ class PopulationReplay:
         if rows.size == 0:
             return
         pos = self.position[rows]
-        r = torch.as_tensor(rows, device=self.device)
-        p = torch.as_tensor(pos, device=self.device)
-        self.obs[r, p] = obs.to(self.device, self.obs.dtype)
-        self.next_obs[r, p] = next_obs.to(self.device, self.obs.dtype)
-        self.action[r, p] = action.to(self.device, self.action.dtype)
-        self.reward[r, p] = reward.to(self.device, torch.float32)
-        self.terminated[r, p] = terminated.to(self.device, torch.float32)
+        n = rows.size
+        f32 = torch.float32
+        self.data[torch.as_tensor(rows, device=self.device), torch.as_tensor(pos, device=self.device)] = torch.cat([
+            obs.to(self.device, f32).reshape(n, -1), next_obs.to(self.device, f32).reshape(n, -1),
+            action.to(self.device, f32).reshape(n, self.width), reward.to(self.device, f32).reshape(n, 1),
+            terminated.to(self.device, f32).reshape(n, 1)], dim=1)
         self.position[rows] = (pos + 1) % self.capacity
         self.size[rows] = np.minimum(self.size[rows] + 1, self.capacity)
 
     def sample_indices(self, batch_size: int, members: np.ndarray) -> np.ndarray:
-        """[len(members), batch] indices, uniform with replacement over each member's filled slots."""
-        return np.stack([self.rngs[m].integers(0, self.size[m], batch_size) for m in members])
+        """[len(members), batch] indices, uniform with replacement over each member's filled slots.
+
+        Member m's indices are floor(u * size) for the next `batch_size` draws u of its own stream,
+        whatever other members share the population.
+        """
+        members = np.asarray(members)
+        block = self.BLOCK * batch_size
+        if self._draws is None or self._draws.shape[1] != block:
+            self._draws = np.empty((self.num_members, block))
+            self._drawn[:] = block
+        for m in members[self._drawn[members] + batch_size > block]:
+            self._draws[m] = self.rngs[m].random(block)
+            self._drawn[m] = 0
+        cols = self._drawn[members, None] + np.arange(batch_size)
+        u = self._draws[members[:, None], cols]
+        self._drawn[members] += batch_size
+        return np.minimum((u * self.size[members, None]).astype(np.int64), self.size[members, None] - 1)
 
     def sample(self, batch_size: int, members: np.ndarray | None = None) -> dict[str, torch.Tensor]:
         """One minibatch per member, stacked: obs [M, B, obs_dim], action, reward [M, B], next_obs, terminated."""
         rows = np.arange(self.num_members) if members is None else np.asarray(members)
         idx = torch.as_tensor(self.sample_indices(batch_size, rows), device=self.device)
         r = torch.as_tensor(rows, device=self.device).unsqueeze(1)
+        o, w = self.obs_dim, self.width
+        batch = self.data[r, idx]  # one gather: [M, B, columns]
+        action = batch[..., 2 * o : 2 * o + w]
         return {
-            "obs": self.obs[r, idx],
-            "action": self.action[r, idx],
-            "reward": self.reward[r, idx],
-            "next_obs": self.next_obs[r, idx],
-            "terminated": self.terminated[r, idx],
+            "obs": batch[..., :o],
+            "action": (action.squeeze(-1) if self.act_dim == 0 else action).to(self.action_dtype),
+            "reward": batch[..., 2 * o + w],
+            "next_obs": batch[..., o : 2 * o],
+            "terminated": batch[..., 2 * o + w + 1],
         }
