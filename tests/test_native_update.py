@@ -1,6 +1,7 @@
-"""The native DQN update: the same losses and weight gradients as autograd through the torch path
-(both timings, every simulation time's edge cases, odd widths, randomised membranes), the same
-Adam steps, the default where it applies, and the torch path after one notice where it cannot build."""
+"""The native DQN kernels: the same losses and weight gradients as autograd through the torch path
+(both timings, every simulation time's edge cases, odd widths and batches, randomised membranes),
+the same greedy actions and spike counts as the torch forward, the same Adam steps, the default
+where it applies, and the torch path after one notice where it cannot build."""
 from __future__ import annotations
 
 import os
@@ -12,9 +13,18 @@ import pytest
 import torch
 
 from snnsweep.agents import native_update
-from snnsweep.agents.dqn import DQNMember, DQNPopulation, DQNSettings, WorkingSet, build_q_network, td_losses
+from snnsweep.agents.dqn import (
+    DQNMember,
+    DQNPopulation,
+    DQNSettings,
+    WorkingSet,
+    build_q_network,
+    greedy_actions,
+    q_forward,
+    td_losses,
+)
 from snnsweep.errors import UserError
-from snnsweep.snn import Membrane
+from snnsweep.snn import Membrane, encode
 from snnsweep.spec import find_spec, load_spec, parse_spec
 from snnsweep.sweep.grid import expand
 from snnsweep.sweep.populations import split_populations
@@ -72,6 +82,42 @@ def test_native_losses_and_gradients_equal_autograd_to_float_rounding(timing, si
             continue
         assert native_error <= max(10 * torch_error, 1e-6 * scale), (i, native_error, torch_error, scale)
         assert native_error <= 1e-4 * scale, (i, native_error, scale)
+
+
+@pytest.mark.parametrize("timing", ["reference", "chip"])
+@pytest.mark.parametrize("sim_time,encoding,hidden", [(2, "one-neuron", (64, 64)), (5, "two-neuron", (32, 48, 17)),
+                                                      (10, "one-neuron", (64, 64))])
+def test_native_action_selection_equals_the_torch_forward(timing, sim_time, encoding, hidden):
+    """Greedy actions and spike counts of every member, as the torch forward gives them, over many
+    observations (actions where the two Q-values are closer than float rounding may differ)."""
+    settings = DQNSettings(sim_time=sim_time, timing=timing, encoding=encoding, hidden=hidden)
+    members = [DQNMember(Membrane(0.1 + 0.08 * i, 0.2 + 0.07 * i, 0.05 + 0.04 * i, sigma=0.1 * (i % 2)), seed=i)
+               for i in range(12)]
+    net = build_q_network(settings, members)
+    tensors = {**dict(net.named_parameters()), **dict(net.named_buffers())}
+    compared = same = 0
+    for k in range(20):
+        x = encode(torch.randn(len(members), 1, 4, generator=torch.Generator().manual_seed(k)) * 2, encoding)
+        actions, spikes = native_update.greedy_actions(net, tensors, x)
+        ref_actions, ref_spikes = greedy_actions(net, tensors, x, "counts")
+        q, _ = q_forward(net, tensors, x)
+        torch.testing.assert_close(spikes, ref_spikes, rtol=0, atol=0)
+        clear = (q[:, 0, 0] - q[:, 0, 1]).abs() > 1e-4
+        assert torch.equal(actions[clear], ref_actions[clear])
+        compared += int(clear.sum())
+        same += int((actions == ref_actions).sum())
+    if timing == "chip" and sim_time == 2:  # the readout sees no spike: every Q-value is 0, both take action 0
+        assert compared == 0 and same == 20 * len(members)
+    else:  # the comparison covered real decisions of networks that fire
+        assert compared > 150 and same >= compared and spikes.sum() > 0
+
+
+def test_native_population_selects_actions_natively_and_compiles_nothing():
+    pop = DQNPopulation(DQNSettings(episodes=2, compile=True), MEMBERS[:2])
+    while pop.training:
+        pop.step()
+    assert pop.work.native and not pop.work.compiled and pop.work.compile_s is None
+    assert all(r.extra["compiled"] is False and r.firing_rates[0] > 0 for r in pop.results)
 
 
 def test_native_adam_steps_follow_the_torch_path():

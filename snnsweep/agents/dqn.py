@@ -166,11 +166,11 @@ class WorkingSet:
         if compile_:  # one long-lived worker compiles for many population shapes: do not fall back to eager
             torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
         self.native = settings.native_update and native_update.usable(net, device)
-        # the native update replaces the loss's graph: only action selection is left to compile
+        # the native kernels replace the loss's graph and action selection: nothing is left to compile
         self.loss_fn = compiling.CompiledOrEager(td_losses, compile_ and not self.native)
         # action selection takes every working member at once; torch's automatic dynamic shapes make
         # the first member leaving recompile once with a symbolic member axis, later departures reuse it
-        self.act_fn = compiling.CompiledOrEager(greedy_actions, compile_)
+        self.act_fn = compiling.CompiledOrEager(greedy_actions, compile_ and not self.native)
         # one chunk size for the whole training (at most the starting population): one compiled shape
         self.chunk = min(settings.member_chunk or self.rows.size, self.rows.size)
         self._chunks = member_chunks(self.rows.size, self.chunk, pad=compile_)
@@ -188,6 +188,9 @@ class WorkingSet:
 
     def act(self, x: torch.Tensor, record: str | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Greedy actions [M] for encoded observations [M, 1, obs'], and spikes per member per layer [M, L]."""
+        if self.native and record in (None, "counts"):
+            actions, spikes = native_update.greedy_actions(self.net, self.online(), x)
+            return actions, spikes if record else None
         return self.act_fn(self.net, self.online(), x, record)
 
     def update(self, batch: dict[str, torch.Tensor]) -> np.ndarray:

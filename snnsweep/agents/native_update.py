@@ -1,11 +1,13 @@
-"""The spiking DQN update in native code: TD losses and weight gradients, one batch row at a time.
+"""The spiking DQN in native code: the update (TD losses and weight gradients) and action selection.
 
 `td_losses` + autograd (the torch path) moves the LIF state of a whole chunk of members through
 memory at every update and multiplies binary spikes as dense matrices. The native kernel
-(`native/spiking_td.cpp`) runs each batch row's target forward, online forward and backward while
-its state sits in L1, and a product with spikes adds the weight rows of the neurons that fired.
-Same arithmetic (the kernel's sums run in index order, so results equal the torch path's up to
-float rounding), for CPU float32 spiking networks; every other case keeps the torch path.
+(`native/spiking_td.cpp`) takes a member's batch rows in blocks, each phase (target forward,
+online forward, backward) over the block with one weight matrix at a time, and a product with
+spikes adds the weight rows of the neurons that fired. Action selection runs the same forward, one
+observation per member, with no graph to compile. Same arithmetic (the kernel's sums run in a fixed
+order, so results equal the torch path's up to float rounding), for CPU float32 spiking networks;
+every other case keeps the torch path.
 
 The shared library is built on first use with the system C++ compiler (a few seconds) and
 cached under the compile cache (`snnsweep.agents.compiling`), keyed by the source, the compiler
@@ -91,11 +93,12 @@ def library() -> ctypes.CDLL:
             if os.path.exists(tmp):
                 os.unlink(tmp)
     lib = ctypes.CDLL(str(target))
-    fn = lib.snn_td_update
-    fn.restype = ctypes.c_int
-    fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.c_int, ctypes.c_int,
-                   _FF, _FF, _FF, _FF, _FF, _F, _F, _F, ctypes.POINTER(ctypes.c_int64), _F, _F, _F,
-                   ctypes.c_float, ctypes.c_float, _F, _FF]
+    _int, _ints, _i64 = ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int64)
+    lib.snn_td_update.restype = ctypes.c_int
+    lib.snn_td_update.argtypes = [_int, _int, _int, _ints, _int, _int, _FF, _FF, _FF, _FF, _FF, _F, _F, _F, _i64,
+                                  _F, _F, _F, ctypes.c_float, ctypes.c_float, _F, _FF]
+    lib.snn_greedy.restype = None
+    lib.snn_greedy.argtypes = [_int, _int, _ints, _int, _int, _FF, _FF, _FF, _FF, _F, _F, _i64, _F]
     return lib
 
 
@@ -146,6 +149,33 @@ def _f32(t: torch.Tensor) -> torch.Tensor:
     return t.detach().to(torch.float32).contiguous()
 
 
+def _network(net: SpikingNetwork, weights: dict[str, torch.Tensor], buffers: dict[str, torch.Tensor]):
+    """The kernel's view of a population: float32 weights per layer, (alpha, beta, theta) per hidden
+    layer [M, width], readout gains [M, T - 1], and the widths."""
+    layers = len(net.sizes) - 1
+    w = [_f32(weights[f"weights.{i}"]) for i in range(layers)]
+    members = w[0].shape[0]
+    per_neuron = [[_f32(buffers[f"{k}_{li}"].reshape(members, -1)) for li in range(layers - 1)]
+                  for k in ("alpha", "beta", "theta")]
+    gains = torch.stack(readout_gains(buffers["readout_alpha"], buffers["readout_beta"], net.sim_time - 1), dim=1)
+    width = (ctypes.c_int * len(net.sizes))(*net.sizes)
+    return w, per_neuron, _f32(gains.reshape(members, net.sim_time - 1)), width
+
+
+def greedy_actions(net: SpikingNetwork, tensors: dict[str, torch.Tensor], x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """argmax_a Q [M] for one encoded observation per member [M, 1, obs'], and the hidden spikes per
+    member and layer [M, L], as `snnsweep.agents.dqn.greedy_actions` computes them."""
+    w, per_neuron, gains, width = _network(net, tensors, tensors)
+    members, hidden = w[0].shape[0], len(net.sizes) - 2
+    obs = _f32(x.reshape(members, -1))
+    actions = torch.empty(members, dtype=torch.int64)
+    spikes = torch.empty(members, hidden)
+    library().snn_greedy(members, hidden, width, net.sim_time - 1, int(net.timing == "chip"), _ptrs(w),
+                         *(_ptrs(p) for p in per_neuron), _ptr(gains), _ptr(obs),
+                         ctypes.cast(actions.data_ptr(), ctypes.POINTER(ctypes.c_int64)), _ptr(spikes))
+    return actions, spikes
+
+
 def td_update(
     net: SpikingNetwork,
     online: dict[str, torch.Tensor],
@@ -157,21 +187,15 @@ def td_update(
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """(per-member TD losses [M], d(sum of losses)/d weights.l [M, in, out] per layer), as
     `td_losses(...).sum().backward()` computes them; online/target hold the weights by state-dict name."""
-    layers = len(net.sizes) - 1
-    hidden = layers - 1
-    w_on = [_f32(online[f"weights.{i}"]) for i in range(layers)]
-    w_tg = [_f32(target[f"weights.{i}"]) for i in range(layers)]
-    members, rows = w_on[0].shape[0], batch["reward"].shape[1]
-    per_neuron = [[_f32(buffers[f"{k}_{li}"].reshape(members, -1)) for li in range(hidden)] for k in ("alpha", "beta", "theta")]
-    gains = torch.stack(readout_gains(buffers["readout_alpha"], buffers["readout_beta"], net.sim_time - 1), dim=1)
-    gains = _f32(gains.reshape(members, net.sim_time - 1))
+    w_on, per_neuron, gains, width = _network(net, online, buffers)
+    w_tg = [_f32(target[f"weights.{i}"]) for i in range(len(w_on))]
+    members, rows, hidden = w_on[0].shape[0], batch["reward"].shape[1], len(net.sizes) - 2
     x, x_next = _f32(encode(batch["obs"], encoding)), _f32(encode(batch["next_obs"], encoding))
     action = batch["action"].detach().to(torch.int64).contiguous()
     reward, terminated = _f32(batch["reward"]), _f32(batch["terminated"])
     weight = torch.ones(members)
     losses = torch.empty(members)
     grads = [torch.empty_like(w) for w in w_on]
-    width = (ctypes.c_int * len(net.sizes))(*net.sizes)
     status = library().snn_td_update(
         members, rows, hidden, width, net.sim_time - 1, int(net.timing == "chip"),
         _ptrs(w_on), _ptrs(w_tg), *(_ptrs(p) for p in per_neuron), _ptr(gains), _ptr(x), _ptr(x_next),

@@ -65,44 +65,58 @@ struct Shape {
   float surrogate;          // SuperSpike steepness
 };
 
-// One member's network, copied into padded rows: w[l] is [width[l], stride[l+1]] for l < L, the
-// readout w[L] is W_L^T [out, stride[L]]; wt[l] (1 <= l < L) is W_l^T [width[l+1], stride[l]] for
-// the source gradients; membranes [stride[l+1]].
+// One member's network in padded rows: w[l] is [width[l], stride[l+1]] for l < L, the readout w[L]
+// is W_L^T [out, stride[L]]; wt[l] (1 <= l < L) is W_l^T [width[l+1], stride[l]] for the source
+// gradients; membranes [stride[l+1]]. Where a width needs no padding the caller's rows are read
+// in place (action selection would otherwise copy every member's weights at every step).
 struct Member {
-  std::vector<floats> w, wt, alpha, beta, theta;
+  std::vector<const float*> w, wt, alpha, beta, theta;  // what the kernel reads
+  std::vector<floats> w_copy, wt_copy, alpha_copy, beta_copy, theta_copy;  // padded copies, where needed
   const float* gains = nullptr;  // [U]
 };
+
+// [rows, cols] at src as [rows, st] rows: the caller's memory itself where no padding is needed,
+// else a copy with `fill` in the padding
+const float* padded_rows(const float* src, int rows, int cols, int st, float fill, floats& copy) {
+  if (cols == st) return src;
+  copy.assign(static_cast<size_t>(rows) * st, fill);
+  for (int k = 0; k < rows; ++k) std::copy(src + k * cols, src + (k + 1) * cols, copy.begin() + k * st);
+  return copy.data();
+}
 
 void prepare(const Shape& sh, int p, const float* const* weights, const float* const* alpha,
              const float* const* beta, const float* const* theta, bool transposes, Member& m) {
   const int L = sh.hidden;
-  m.w.resize(L + 1); m.wt.resize(L + 1); m.alpha.resize(L); m.beta.resize(L); m.theta.resize(L);
+  for (auto* v : {&m.w, &m.wt}) v->resize(L + 1);
+  for (auto* v : {&m.alpha, &m.beta, &m.theta}) v->resize(L);
+  for (auto* v : {&m.w_copy, &m.wt_copy}) v->resize(L + 1);
+  for (auto* v : {&m.alpha_copy, &m.beta_copy, &m.theta_copy}) v->resize(L);
   for (int l = 0; l <= L; ++l) {
     const int rows = sh.width[l], cols = sh.width[l + 1], st = sh.stride[l + 1];
     const float* src = weights[l] + static_cast<size_t>(p) * rows * cols;
     if (l == L) {  // the readout, transposed: [out, stride[L]], so its products are vector dot products
       const int ts = sh.stride[L];
-      m.w[L].assign(static_cast<size_t>(cols) * ts, 0.0f);
+      m.w_copy[L].assign(static_cast<size_t>(cols) * ts, 0.0f);
       for (int k = 0; k < rows; ++k)
-        for (int a = 0; a < cols; ++a) m.w[L][static_cast<size_t>(a) * ts + k] = src[k * cols + a];
+        for (int a = 0; a < cols; ++a) m.w_copy[L][static_cast<size_t>(a) * ts + k] = src[k * cols + a];
+      m.w[L] = m.w_copy[L].data();
       continue;
     }
-    m.w[l].assign(static_cast<size_t>(rows) * st, 0.0f);
-    for (int k = 0; k < rows; ++k) std::copy(src + k * cols, src + (k + 1) * cols, m.w[l].begin() + k * st);
+    m.w[l] = padded_rows(src, rows, cols, st, 0.0f, m.w_copy[l]);
     if (transposes && l >= 1 && l < L) {
       const int ts = sh.stride[l];
-      m.wt[l].assign(static_cast<size_t>(cols) * ts, 0.0f);
+      m.wt_copy[l].assign(static_cast<size_t>(cols) * ts, 0.0f);
       for (int k = 0; k < rows; ++k)
-        for (int j = 0; j < cols; ++j) m.wt[l][static_cast<size_t>(j) * ts + k] = src[k * cols + j];
+        for (int j = 0; j < cols; ++j) m.wt_copy[l][static_cast<size_t>(j) * ts + k] = src[k * cols + j];
+      m.wt[l] = m.wt_copy[l].data();
     }
   }
   for (int l = 0; l < L; ++l) {
     const int n = sh.width[l + 1], st = sh.stride[l + 1];
     const size_t off = static_cast<size_t>(p) * n;
-    m.alpha[l].assign(st, 0.0f); m.beta[l].assign(st, 0.0f); m.theta[l].assign(st, 1.0f);
-    std::copy(alpha[l] + off, alpha[l] + off + n, m.alpha[l].begin());
-    std::copy(beta[l] + off, beta[l] + off + n, m.beta[l].begin());
-    std::copy(theta[l] + off, theta[l] + off + n, m.theta[l].begin());
+    m.alpha[l] = padded_rows(alpha[l] + off, 1, n, st, 0.0f, m.alpha_copy[l]);
+    m.beta[l] = padded_rows(beta[l] + off, 1, n, st, 0.0f, m.beta_copy[l]);
+    m.theta[l] = padded_rows(theta[l] + off, 1, n, st, 1.0f, m.theta_copy[l]);  // padded neurons never fire
   }
 }
 
@@ -291,12 +305,12 @@ void forward_block(const Shape& sh, const Member& m, const float* x, int R, Bloc
     b.rows_in[r] = x + static_cast<size_t>(r) * n0;
     b.rows_out[r] = b.inj.data() + r * n1;
   }
-  rows_times(m.w[0].data(), n1, n0, b.rows_in.data(), b.rows_out.data(), R);
+  rows_times(m.w[0], n1, n0, b.rows_in.data(), b.rows_out.data(), R);
   for (int l = 0; l < L; ++l) {
-    std::fill(b.syn[l].begin(), b.syn[l].end(), 0.0f);
-    std::fill(b.mem[l].begin(), b.mem[l].end(), 0.0f);
+    std::fill_n(b.syn[l].begin(), R * sh.stride[l + 1], 0.0f);
+    std::fill_n(b.mem[l].begin(), R * sh.stride[l + 1], 0.0f);
   }
-  std::fill(b.readin.begin(), b.readin.end(), 0.0f);
+  std::fill_n(b.readin.begin(), R * last, 0.0f);
   for (int t = 0; t < U; ++t) {
     for (int l = 0; l < L; ++l) {
       const int n = sh.stride[l + 1];
@@ -306,14 +320,14 @@ void forward_block(const Shape& sh, const Member& m, const float* x, int R, Bloc
         float* mem = b.mem[l].data() + r * n;
         float* spk = b.spk[l].data() + r * n;
         if (l == 0) {
-          lif(n, nullptr, b.inj.data() + r * n1, m.beta[0].data(), m.theta[0].data(), syn, mem, spk, over);
+          lif(n, nullptr, b.inj.data() + r * n1, m.beta[0], m.theta[0], syn, mem, spk, over);
         } else {
           // the current from binary spikes: the weight rows of the sources that fired (chip: one update ago)
           const int src_t = sh.chip ? t - 1 : t;
           const int count = src_t < 0 ? 0 : b.count_at(l - 1, r, src_t);
           float* cur = b.cur[l].data() + r * n;
-          add_rows<false>(m.w[l].data(), n, b.fired_at(l - 1, r, std::max(src_t, 0)), count, n, cur);
-          lif(n, m.alpha[l].data(), cur, m.beta[l].data(), m.theta[l].data(), syn, mem, spk, over);
+          add_rows<false>(m.w[l], n, b.fired_at(l - 1, r, std::max(src_t, 0)), count, n, cur);
+          lif(n, m.alpha[l], cur, m.beta[l], m.theta[l], syn, mem, spk, over);
         }
         // who fired feeds the next hidden layer (the readout takes the dense spikes)
         if (l + 1 < L) b.count_at(l, r, t) = fired(over, n, b.fired_at(l, r, t));
@@ -333,7 +347,7 @@ void forward_block(const Shape& sh, const Member& m, const float* x, int R, Bloc
   for (int r = 0; r < R; ++r) {
     const float* readin = b.readin.data() + r * last;
     for (int a = 0; a < out; ++a) {
-      const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
+      const float* row = m.w[L] + static_cast<size_t>(a) * last;
       vec acc{};
       for (int j = 0; j < last; j += V) acc += load(readin + j) * load(row + j);
       float q = 0.0f;
@@ -355,7 +369,7 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
     const float* readin = b.readin.data() + r * last;
     for (int a = 0; a < out; ++a) {
       const vec ga = splat(g_q[r * out + a]);
-      const float* row = m.w[L].data() + static_cast<size_t>(a) * last;
+      const float* row = m.w[L] + static_cast<size_t>(a) * last;
       float* grow = grad[L].data() + static_cast<size_t>(a) * last;
       for (int j = 0; j < last; j += V) {
         store(g_readin + j, load(g_readin + j) + ga * load(row + j));
@@ -373,8 +387,8 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
   const vec zero{}, one = splat(1.0f), scale = splat(sh.surrogate);
   for (int l = L - 1; l >= 0; --l) {
     const int n = sh.stride[l + 1];
-    const float* a = m.alpha[l].data();
-    const float* be = m.beta[l].data();
+    const float* a = m.alpha[l];
+    const float* be = m.beta[l];
     float* g_mem = b.g_mem.data();
     float* g_syn = b.g_syn.data();
     // dL/d(input current) per row and update: g_in [(r * U + t) * n]
@@ -445,13 +459,52 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
       b.source_count[i] = 0;
     }
     // source gradient: g_src = W_l git = sum_j git[j] W_l^T[j], as one product over the block's rows
-    rows_times(m.wt[l].data(), ms, sh.width[l + 1], b.rows_in.data(), b.rows_out.data(), rows);
+    rows_times(m.wt[l], ms, sh.width[l + 1], b.rows_in.data(), b.rows_out.data(), rows);
   }
+}
+
+Shape make_shape(int hidden, const int* width, int updates, int chip, float surrogate) {
+  Shape sh{hidden, std::vector<int>(width, width + hidden + 2), {}, updates, chip != 0, surrogate};
+  for (int l = 0; l < hidden + 2; ++l) sh.stride.push_back(l == 0 || l == hidden + 1 ? width[l] : padded(width[l]));
+  return sh;
 }
 
 }  // namespace
 
 extern "C" {
+
+// Greedy actions for one observation per member: action[p] = argmax_a Q_p(x[p]) (the first of
+// equal values, a NaN counting as the largest, as torch.argmax), and spikes[p, l] the spikes of
+// hidden layer l summed over its neurons and the updates of this inference.
+//   weights[l]: [P, width[l], width[l+1]]; alpha/beta/theta[l]: [P, width[l+1]]; gains [P, U];
+//   x [P, width[0]].
+void snn_greedy(int P, int hidden, const int* width, int updates, int chip, const float* const* weights,
+                const float* const* alpha, const float* const* beta, const float* const* theta,
+                const float* gains, const float* x, int64_t* action, float* spikes) {
+  const Shape sh = make_shape(hidden, width, updates, chip, 0.0f);
+  const int L = hidden, n0 = width[0], out = width[L + 1];
+  Block blk(sh);
+  Member m;
+  for (int p = 0; p < P; ++p) {
+    prepare(sh, p, weights, alpha, beta, theta, false, m);
+    m.gains = gains + static_cast<size_t>(p) * updates;
+    forward_block(sh, m, x + static_cast<size_t>(p) * n0, 1, blk);
+    int best = 0;
+    for (int a = 1; a < out; ++a) {
+      const float q = blk.q[a], top = blk.q[best];
+      if (q > top || (std::isnan(q) && !std::isnan(top))) best = a;
+    }
+    action[p] = best;
+    for (int l = 0; l < L; ++l) {  // the margins of the real neurons that are positive: the spikes
+      int fired_total = 0;
+      for (int t = 0; t < updates; ++t) {
+        const float* over = blk.at(blk.over, l, 0, t);
+        for (int j = 0; j < width[l + 1]; ++j) fired_total += over[j] > 0.0f;
+      }
+      spikes[static_cast<size_t>(p) * L + l] = static_cast<float>(fired_total);
+    }
+  }
+}
 
 // Per-member TD losses [P] and d(sum_m weight_m loss_m)/dW_l [P, in_l, out_l] (overwritten).
 //   width[L + 2]; online[l], target[l], grad[l]: [P, width[l], width[l+1]]; alpha/beta/theta[l]:
@@ -465,9 +518,8 @@ int snn_td_update(int P, int B, int hidden, const int* width, int updates, int c
                   const float* gains, const float* x, const float* x_next, const int64_t* action,
                   const float* reward, const float* terminated, const float* weight, float gamma,
                   float surrogate, float* losses, float* const* grad) {
-  Shape sh{hidden, std::vector<int>(width, width + hidden + 2), {}, updates, chip != 0, surrogate};
+  const Shape sh = make_shape(hidden, width, updates, chip, surrogate);
   const int L = hidden, n0 = width[0], out = width[L + 1];
-  for (int l = 0; l < L + 2; ++l) sh.stride.push_back(l == 0 || l == L + 1 ? width[l] : padded(width[l]));
   Block blk(sh);
   Member on, tg;
   std::vector<floats> g(L + 1);
@@ -476,7 +528,7 @@ int snn_td_update(int P, int B, int hidden, const int* width, int updates, int c
     prepare(sh, p, online, alpha, beta, theta, true, on);
     prepare(sh, p, target, alpha, beta, theta, false, tg);
     on.gains = tg.gains = gains + static_cast<size_t>(p) * updates;
-    for (int l = 0; l <= L; ++l) g[l].assign(on.w[l].size(), 0.0f);
+    for (int l = 0; l <= L; ++l) g[l].assign(static_cast<size_t>(l == L ? out : width[l]) * sh.stride[l == L ? L : l + 1], 0.0f);
     for (int r = 0; r < B; ++r) {
       const int64_t act = action[static_cast<size_t>(p) * B + r];
       if (act < 0 || act >= out) return 1;
