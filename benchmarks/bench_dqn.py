@@ -153,7 +153,7 @@ def measure(variant: str, members: list[DQNMember], sim_time: int, steps: int, u
         variant=variant, members=P, sim_time=sim_time, steps=steps, loop_s=loop, loop_cpu_s=loop_cpu,
         env_steps_per_s=P * steps / loop_cpu, member_updates_per_s=P * n_updates / loop_cpu,
         update_ms=update_s * 1e3, update_gflops=P * update_flops(sim_time) / update_s / 1e9, peak_gflops=peak,
-        compile_s=max(0.0, warm - loop / steps * warm_steps) if compiled else 0.0,
+        compile_s=max(0.0, warm - loop / steps * warm_steps) if pop.work.compiled else 0.0,
         firing_rate=(float(pop.spike_totals.sum()) - start_spikes) / (P * steps * sum(HIDDEN) * sim_time),
     )
 
