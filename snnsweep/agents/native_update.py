@@ -67,10 +67,16 @@ def built_now() -> bool:
 @functools.cache
 def library() -> ctypes.CDLL:
     """The built kernel (built once per source, flags and CPU; raises NativeUnavailable)."""
+    return build(SOURCE)
+
+
+def build(path: Path) -> ctypes.CDLL:
+    """The kernel built from the source at `path`, cached by source, flags and CPU (benchmarks build
+    other revisions of it with this; training uses `library()`)."""
     compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
     if compiler is None:
         raise NativeUnavailable("no C++ compiler found")
-    source = SOURCE.read_bytes()
+    source = path.read_bytes()
     key = hashlib.sha256(source + " ".join((compiler, *FLAGS, _cpu_key())).encode()).hexdigest()[:16]
     target = _cache_dir() / f"spiking_td-{key}.so"
     if not target.exists():
@@ -80,7 +86,7 @@ def library() -> ctypes.CDLL:
         os.close(fd)
         try:
             try:
-                done = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)], capture_output=True, text=True)
+                done = subprocess.run([compiler, *FLAGS, "-o", tmp, str(path)], capture_output=True, text=True)
             except OSError as exc:  # the compiler named is not there or cannot run
                 raise NativeUnavailable(f"the C++ compiler {compiler} cannot run: {exc.strerror or exc}") from None
             if done.returncode != 0:
@@ -97,8 +103,9 @@ def library() -> ctypes.CDLL:
     lib.snn_td_update.restype = ctypes.c_int
     lib.snn_td_update.argtypes = [_int, _int, _int, _ints, _int, _int, _FF, _FF, _FF, _FF, _FF, _F, _F, _F, _i64,
                                   _F, _F, _F, ctypes.c_float, ctypes.c_float, _F, _FF]
-    lib.snn_greedy.restype = None
-    lib.snn_greedy.argtypes = [_int, _int, _ints, _int, _int, _FF, _FF, _FF, _FF, _F, _F, _i64, _F]
+    if hasattr(lib, "snn_greedy"):  # an earlier revision's build (a benchmark's) may have the update alone
+        lib.snn_greedy.restype = None
+        lib.snn_greedy.argtypes = [_int, _int, _ints, _int, _int, _FF, _FF, _FF, _FF, _F, _F, _i64, _F]
     return lib
 
 
@@ -184,9 +191,11 @@ def td_update(
     batch: dict[str, torch.Tensor],
     gamma: float,
     encoding: str,
+    lib: ctypes.CDLL | None = None,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """(per-member TD losses [M], d(sum of losses)/d weights.l [M, in, out] per layer), as
-    `td_losses(...).sum().backward()` computes them; online/target hold the weights by state-dict name."""
+    `td_losses(...).sum().backward()` computes them; online/target hold the weights by state-dict name.
+    `lib`: another build of the kernel (`build`), for benchmarks; by default `library()`."""
     w_on, per_neuron, gains, width = _network(net, online, buffers)
     w_tg = [_f32(target[f"weights.{i}"]) for i in range(len(w_on))]
     members, rows, hidden = w_on[0].shape[0], batch["reward"].shape[1], len(net.sizes) - 2
@@ -196,7 +205,7 @@ def td_update(
     weight = torch.ones(members)
     losses = torch.empty(members)
     grads = [torch.empty_like(w) for w in w_on]
-    status = library().snn_td_update(
+    status = (lib or library()).snn_td_update(
         members, rows, hidden, width, net.sim_time - 1, int(net.timing == "chip"),
         _ptrs(w_on), _ptrs(w_tg), *(_ptrs(p) for p in per_neuron), _ptr(gains), _ptr(x), _ptr(x_next),
         ctypes.cast(action.data_ptr(), ctypes.POINTER(ctypes.c_int64)), _ptr(reward), _ptr(terminated),

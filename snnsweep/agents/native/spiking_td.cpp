@@ -21,7 +21,7 @@
 #include <cstring>
 #include <new>
 #include <vector>
-#if defined(__AVX2__) || defined(__AVX512F__)
+#if defined(__SSE__)
 #include <immintrin.h>
 #endif
 
@@ -53,7 +53,19 @@ constexpr int V = 4;  // SSE, NEON
 typedef float vec __attribute__((vector_size(V * sizeof(float))));
 inline vec load(const float* p) { vec v; std::memcpy(&v, p, sizeof v); return v; }
 inline void store(float* p, vec v) { std::memcpy(p, &v, sizeof v); }
-inline vec splat(float x) { return vec{} + x; }
+// x in every lane: one broadcast (vec{} + x is a scalar add and a broadcast, as 0 + x is not x
+// for x = -0; a lane-by-lane loop becomes a chain of inserts)
+inline vec splat(float x) {
+#if defined(__AVX512F__)
+  return reinterpret_cast<vec>(_mm512_set1_ps(x));
+#elif defined(__AVX__)
+  return reinterpret_cast<vec>(_mm256_set1_ps(x));
+#elif defined(__SSE__)
+  return reinterpret_cast<vec>(_mm_set1_ps(x));
+#else
+  return vec{} + x;
+#endif
+}
 inline int padded(int n) { return (n + V - 1) / V * V; }
 
 struct Shape {
@@ -127,12 +139,16 @@ constexpr int kRows = 8;
 
 // The block's state: per hidden layer, slot r's arrays at [r * stride] (syn, mem, spk, cur) or
 // per update at [(r * U + t) * stride] (margins mem - theta, dL/d spikes), who fired at
-// [(r * U + t) * (stride + V)] with counts at [r * U + t]. All hidden arrays padded.
+// [(r * U + t) * (stride + V)] with counts at [r * U + t]; input gradients g_in at [(r * U + t) * n],
+// row r's sum over its updates at [(kRows * U + r) * n]. All hidden arrays padded.
 struct Block {
   int U;
   std::vector<int> stride;
   std::vector<floats> syn, mem, spk, cur, over, g_spk;
   std::vector<ints> act, nact;
+  std::vector<std::vector<uint64_t>> bits;  // per hidden layer [(r * U + t) * words]: who fired, as bits
+  ints started, stopped;                      // sources that began / ceased firing since the last update
+  std::vector<uint64_t> every;                // sources that fired at every update of a row
   floats inj, readin, q, g_readin, g_in, g_mem, g_syn, g_sum;
   ints by_source, source_count;  // per source neuron: the (row, update) pairs r * U + t where it fired
   std::vector<const float*> rows_in;
@@ -147,9 +163,12 @@ struct Block {
       syn.emplace_back(kRows * n); mem.emplace_back(kRows * n); spk.emplace_back(kRows * n); cur.emplace_back(kRows * n);
       over.emplace_back(kRows * U * n); g_spk.emplace_back(kRows * U * n);
       act.emplace_back(kRows * U * (n + V)); nact.emplace_back(kRows * U);
+      bits.emplace_back(kRows * U * ((n + 63) / 64));
     }
+    started.resize(widest); stopped.resize(widest);
     inj.resize(kRows * sh.stride[1]); readin.resize(kRows * sh.stride[L]); q.resize(kRows * sh.width[L + 1]);
-    g_readin.resize(kRows * sh.stride[L]); g_in.resize(static_cast<size_t>(kRows) * U * widest);
+    g_readin.resize(kRows * sh.stride[L]); g_in.resize(static_cast<size_t>(kRows) * (U + 1) * widest);
+    every.resize((widest + 63) / 64);
     g_mem.resize(widest); g_syn.resize(widest); g_sum.resize(widest);
     rows_in.resize(kRows * U); rows_out.resize(kRows * U);
     by_source.resize(static_cast<size_t>(widest) * kRows * U); source_count.assign(widest, 0);
@@ -159,53 +178,61 @@ struct Block {
   }
   int* fired_at(int l, int r, int t) { return act[l].data() + static_cast<size_t>(r * U + t) * (stride[l + 1] + V); }
   int& count_at(int l, int r, int t) { return nact[l][r * U + t]; }
+  uint64_t* bits_at(int l, int r, int t) {
+    return bits[l].data() + static_cast<size_t>(r * U + t) * ((stride[l + 1] + 63) / 64);
+  }
 };
 
-// out[0:NV V] (+)= the sum of rows base + idx[i] * st, i < count: NV accumulators in registers
+// What a sum of rows does with out: overwrite it, add to it, or subtract from it.
+enum class Into { kSet, kAdd, kSub };
+
+// out[0:NV V] (op)= the sum of rows base + idx[i] * st, i < count: NV accumulators in registers
 // (at most 8: half the AVX2 registers), each row's vectors added straight from memory.
-template <int NV, bool kAdd>
+template <int NV, Into kInto>
 inline void add_rows(const float* base, int st, const int* idx, int count, float* __restrict out) {
   vec a[NV];
 #pragma GCC unroll 16
-  for (int k = 0; k < NV; ++k) a[k] = kAdd ? load(out + k * V) : vec{};
+  for (int k = 0; k < NV; ++k) a[k] = kInto == Into::kSet ? vec{} : load(out + k * V);
   for (int i = 0; i < count; ++i) {
     const float* r = base + static_cast<size_t>(idx[i]) * st;
 #pragma GCC unroll 16
-    for (int k = 0; k < NV; ++k) a[k] += load(r + k * V);
+    for (int k = 0; k < NV; ++k) a[k] = kInto == Into::kSub ? a[k] - load(r + k * V) : a[k] + load(r + k * V);
   }
 #pragma GCC unroll 16
   for (int k = 0; k < NV; ++k) store(out + k * V, a[k]);
 }
 
-// out[0:n] (+)= the sum of the rows idx[0:count) of [., st] rows at base; n a multiple of V,
+// out[0:n] (op)= the sum of the rows idx[0:count) of [., st] rows at base; n a multiple of V,
 // taken 8 vectors per pass.
-template <bool kAdd>
+template <Into kInto>
 inline void add_rows(const float* base, int st, const int* idx, int count, int n, float* __restrict out) {
   int j = 0;
-  for (; j + 8 * V <= n; j += 8 * V) add_rows<8, kAdd>(base + j, st, idx, count, out + j);
+  for (; j + 8 * V <= n; j += 8 * V) add_rows<8, kInto>(base + j, st, idx, count, out + j);
   switch ((n - j) / V) {
-    case 7: add_rows<7, kAdd>(base + j, st, idx, count, out + j); break;
-    case 6: add_rows<6, kAdd>(base + j, st, idx, count, out + j); break;
-    case 5: add_rows<5, kAdd>(base + j, st, idx, count, out + j); break;
-    case 4: add_rows<4, kAdd>(base + j, st, idx, count, out + j); break;
-    case 3: add_rows<3, kAdd>(base + j, st, idx, count, out + j); break;
-    case 2: add_rows<2, kAdd>(base + j, st, idx, count, out + j); break;
-    case 1: add_rows<1, kAdd>(base + j, st, idx, count, out + j); break;
+    case 7: add_rows<7, kInto>(base + j, st, idx, count, out + j); break;
+    case 6: add_rows<6, kInto>(base + j, st, idx, count, out + j); break;
+    case 5: add_rows<5, kInto>(base + j, st, idx, count, out + j); break;
+    case 4: add_rows<4, kInto>(base + j, st, idx, count, out + j); break;
+    case 3: add_rows<3, kInto>(base + j, st, idx, count, out + j); break;
+    case 2: add_rows<2, kInto>(base + j, st, idx, count, out + j); break;
+    case 1: add_rows<1, kInto>(base + j, st, idx, count, out + j); break;
     default: break;
   }
 }
 
 // The indices k < m with v[k] > 0 (positive margins: the neurons that fired) into active, which
-// has room for m + V; returns their count. m is a multiple of V. Branch-free: a branch per
-// neuron would mispredict at every irregular spike.
-inline int fired(const float* __restrict v, int m, int* __restrict active) {
+// has room for m + V, and as bits into bits[(m + 63) / 64]; returns their count. m is a multiple
+// of V. Branch-free: a branch per neuron would mispredict at every irregular spike.
+inline int fired(const float* __restrict v, int m, int* __restrict active, uint64_t* __restrict bits) {
   int count = 0;
+  std::fill(bits, bits + (m + 63) / 64, uint64_t{0});
 #if defined(__AVX512F__)
   __m512i idx = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
   const __m512i step = _mm512_set1_epi32(V);
   for (int k = 0; k < m; k += V) {
     const __mmask16 mask = _mm512_cmp_ps_mask(_mm512_loadu_ps(v + k), _mm512_setzero_ps(), _CMP_GT_OQ);
     _mm512_storeu_si512(active + count, _mm512_maskz_compress_epi32(mask, idx));
+    bits[k >> 6] |= static_cast<uint64_t>(mask) << (k & 63);
     count += __builtin_popcount(mask);
     idx = _mm512_add_epi32(idx, step);
   }
@@ -222,12 +249,15 @@ inline int fired(const float* __restrict v, int m, int* __restrict active) {
     const int mask = _mm256_movemask_ps(_mm256_cmp_ps(_mm256_loadu_ps(v + k), _mm256_setzero_ps(), _CMP_GT_OQ));
     const __m256i order = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(orders[mask].data()));
     _mm256_storeu_si256(reinterpret_cast<__m256i*>(active + count), _mm256_add_epi32(order, _mm256_set1_epi32(k)));
+    bits[k >> 6] |= static_cast<uint64_t>(mask) << (k & 63);
     count += __builtin_popcount(mask);
   }
 #else
   for (int k = 0; k < m; ++k) {
     active[count] = k;
-    count += v[k] > 0.0f;
+    const bool on = v[k] > 0.0f;
+    bits[k >> 6] |= static_cast<uint64_t>(on) << (k & 63);
+    count += on;
   }
 #endif
   return count;
@@ -295,6 +325,27 @@ void rows_times(const float* wt, int ms, int nj, const float* const* in, float* 
   }
 }
 
+// Layer l's current at source update src_t from the one before it (in cur), where fewer sources
+// started or stopped firing than fired: under a constant input a source that fires tends to fire
+// at every update, so a few of some 25 change. Returns false where the full sum is cheaper.
+bool changed_current(const Shape& sh, const Member& m, Block& b, int l, int r, int src_t, int count, float* cur) {
+  if (src_t < 1) return false;
+  const int words = (sh.stride[l] + 63) / 64, n = sh.stride[l + 1];
+  const uint64_t* now = b.bits_at(l - 1, r, src_t);
+  const uint64_t* before = b.bits_at(l - 1, r, src_t - 1);
+  int changes = 0;
+  for (int w = 0; w < words; ++w) changes += __builtin_popcountll(now[w] ^ before[w]);
+  if (changes >= count) return false;
+  int up = 0, down = 0;
+  for (int w = 0; w < words; ++w) {
+    for (uint64_t on = now[w] & ~before[w]; on; on &= on - 1) b.started[up++] = w * 64 + __builtin_ctzll(on);
+    for (uint64_t off = before[w] & ~now[w]; off; off &= off - 1) b.stopped[down++] = w * 64 + __builtin_ctzll(off);
+  }
+  add_rows<Into::kAdd>(m.w[l], n, b.started.data(), up, n, cur);
+  add_rows<Into::kSub>(m.w[l], n, b.stopped.data(), down, n, cur);
+  return true;
+}
+
 // The forward pass of R <= kRows rows x [R, width[0]]: readout membranes into b.q [R, out]; margins
 // and who fired into b. Update by update, layer by layer, row by row.
 void forward_block(const Shape& sh, const Member& m, const float* x, int R, Block& b) {
@@ -326,11 +377,12 @@ void forward_block(const Shape& sh, const Member& m, const float* x, int R, Bloc
           const int src_t = sh.chip ? t - 1 : t;
           const int count = src_t < 0 ? 0 : b.count_at(l - 1, r, src_t);
           float* cur = b.cur[l].data() + r * n;
-          add_rows<false>(m.w[l], n, b.fired_at(l - 1, r, std::max(src_t, 0)), count, n, cur);
+          if (!changed_current(sh, m, b, l, r, src_t, count, cur))
+            add_rows<Into::kSet>(m.w[l], n, b.fired_at(l - 1, r, std::max(src_t, 0)), count, n, cur);
           lif(n, m.alpha[l], cur, m.beta[l], m.theta[l], syn, mem, spk, over);
         }
         // who fired feeds the next hidden layer (the readout takes the dense spikes)
-        if (l + 1 < L) b.count_at(l, r, t) = fired(over, n, b.fired_at(l, r, t));
+        if (l + 1 < L) b.count_at(l, r, t) = fired(over, n, b.fired_at(l, r, t), b.bits_at(l, r, t));
       }
     }
     // the readout input: update t's spikes with gain g_t (chip: they arrive one update later, g_{t+1})
@@ -432,17 +484,42 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
       continue;
     }
     // the input of layer l: spikes of layer l-1 (at update t; chip: t - 1) through W_l
-    const int ms = sh.stride[l];
+    const int ms = sh.stride[l], words = (ms + 63) / 64;
     int rows = 0;
     for (int r = 0; r < R; ++r) {
+      // sources that fired at every update this row's input reads: their gradient row collects the
+      // row's summed input gradient once (under a constant input most firing sources are such)
+      uint64_t* every = b.every.data();
+      std::fill(every, every + words, ~uint64_t{0});
+      for (int t = sh.chip ? 1 : 0; t < U; ++t) {
+        const uint64_t* now = b.bits_at(l - 1, r, sh.chip ? t - 1 : t);
+        for (int w = 0; w < words; ++w) every[w] &= now[w];
+      }
+      if (U < (sh.chip ? 2 : 1)) std::fill(every, every + words, uint64_t{0});  // no update reads spikes
+      bool any = false;
+      for (int w = 0; w < words; ++w) any |= every[w] != 0;
+      if (any) {
+        float* total = b.g_in.data() + static_cast<size_t>(kRows * U + r) * n;  // after the block's rows
+        std::fill(total, total + n, 0.0f);
+        for (int t = sh.chip ? 1 : 0; t < U; ++t)
+          for (int j = 0; j < n; j += V) store(total + j, load(total + j) + load(g_in(r, t) + j));
+        for (int w = 0; w < words; ++w)
+          for (uint64_t on = every[w]; on; on &= on - 1) {
+            const int i = w * 64 + __builtin_ctzll(on);
+            b.by_source[i * kRows * U + b.source_count[i]++] = kRows * U + r;
+          }
+      }
       for (int t = 0; t < U; ++t) {
         const int src_t = sh.chip ? t - 1 : t;
         if (src_t < 0) continue;  // chip: the first update sees no spikes
-        const float* git = g_in(r, t);
-        const int count = b.count_at(l - 1, r, src_t);
-        const int* idx = b.fired_at(l - 1, r, src_t);
-        for (int i = 0; i < count; ++i) b.by_source[idx[i] * kRows * U + b.source_count[idx[i]]++] = r * U + t;
-        b.rows_in[rows] = git;
+        // the other sources that fired: this update's input gradient
+        const uint64_t* now = b.bits_at(l - 1, r, src_t);
+        for (int w = 0; w < words; ++w)
+          for (uint64_t on = now[w] & ~every[w]; on; on &= on - 1) {
+            const int i = w * 64 + __builtin_ctzll(on);
+            b.by_source[i * kRows * U + b.source_count[i]++] = r * U + t;
+          }
+        b.rows_in[rows] = g_in(r, t);
         b.rows_out[rows++] = b.at(b.g_spk, l - 1, r, src_t);
       }
       if (sh.chip) {  // no later input reads the last update's spikes
@@ -450,11 +527,12 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
         std::fill(g, g + ms, 0.0f);
       }
     }
-    // weight gradient: row i collects the input gradients of every (row, update) where source i fired;
-    // grouped by source, each gradient row is read and written once per block
+    // weight gradient: row i collects the input gradients of every (row, update) where source i fired
+    // (a row's total where it fired at every update); grouped by source, each gradient row is read
+    // and written once per block
     for (int i = 0; i < sh.width[l]; ++i) {
       if (b.source_count[i] == 0) continue;
-      add_rows<true>(b.g_in.data(), n, b.by_source.data() + i * kRows * U, b.source_count[i], n,
+      add_rows<Into::kAdd>(b.g_in.data(), n, b.by_source.data() + i * kRows * U, b.source_count[i], n,
                      grad[l].data() + static_cast<size_t>(i) * n);
       b.source_count[i] = 0;
     }
