@@ -12,6 +12,7 @@ solved / not solved.
 
     .venv/bin/python benchmarks/compare_bf16.py                      # 20 seeds x 2 configurations x 300 episodes
     .venv/bin/python benchmarks/compare_bf16.py --seeds 6 --episodes 200 --configs published
+    .venv/bin/python benchmarks/compare_bf16.py --arms update --first-seed 20 --configs published  # 20 more seeds
     .venv/bin/python benchmarks/compare_bf16.py --arms update         # torch path against the native update
 """
 from __future__ import annotations
@@ -67,6 +68,7 @@ def mcnemar(a: np.ndarray, b: np.ndarray) -> dict[str, float | int]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed + seeds - 1")
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--configs", default=",".join(CONFIGS), help=f"of {', '.join(CONFIGS)}")
     ap.add_argument("--arms", choices=tuple(ARMS), default="precision")
@@ -74,11 +76,11 @@ def main() -> None:
     ap.add_argument("--json", help="also write the results to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    report = {"seeds": args.seeds, "episodes": args.episodes, "arms": args.arms, "configs": {}}
+    report = {"seeds": args.seeds, "first_seed": args.first_seed, "episodes": args.episodes, "arms": args.arms, "configs": {}}
     arms = ARMS[args.arms]
     for name in args.configs.split(","):
         membrane, sim_time, encoding = CONFIGS[name]
-        members = [DQNMember(membrane, seed=s) for s in range(args.seeds)]
+        members = [DQNMember(membrane, seed=s) for s in range(args.first_seed, args.first_seed + args.seeds)]
         runs = {}
         for dtype, choice in arms:
             t = time.perf_counter()

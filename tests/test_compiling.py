@@ -66,8 +66,10 @@ def test_auto_compiles_only_populations_that_train_long():
     assert short.work.compiled is False and short.compile_notice is None
     forced_off = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES, compile=False), MEMBERS[:1])
     assert forced_off.work.compiled is False
-    long = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES // 2), MEMBERS[:2])
+    long = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES // 2, native_update=False), MEMBERS[:2])
     assert long.work.compiled is True  # built, not yet run: compiling happens at the first call
+    native = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES // 2), MEMBERS[:2])
+    assert native.work.native and native.work.compiled is False  # the native kernels leave nothing to compile
     with pytest.raises(ValueError, match="compile must be"):
         DQNSettings(compile="yes").validate()
     with pytest.raises(ValueError, match="compile must be"):
@@ -171,7 +173,9 @@ def test_td3_compiled_learning_equals_eager_learning():
 
 @pytest.mark.slow
 def test_compile_flag_reaches_the_workers_and_keeps_the_sweep(tmp_path):
-    """`grid --compile` trains compiled (stored per trial); the same sweep without the flag is the same sweep."""
+    """`grid --compile` reaches the workers (stored per trial; the native kernels, the default here,
+    leave nothing to compile and are built under the sweep's compile cache); the same sweep without
+    the flag is the same sweep."""
     from snnsweep.results import load_trials
 
     def grid(*flags: str) -> subprocess.CompletedProcess:
@@ -185,8 +189,8 @@ def test_compile_flag_reaches_the_workers_and_keeps_the_sweep(tmp_path):
     assert first.returncode == 0, first.stderr[-2000:]
     trials = load_trials(f"sqlite:///{tmp_path / 'r.db'}", "cartpole-grid-smoke")
     assert len(trials) == 4 and (trials["status"] == "completed").all()
-    assert all(e["compiled"] is True and e["compile_s"] > 0 for e in trials["extra"])
-    assert (tmp_path / "st" / "compile-cache").is_dir() and any((tmp_path / "st" / "compile-cache").iterdir())
+    assert all(e["compile"] is True and e["update"] == "native" and e["compiled"] is False for e in trials["extra"])
+    assert any((tmp_path / "st" / "compile-cache" / "native").glob("spiking_td-*.so"))
     again = grid("--no-compile")
     assert again.returncode == 0, again.stderr[-2000:]
     assert "(0 trained now)" in again.stdout  # a hash-free choice: the finished sweep is found, nothing retrains
