@@ -1,11 +1,13 @@
-// The spiking DQN update, a block of batch rows at a time: TD losses and their weight gradients.
+// The spiking DQN in native code: the update, a block of batch rows at a time (TD losses and their
+// weight gradients), and greedy action selection (snn_greedy: the same forward, one row per member).
 //
 // Same arithmetic as snnsweep.agents.dqn.td_losses + autograd through snnsweep.snn (LIF update,
 // hard reset by masked fill, SuperSpike surrogate, readout in closed form, both timings). Each
 // block of kRows batch rows runs phase by phase: target forward, online forward, then the backward
 // layer by layer. A product with binary spikes is a sum of the weight rows of the neurons that
-// fired; the weight gradient, grouped by source neuron, reads and writes each gradient row once per
-// block; the dense product of the backward (input gradients through W^T) is a register-blocked
+// fired, and from one update to the next a layer's current changes by the rows of the sources that
+// started or stopped firing; the weight gradient, grouped by source neuron, reads and writes each
+// gradient row once per block; the dense product of the backward (input gradients through W^T) is a register-blocked
 // product over all of the block's rows and updates, each weight vector loaded once for six rows.
 // Sums run in a fixed order, so results equal the batched matmuls' up to float rounding. No torch
 // headers: plain pointers, called through ctypes.
