@@ -4,10 +4,13 @@
 // Same arithmetic as snnsweep.agents.dqn.td_losses + autograd through snnsweep.snn (LIF update,
 // hard reset by masked fill, SuperSpike surrogate, readout in closed form, both timings). Each
 // block of kRows batch rows runs phase by phase: target forward, online forward, then the backward
-// layer by layer. A product with binary spikes is a sum of the weight rows of the neurons that
-// fired, and from one update to the next a layer's current changes by the rows of the sources that
-// started or stopped firing; the weight gradient, grouped by source neuron, reads and writes each
-// gradient row once per block; the dense product of the backward (input gradients through W^T) is a register-blocked
+// layer by layer. In the forward a row's layer runs through all its updates with its LIF state in
+// registers (a layer's updates need only the layer before it, in both timings), and so does the
+// backward's LIF recurrence: only margins, spikes (as bits) and gradients go through memory. A
+// product with binary spikes is a sum of the weight rows of the neurons that fired, and from one
+// update to the next a layer's current changes by the rows of the sources that started or stopped
+// firing; the weight gradient, grouped by source neuron, reads and writes each gradient row once
+// per block; the dense product of the backward (input gradients through W^T) is a register-blocked
 // product over all of the block's rows and updates, each weight vector loaded once for six rows.
 // Sums run in a fixed order, so results equal the batched matmuls' up to float rounding. No torch
 // headers: plain pointers, called through ctypes.
@@ -22,6 +25,7 @@
 #include <cstdint>
 #include <cstring>
 #include <new>
+#include <type_traits>
 #include <vector>
 #if defined(__SSE__)
 #include <immintrin.h>
@@ -139,19 +143,17 @@ void prepare(const Shape& sh, int p, const float* const* weights, const float* c
 // consecutive operations belong to different rows (independent chains for the out-of-order core).
 constexpr int kRows = 8;
 
-// The block's state: per hidden layer, slot r's arrays at [r * stride] (syn, mem, spk, cur) or
-// per update at [(r * U + t) * stride] (margins mem - theta, dL/d spikes), who fired at
-// [(r * U + t) * (stride + V)] with counts at [r * U + t]; input gradients g_in at [(r * U + t) * n],
-// row r's sum over its updates at [(kRows * U + r) * n]. All hidden arrays padded.
+// The block's state: per hidden layer and update, at [(r * U + t) * stride], the margins mem - theta
+// and dL/d spikes, and who fired as bits at [(r * U + t) * words]; input gradients g_in at
+// [(r * U + t) * n], row r's sum over its updates at [(kRows * U + r) * n]. All hidden arrays padded.
+// (The LIF state itself stays in registers: layer_row.)
 struct Block {
   int U;
   std::vector<int> stride;
-  std::vector<floats> syn, mem, spk, cur, over, g_spk;
-  std::vector<ints> act, nact;
+  std::vector<floats> over, g_spk;
   std::vector<std::vector<uint64_t>> bits;  // per hidden layer [(r * U + t) * words]: who fired, as bits
-  ints started, stopped;                      // sources that began / ceased firing since the last update
   std::vector<uint64_t> every;                // sources that fired at every update of a row
-  floats inj, readin, q, g_readin, g_in, g_mem, g_syn, g_sum;
+  floats inj, readin, q, g_readin, g_in, g_sum;
   ints by_source, source_count;  // per source neuron: the (row, update) pairs r * U + t where it fired
   std::vector<const float*> rows_in;
   std::vector<float*> rows_out;
@@ -162,24 +164,19 @@ struct Block {
     for (int l = 1; l <= L; ++l) widest = std::max(widest, sh.stride[l]);
     for (int l = 0; l < L; ++l) {
       const size_t n = sh.stride[l + 1];
-      syn.emplace_back(kRows * n); mem.emplace_back(kRows * n); spk.emplace_back(kRows * n); cur.emplace_back(kRows * n);
       over.emplace_back(kRows * U * n); g_spk.emplace_back(kRows * U * n);
-      act.emplace_back(kRows * U * (n + V)); nact.emplace_back(kRows * U);
       bits.emplace_back(kRows * U * ((n + 63) / 64));
     }
-    started.resize(widest); stopped.resize(widest);
     inj.resize(kRows * sh.stride[1]); readin.resize(kRows * sh.stride[L]); q.resize(kRows * sh.width[L + 1]);
     g_readin.resize(kRows * sh.stride[L]); g_in.resize(static_cast<size_t>(kRows) * (U + 1) * widest);
     every.resize((widest + 63) / 64);
-    g_mem.resize(widest); g_syn.resize(widest); g_sum.resize(widest);
+    g_sum.resize(widest);
     rows_in.resize(kRows * U); rows_out.resize(kRows * U);
     by_source.resize(static_cast<size_t>(widest) * kRows * U); source_count.assign(widest, 0);
   }
   float* at(std::vector<floats>& a, int l, int r, int t) {
     return a[l].data() + static_cast<size_t>(r * U + t) * stride[l + 1];
   }
-  int* fired_at(int l, int r, int t) { return act[l].data() + static_cast<size_t>(r * U + t) * (stride[l + 1] + V); }
-  int& count_at(int l, int r, int t) { return nact[l][r * U + t]; }
   uint64_t* bits_at(int l, int r, int t) {
     return bits[l].data() + static_cast<size_t>(r * U + t) * ((stride[l + 1] + 63) / 64);
   }
@@ -222,62 +219,147 @@ inline void add_rows(const float* base, int st, const int* idx, int count, int n
   }
 }
 
-// The indices k < m with v[k] > 0 (positive margins: the neurons that fired) into active, which
-// has room for m + V, and as bits into bits[(m + 63) / 64]; returns their count. m is a multiple
-// of V. Branch-free: a branch per neuron would mispredict at every irregular spike.
-inline int fired(const float* __restrict v, int m, int* __restrict active, uint64_t* __restrict bits) {
-  int count = 0;
-  std::fill(bits, bits + (m + 63) / 64, uint64_t{0});
+// The lanes of o that are positive (the neurons that fired), as bits.
+inline unsigned fired_lanes(vec o) {
 #if defined(__AVX512F__)
-  __m512i idx = _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-  const __m512i step = _mm512_set1_epi32(V);
-  for (int k = 0; k < m; k += V) {
-    const __mmask16 mask = _mm512_cmp_ps_mask(_mm512_loadu_ps(v + k), _mm512_setzero_ps(), _CMP_GT_OQ);
-    _mm512_storeu_si512(active + count, _mm512_maskz_compress_epi32(mask, idx));
-    bits[k >> 6] |= static_cast<uint64_t>(mask) << (k & 63);
-    count += __builtin_popcount(mask);
-    idx = _mm512_add_epi32(idx, step);
-  }
-#elif defined(__AVX2__)
-  // 8 lanes: the mask picks one of 256 precomputed orders that put the firing lanes first
-  static const auto orders = [] {
-    std::array<std::array<int32_t, 8>, 256> o{};
-    for (int mask = 0; mask < 256; ++mask)
-      for (int lane = 0, n = 0; lane < 8; ++lane)
-        if (mask >> lane & 1) o[mask][n++] = lane;
-    return o;
-  }();
-  for (int k = 0; k < m; k += 8) {
-    const int mask = _mm256_movemask_ps(_mm256_cmp_ps(_mm256_loadu_ps(v + k), _mm256_setzero_ps(), _CMP_GT_OQ));
-    const __m256i order = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(orders[mask].data()));
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(active + count), _mm256_add_epi32(order, _mm256_set1_epi32(k)));
-    bits[k >> 6] |= static_cast<uint64_t>(mask) << (k & 63);
-    count += __builtin_popcount(mask);
-  }
+  return _mm512_cmp_ps_mask(reinterpret_cast<__m512>(o), _mm512_setzero_ps(), _CMP_GT_OQ);
+#elif defined(__AVX__)
+  return _mm256_movemask_ps(_mm256_cmp_ps(reinterpret_cast<__m256>(o), _mm256_setzero_ps(), _CMP_GT_OQ));
+#elif defined(__SSE__)
+  return _mm_movemask_ps(_mm_cmpgt_ps(reinterpret_cast<__m128>(o), _mm_setzero_ps()));
 #else
-  for (int k = 0; k < m; ++k) {
-    active[count] = k;
-    const bool on = v[k] > 0.0f;
-    bits[k >> 6] |= static_cast<uint64_t>(on) << (k & 63);
-    count += on;
-  }
+  unsigned mask = 0;
+  for (int k = 0; k < V; ++k) mask |= static_cast<unsigned>(o[k] > 0.0f) << k;
+  return mask;
 #endif
-  return count;
 }
 
-// One LIF update of n neurons (a null: the current is injected, syn = current); writes the margins.
-inline void lif(int n, const float* a, const float* current, const float* b, const float* th,
-                float* syn, float* mem, float* spk, float* over) {
-  const vec zero{}, one = splat(1.0f);
-  for (int j = 0; j < n; j += V) {
-    const vec sy = a == nullptr ? load(current + j) : load(a + j) * load(syn + j) + load(current + j);
-    const vec me = load(b + j) * load(mem + j) + sy;
-    const vec o = me - load(th + j);
-    const auto fire = o > zero;
-    store(syn + j, sy);
-    store(over + j, o);
-    store(spk + j, fire ? one : zero);
-    store(mem + j, fire ? zero : me);
+// One hidden layer of one batch row over all its updates. Its input: a constant injected current
+// (the first layer) or the binary spikes of the layer before it, as bits per update.
+struct LayerRow {
+  int U;                      // updates
+  int n;                      // padded width of the layer
+  const float* injected;      // [n] the constant current, or null: the current comes from spikes
+  const float* w;             // [width[l], n] weight rows, with spikes
+  const uint64_t* bits_in;    // [U][words_in] who fired in the layer before, with spikes
+  int words_in;
+  int delay;                  // updates before a spike reaches this layer (chip: 1)
+  const float *alpha, *beta, *theta;  // alpha null: no synaptic state (the injected current)
+  float* over;                // [U][n] margins mem - theta, or null (the target network keeps none)
+  uint64_t* bits_out;         // [U][words_out] who fired, or null (the last hidden layer)
+  int words_out;
+  float* readin;              // [n] sum_t gain_t spikes_t, or null (not the last hidden layer)
+  const float* gains;         // [U]
+  int gain_shift;             // update t's spikes meet gain t + gain_shift (chip: 1)
+};
+
+// acc[0:NV] (op)= the weight rows (columns [0, NV V) from w) of the sources whose bits word_of(i)
+// sets in words i < words, ascending.
+template <int NV, Into kInto, typename Words>
+inline void add_set_rows(const float* w, int st, int words, Words word_of, vec* acc) {
+  for (int i = 0; i < words; ++i)
+    for (uint64_t on = word_of(i); on; on &= on - 1) {
+      const float* row = w + static_cast<size_t>(i * 64 + __builtin_ctzll(on)) * st;
+#pragma GCC unroll 16
+      for (int k = 0; k < NV; ++k) acc[k] = kInto == Into::kSub ? acc[k] - load(row + k * V) : acc[k] + load(row + k * V);
+    }
+}
+
+// What a LayerRow does, as template flags: each combination is its own loop, with nothing to test
+// inside it.
+enum LayerKind { kInjected = 1, kMargins = 2, kReadin = 4 };  // kReadin: the last hidden layer (else bits out)
+
+// Neurons [j0, j0 + NV V) of a LayerRow, their state (current, synaptic current, membrane) in
+// registers through all updates: only the margins (for the backward), who fired and the readout
+// input leave them. The current from spikes is the weight rows of the sources that fired; from
+// one update to the next it changes by the rows of those that started or stopped firing, taken
+// where that is fewer rows (under a constant input a few of some 25 change). The fields are
+// copied to locals: a store through memcpy may alias anything, so fields would be reloaded.
+template <int NV, int kKind>
+void layer_row_chunk(const LayerRow& io, int j0) {
+  constexpr bool injected = kKind & kInjected, margins = kKind & kMargins, readin_out = kKind & kReadin;
+  const int U = io.U, n = io.n, words_in = io.words_in, words_out = io.words_out, delay = io.delay;
+  const int gain_shift = io.gain_shift;
+  auto from_j0 = [j0](auto* p) { return p ? p + j0 : p; };  // null stays null
+  const float *w = from_j0(io.w), *alpha = from_j0(io.alpha), *beta = io.beta + j0, *theta = io.theta + j0;
+  const float* gains = io.gains;
+  const uint64_t* bits_in = io.bits_in;
+  float* over = from_j0(io.over);
+  float* readin = from_j0(io.readin);
+  uint64_t* bits_out = io.bits_out;
+  const vec zero{};
+  vec cur[NV], syn[NV], mem[NV];
+#pragma GCC unroll 16
+  for (int k = 0; k < NV; ++k) {
+    cur[k] = injected ? load(io.injected + j0 + k * V) : zero;
+    syn[k] = mem[k] = zero;
+  }
+  for (int t = 0; t < U; ++t) {
+    if (!injected && t >= delay) {
+      const int src_t = t - delay;
+      const uint64_t* now = bits_in + static_cast<size_t>(src_t) * words_in;
+      const uint64_t* before = now - words_in;
+      int changes = 0, count = 0;
+      if (src_t >= 1)
+        for (int i = 0; i < words_in; ++i) {
+          changes += __builtin_popcountll(now[i] ^ before[i]);
+          count += __builtin_popcountll(now[i]);
+        }
+      if (changes < count) {  // the previous update's current plus who started, minus who stopped
+        add_set_rows<NV, Into::kAdd>(w, n, words_in, [&](int i) { return now[i] & ~before[i]; }, cur);
+        add_set_rows<NV, Into::kSub>(w, n, words_in, [&](int i) { return before[i] & ~now[i]; }, cur);
+      } else {
+#pragma GCC unroll 16
+        for (int k = 0; k < NV; ++k) cur[k] = zero;
+        add_set_rows<NV, Into::kAdd>(w, n, words_in, [&](int i) { return now[i]; }, cur);
+      }
+    }
+    const int gain_t = t + gain_shift;
+    const bool gained = readin_out && gain_t < U;
+    const vec g = splat(gained ? gains[gain_t] : 0.0f);
+    uint64_t* fired = readin_out ? nullptr : bits_out + static_cast<size_t>(t) * words_out;
+#pragma GCC unroll 16
+    for (int k = 0; k < NV; ++k) {
+      const vec sy = injected ? cur[k] : load(alpha + k * V) * syn[k] + cur[k];
+      const vec me = load(beta + k * V) * mem[k] + sy;
+      const vec o = me - load(theta + k * V);
+      const auto fire = o > zero;
+      if (margins) store(over + static_cast<size_t>(t) * n + k * V, o);
+      syn[k] = sy;
+      mem[k] = fire ? zero : me;
+      const int j = j0 + k * V;
+      if (!readin_out) fired[j >> 6] |= static_cast<uint64_t>(fired_lanes(o)) << (j & 63);
+      if (gained) store(readin + k * V, load(readin + k * V) + (fire ? g : zero));
+    }
+  }
+}
+
+// A whole LayerRow of one kind, four vectors of neurons at a time (12 state registers of AVX2's 16).
+template <int kKind>
+void layer_row_as(const LayerRow& io) {
+  int j = 0;
+  for (; j + 4 * V <= io.n; j += 4 * V) layer_row_chunk<4, kKind>(io, j);
+  switch ((io.n - j) / V) {
+    case 3: layer_row_chunk<3, kKind>(io, j); break;
+    case 2: layer_row_chunk<2, kKind>(io, j); break;
+    case 1: layer_row_chunk<1, kKind>(io, j); break;
+    default: break;
+  }
+}
+
+void layer_row(const LayerRow& io) {
+  if (io.readin) std::fill(io.readin, io.readin + io.n, 0.0f);
+  else std::fill(io.bits_out, io.bits_out + static_cast<size_t>(io.U) * io.words_out, uint64_t{0});
+  const int kind = (io.injected ? kInjected : 0) | (io.over ? kMargins : 0) | (io.readin ? kReadin : 0);
+  switch (kind) {
+    case 0: layer_row_as<0>(io); break;
+    case 1: layer_row_as<1>(io); break;
+    case 2: layer_row_as<2>(io); break;
+    case 3: layer_row_as<3>(io); break;
+    case 4: layer_row_as<4>(io); break;
+    case 5: layer_row_as<5>(io); break;
+    case 6: layer_row_as<6>(io); break;
+    default: layer_row_as<7>(io); break;
   }
 }
 
@@ -327,30 +409,10 @@ void rows_times(const float* wt, int ms, int nj, const float* const* in, float* 
   }
 }
 
-// Layer l's current at source update src_t from the one before it (in cur), where fewer sources
-// started or stopped firing than fired: under a constant input a source that fires tends to fire
-// at every update, so a few of some 25 change. Returns false where the full sum is cheaper.
-bool changed_current(const Shape& sh, const Member& m, Block& b, int l, int r, int src_t, int count, float* cur) {
-  if (src_t < 1) return false;
-  const int words = (sh.stride[l] + 63) / 64, n = sh.stride[l + 1];
-  const uint64_t* now = b.bits_at(l - 1, r, src_t);
-  const uint64_t* before = b.bits_at(l - 1, r, src_t - 1);
-  int changes = 0;
-  for (int w = 0; w < words; ++w) changes += __builtin_popcountll(now[w] ^ before[w]);
-  if (changes >= count) return false;
-  int up = 0, down = 0;
-  for (int w = 0; w < words; ++w) {
-    for (uint64_t on = now[w] & ~before[w]; on; on &= on - 1) b.started[up++] = w * 64 + __builtin_ctzll(on);
-    for (uint64_t off = before[w] & ~now[w]; off; off &= off - 1) b.stopped[down++] = w * 64 + __builtin_ctzll(off);
-  }
-  add_rows<Into::kAdd>(m.w[l], n, b.started.data(), up, n, cur);
-  add_rows<Into::kSub>(m.w[l], n, b.stopped.data(), down, n, cur);
-  return true;
-}
-
-// The forward pass of R <= kRows rows x [R, width[0]]: readout membranes into b.q [R, out]; margins
-// and who fired into b. Update by update, layer by layer, row by row.
-void forward_block(const Shape& sh, const Member& m, const float* x, int R, Block& b) {
+// The forward pass of R <= kRows rows x [R, width[0]]: readout membranes into b.q [R, out]; who
+// fired into b, and with `margins` (the online network, whose backward reads them) the margins.
+// Row by row, layer by layer (a layer's updates need only the layer before it).
+void forward_block(const Shape& sh, const Member& m, const float* x, int R, Block& b, bool margins) {
   const int L = sh.hidden, U = sh.updates, n0 = sh.width[0], n1 = sh.stride[1], last = sh.stride[L];
   const int out = sh.width[L + 1];
   // the observation is a constant current into the first hidden layer: one product per inference
@@ -359,43 +421,33 @@ void forward_block(const Shape& sh, const Member& m, const float* x, int R, Bloc
     b.rows_out[r] = b.inj.data() + r * n1;
   }
   rows_times(m.w[0], n1, n0, b.rows_in.data(), b.rows_out.data(), R);
-  for (int l = 0; l < L; ++l) {
-    std::fill_n(b.syn[l].begin(), R * sh.stride[l + 1], 0.0f);
-    std::fill_n(b.mem[l].begin(), R * sh.stride[l + 1], 0.0f);
-  }
-  std::fill_n(b.readin.begin(), R * last, 0.0f);
-  for (int t = 0; t < U; ++t) {
+  for (int r = 0; r < R; ++r) {
     for (int l = 0; l < L; ++l) {
       const int n = sh.stride[l + 1];
-      for (int r = 0; r < R; ++r) {
-        float* over = b.at(b.over, l, r, t);
-        float* syn = b.syn[l].data() + r * n;
-        float* mem = b.mem[l].data() + r * n;
-        float* spk = b.spk[l].data() + r * n;
-        if (l == 0) {
-          lif(n, nullptr, b.inj.data() + r * n1, m.beta[0], m.theta[0], syn, mem, spk, over);
-        } else {
-          // the current from binary spikes: the weight rows of the sources that fired (chip: one update ago)
-          const int src_t = sh.chip ? t - 1 : t;
-          const int count = src_t < 0 ? 0 : b.count_at(l - 1, r, src_t);
-          float* cur = b.cur[l].data() + r * n;
-          if (!changed_current(sh, m, b, l, r, src_t, count, cur))
-            add_rows<Into::kSet>(m.w[l], n, b.fired_at(l - 1, r, std::max(src_t, 0)), count, n, cur);
-          lif(n, m.alpha[l], cur, m.beta[l], m.theta[l], syn, mem, spk, over);
-        }
-        // who fired feeds the next hidden layer (the readout takes the dense spikes)
-        if (l + 1 < L) b.count_at(l, r, t) = fired(over, n, b.fired_at(l, r, t), b.bits_at(l, r, t));
+      LayerRow io{};
+      io.U = U;
+      io.n = n;
+      if (l == 0) {
+        io.injected = b.inj.data() + r * n1;
+      } else {
+        io.w = m.w[l];
+        io.bits_in = b.bits_at(l - 1, r, 0);
+        io.words_in = (sh.stride[l] + 63) / 64;
+        io.delay = sh.chip ? 1 : 0;  // chip: spikes reach the next layer one update late
+        io.alpha = m.alpha[l];
       }
-    }
-    // the readout input: update t's spikes with gain g_t (chip: they arrive one update later, g_{t+1})
-    const int gain_t = sh.chip ? t + 1 : t;
-    if (gain_t < U) {
-      const vec g = splat(m.gains[gain_t]);
-      for (int r = 0; r < R; ++r) {
-        float* readin = b.readin.data() + r * last;
-        const float* spk = b.spk[L - 1].data() + r * last;
-        for (int j = 0; j < last; j += V) store(readin + j, load(readin + j) + g * load(spk + j));
+      io.beta = m.beta[l];
+      io.theta = m.theta[l];
+      io.over = margins ? b.at(b.over, l, r, 0) : nullptr;
+      if (l + 1 < L) {  // who fired feeds the next hidden layer
+        io.bits_out = b.bits_at(l, r, 0);
+        io.words_out = (n + 63) / 64;
+      } else {  // the readout input: update t's spikes with gain g_t (chip: they arrive one update later, g_{t+1})
+        io.readin = b.readin.data() + r * last;
+        io.gains = m.gains;
+        io.gain_shift = sh.chip ? 1 : 0;
       }
+      layer_row(io);
     }
   }
   for (int r = 0; r < R; ++r) {
@@ -409,6 +461,60 @@ void forward_block(const Shape& sh, const Member& m, const float* x, int R, Bloc
       b.q[r * out + a] = q;
     }
   }
+}
+
+// The LIF recurrence backwards for neurons [j0, j0 + NV V) of one row, its state (dL/d membrane,
+// dL/d synaptic current) in registers through all updates: from dL/d spikes (g_spk [U][n]) and the
+// margins (over [U][n]) to dL/d input current (g_in [U][n]). alpha null: no synaptic state.
+template <int NV, bool kSyn>
+void lif_backward_chunk(int n, int U, float surrogate, const float* alpha, const float* beta, const float* over,
+                        const float* g_spk, float* g_in) {
+  const vec zero{}, one = splat(1.0f), scale = splat(surrogate);
+  vec g_mem[NV], g_syn[NV];
+#pragma GCC unroll 16
+  for (int k = 0; k < NV; ++k) g_mem[k] = g_syn[k] = zero;
+  for (int t = U - 1; t >= 0; --t) {
+    const size_t row = static_cast<size_t>(t) * n;
+#pragma GCC unroll 16
+    for (int k = 0; k < NV; ++k) {
+      const vec o = load(over + row + k * V);
+      const vec d = scale * (o > zero ? o : -o) + one;  // SuperSpike: 1 / (scale |x| + 1)^2
+      // reset: no gradient through a reset membrane
+      const vec pre = (o > zero ? zero : g_mem[k]) + load(g_spk + row + k * V) / (d * d);
+      g_mem[k] = load(beta + k * V) * pre;
+      if (kSyn) {
+        g_syn[k] = pre + load(alpha + k * V) * g_syn[k];
+        store(g_in + row + k * V, g_syn[k]);
+      } else {
+        store(g_in + row + k * V, pre);
+      }
+    }
+  }
+}
+
+template <bool kSyn>
+void lif_backward_as(int n, int U, float surrogate, const float* alpha, const float* beta, const float* over,
+                     const float* g_spk, float* g_in) {
+  int j = 0;
+  auto chunk = [&](auto nv) {
+    constexpr int NV = decltype(nv)::value;
+    lif_backward_chunk<NV, kSyn>(n, U, surrogate, kSyn ? alpha + j : nullptr, beta + j, over + j, g_spk + j, g_in + j);
+    j += NV * V;
+  };
+  while (j + 4 * V <= n) chunk(std::integral_constant<int, 4>{});
+  switch ((n - j) / V) {
+    case 3: chunk(std::integral_constant<int, 3>{}); break;
+    case 2: chunk(std::integral_constant<int, 2>{}); break;
+    case 1: chunk(std::integral_constant<int, 1>{}); break;
+    default: break;
+  }
+}
+
+// One row's LIF recurrence backwards (lif_backward_chunk), four vectors of neurons at a time.
+void lif_backward(int n, int U, float surrogate, const float* alpha, const float* beta, const float* over,
+                  const float* g_spk, float* g_in) {
+  if (alpha) lif_backward_as<true>(n, U, surrogate, alpha, beta, over, g_spk, g_in);
+  else lif_backward_as<false>(n, U, surrogate, alpha, beta, over, g_spk, g_in);
 }
 
 // The backward pass of the block's R rows from dL/dq (g_q [R, out]); adds their weight gradients
@@ -438,38 +544,13 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
       for (int j = 0; j < last; j += V) store(gl + j, g * load(g_readin + j));
     }
   }
-  const vec zero{}, one = splat(1.0f), scale = splat(sh.surrogate);
   for (int l = L - 1; l >= 0; --l) {
     const int n = sh.stride[l + 1];
-    const float* a = m.alpha[l];
-    const float* be = m.beta[l];
-    float* g_mem = b.g_mem.data();
-    float* g_syn = b.g_syn.data();
     // dL/d(input current) per row and update: g_in [(r * U + t) * n]
     auto g_in = [&](int r, int t) { return b.g_in.data() + static_cast<size_t>(r * U + t) * n; };
-    for (int r = 0; r < R; ++r) {
-      std::fill(g_mem, g_mem + n, 0.0f);
-      std::fill(g_syn, g_syn + n, 0.0f);
-      for (int t = U - 1; t >= 0; --t) {
-        const float* over = b.at(b.over, l, r, t);
-        const float* gst = b.at(b.g_spk, l, r, t);
-        float* git = g_in(r, t);
-        for (int j = 0; j < n; j += V) {
-          const vec o = load(over + j);
-          const vec d = scale * (o > zero ? o : -o) + one;  // SuperSpike: 1 / (scale |x| + 1)^2
-          // reset: no gradient through a reset membrane
-          const vec pre = (o > zero ? zero : load(g_mem + j)) + load(gst + j) / (d * d);
-          store(g_mem + j, load(be + j) * pre);
-          if (l == 0) {
-            store(git + j, pre);
-          } else {
-            const vec sy = pre + load(a + j) * load(g_syn + j);
-            store(git + j, sy);
-            store(g_syn + j, sy);
-          }
-        }
-      }
-    }
+    for (int r = 0; r < R; ++r)
+      lif_backward(n, U, sh.surrogate, l == 0 ? nullptr : m.alpha[l], m.beta[l], b.at(b.over, l, r, 0),
+                   b.at(b.g_spk, l, r, 0), g_in(r, 0));
     if (l == 0) {  // constant current: x @ W_0 feeds every update
       float* sum = b.g_sum.data();
       for (int r = 0; r < R; ++r) {
@@ -568,7 +649,7 @@ void snn_greedy(int P, int hidden, const int* width, int updates, int chip, cons
   for (int p = 0; p < P; ++p) {
     prepare(sh, p, weights, alpha, beta, theta, false, m);
     m.gains = gains + static_cast<size_t>(p) * updates;
-    forward_block(sh, m, x + static_cast<size_t>(p) * n0, 1, blk);
+    forward_block(sh, m, x + static_cast<size_t>(p) * n0, 1, blk, true);
     int best = 0;
     for (int a = 1; a < out; ++a) {
       const float q = blk.q[a], top = blk.q[best];
@@ -618,14 +699,14 @@ int snn_td_update(int P, int B, int hidden, const int* width, int updates, int c
     for (int r0 = 0; r0 < B; r0 += kRows) {
       const int R = std::min(kRows, B - r0);
       const size_t row = static_cast<size_t>(p) * B + r0;
-      forward_block(sh, tg, x_next + row * n0, R, blk);
+      forward_block(sh, tg, x_next + row * n0, R, blk, false);
       float y[kRows];
       for (int r = 0; r < R; ++r) {
         float best = blk.q[r * out];
         for (int a = 1; a < out; ++a) best = std::max(best, blk.q[r * out + a]);
         y[r] = reward[row + r] + gamma * best * (1.0f - terminated[row + r]);
       }
-      forward_block(sh, on, x + row * n0, R, blk);
+      forward_block(sh, on, x + row * n0, R, blk, true);
       std::fill(g_q.begin(), g_q.end(), 0.0f);
       for (int r = 0; r < R; ++r) {
         const int64_t act = action[row + r];
