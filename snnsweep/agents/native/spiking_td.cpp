@@ -153,7 +153,7 @@ struct Block {
   std::vector<floats> over, g_spk;
   std::vector<std::vector<uint64_t>> bits;  // per hidden layer [(r * U + t) * words]: who fired, as bits
   std::vector<uint64_t> every;                // sources that fired at every update of a row
-  floats inj, readin, q, g_readin, g_in, g_sum;
+  floats inj, readin, q, g_readin, g_in;
   ints by_source, source_count;  // per source neuron: the (row, update) pairs r * U + t where it fired
   std::vector<const float*> rows_in;
   std::vector<float*> rows_out;
@@ -170,7 +170,6 @@ struct Block {
     inj.resize(kRows * sh.stride[1]); readin.resize(kRows * sh.stride[L]); q.resize(kRows * sh.width[L + 1]);
     g_readin.resize(kRows * sh.stride[L]); g_in.resize(static_cast<size_t>(kRows) * (U + 1) * widest);
     every.resize((widest + 63) / 64);
-    g_sum.resize(widest);
     rows_in.resize(kRows * U); rows_out.resize(kRows * U);
     by_source.resize(static_cast<size_t>(widest) * kRows * U); source_count.assign(widest, 0);
   }
@@ -234,6 +233,36 @@ inline unsigned fired_lanes(vec o) {
 #endif
 }
 
+// chunk(std::integral_constant<int, NV>{}, j) over columns [0, n), n a multiple of V: four vectors
+// at a time (what a row's state in registers leaves room for), the remainder in one call.
+template <typename Chunk>
+inline void by_chunks(int n, Chunk chunk) {
+  int j = 0;
+  for (; j + 4 * V <= n; j += 4 * V) chunk(std::integral_constant<int, 4>{}, j);
+  switch ((n - j) / V) {
+    case 3: chunk(std::integral_constant<int, 3>{}, j); break;
+    case 2: chunk(std::integral_constant<int, 2>{}, j); break;
+    case 1: chunk(std::integral_constant<int, 1>{}, j); break;
+    default: break;
+  }
+}
+
+// f(std::integral_constant<int, kind>{}) for a kind of three flag bits: each combination its own
+// loop, with nothing to test inside it.
+template <typename F>
+inline void with_kind(int kind, F f) {
+  switch (kind) {
+    case 0: f(std::integral_constant<int, 0>{}); break;
+    case 1: f(std::integral_constant<int, 1>{}); break;
+    case 2: f(std::integral_constant<int, 2>{}); break;
+    case 3: f(std::integral_constant<int, 3>{}); break;
+    case 4: f(std::integral_constant<int, 4>{}); break;
+    case 5: f(std::integral_constant<int, 5>{}); break;
+    case 6: f(std::integral_constant<int, 6>{}); break;
+    default: f(std::integral_constant<int, 7>{}); break;
+  }
+}
+
 // One hidden layer of one batch row over all its updates. Its input: a constant injected current
 // (the first layer) or the binary spikes of the layer before it, as bits per update.
 struct LayerRow {
@@ -265,8 +294,7 @@ inline void add_set_rows(const float* w, int st, int words, Words word_of, vec* 
     }
 }
 
-// What a LayerRow does, as template flags: each combination is its own loop, with nothing to test
-// inside it.
+// What a LayerRow does, as template flags (with_kind).
 enum LayerKind { kInjected = 1, kMargins = 2, kReadin = 4 };  // kReadin: the last hidden layer (else bits out)
 
 // Neurons [j0, j0 + NV V) of a LayerRow, their state (current, synaptic current, membrane) in
@@ -334,33 +362,14 @@ void layer_row_chunk(const LayerRow& io, int j0) {
   }
 }
 
-// A whole LayerRow of one kind, four vectors of neurons at a time (12 state registers of AVX2's 16).
-template <int kKind>
-void layer_row_as(const LayerRow& io) {
-  int j = 0;
-  for (; j + 4 * V <= io.n; j += 4 * V) layer_row_chunk<4, kKind>(io, j);
-  switch ((io.n - j) / V) {
-    case 3: layer_row_chunk<3, kKind>(io, j); break;
-    case 2: layer_row_chunk<2, kKind>(io, j); break;
-    case 1: layer_row_chunk<1, kKind>(io, j); break;
-    default: break;
-  }
-}
-
+// A whole LayerRow, four vectors of neurons at a time (12 state registers of AVX2's 16).
 void layer_row(const LayerRow& io) {
   if (io.readin) std::fill(io.readin, io.readin + io.n, 0.0f);
   else std::fill(io.bits_out, io.bits_out + static_cast<size_t>(io.U) * io.words_out, uint64_t{0});
   const int kind = (io.injected ? kInjected : 0) | (io.over ? kMargins : 0) | (io.readin ? kReadin : 0);
-  switch (kind) {
-    case 0: layer_row_as<0>(io); break;
-    case 1: layer_row_as<1>(io); break;
-    case 2: layer_row_as<2>(io); break;
-    case 3: layer_row_as<3>(io); break;
-    case 4: layer_row_as<4>(io); break;
-    case 5: layer_row_as<5>(io); break;
-    case 6: layer_row_as<6>(io); break;
-    default: layer_row_as<7>(io); break;
-  }
+  with_kind(kind, [&](auto k) {
+    by_chunks(io.n, [&](auto nv, int j) { layer_row_chunk<decltype(nv)::value, decltype(k)::value>(io, j); });
+  });
 }
 
 // out[k][0:ms] = sum_j in[k][j] * wt[j][0:ms] for KR rows k at once: each weight vector loaded
@@ -463,58 +472,68 @@ void forward_block(const Shape& sh, const Member& m, const float* x, int R, Bloc
   }
 }
 
-// The LIF recurrence backwards for neurons [j0, j0 + NV V) of one row, its state (dL/d membrane,
-// dL/d synaptic current) in registers through all updates: from dL/d spikes (g_spk [U][n]) and the
-// margins (over [U][n]) to dL/d input current (g_in [U][n]). alpha null: no synaptic state.
-template <int NV, bool kSyn>
-void lif_backward_chunk(int n, int U, float surrogate, const float* alpha, const float* beta, const float* over,
-                        const float* g_spk, float* g_in) {
-  const vec zero{}, one = splat(1.0f), scale = splat(surrogate);
-  vec g_mem[NV], g_syn[NV];
+// One hidden layer of one batch row, backwards through all its updates: from dL/d spikes to
+// dL/d input current.
+struct LayerRowBack {
+  int U, n;
+  float surrogate;                    // SuperSpike steepness
+  const float *alpha, *beta;          // alpha null: no synaptic state (the injected current)
+  const float* over;                  // [U][n] the forward's margins
+  const float* g_spk;                 // [U][n] dL/d spikes, or null: the last hidden layer, whose
+  const float* g_readin;              //   dL/d spikes at update t are gain * g_readin [n]
+  const float* gains;                 // [U]
+  int gain_shift;                     // update t's spikes meet gain t + gain_shift (chip: 1)
+  float* g_in;                        // [U][n] dL/d input current, or null (not needed: the first layer)
+  float* total;                       // [n] its sum over updates first..U-1
+  int first;
+};
+
+enum BackKind { kSynaptic = 1, kFromReadout = 2, kInputs = 4 };
+
+// Neurons [j0, j0 + NV V) of a LayerRowBack, the state (dL/d membrane, dL/d synaptic current) and
+// the sum over updates in registers. Fields copied to locals as in layer_row_chunk.
+template <int NV, int kKind>
+void layer_row_back_chunk(const LayerRowBack& io, int j0) {
+  constexpr bool syn = kKind & kSynaptic, from_readout = kKind & kFromReadout, inputs = kKind & kInputs;
+  const int U = io.U, n = io.n, first = io.first, gain_shift = io.gain_shift;
+  const float* alpha = syn ? io.alpha + j0 : nullptr;
+  const float* beta = io.beta + j0;
+  const float* over = io.over + j0;
+  const float* g_spk = from_readout ? nullptr : io.g_spk + j0;
+  const float* g_readin = from_readout ? io.g_readin + j0 : nullptr;
+  const float* gains = io.gains;
+  float* g_in = inputs ? io.g_in + j0 : nullptr;
+  const vec zero{}, one = splat(1.0f), scale = splat(io.surrogate);
+  vec g_mem[NV], g_syn[NV], total[NV];
 #pragma GCC unroll 16
-  for (int k = 0; k < NV; ++k) g_mem[k] = g_syn[k] = zero;
+  for (int k = 0; k < NV; ++k) g_mem[k] = g_syn[k] = total[k] = zero;
   for (int t = U - 1; t >= 0; --t) {
     const size_t row = static_cast<size_t>(t) * n;
+    const vec gain = splat(from_readout && t + gain_shift < U ? gains[t + gain_shift] : 0.0f);
 #pragma GCC unroll 16
     for (int k = 0; k < NV; ++k) {
       const vec o = load(over + row + k * V);
       const vec d = scale * (o > zero ? o : -o) + one;  // SuperSpike: 1 / (scale |x| + 1)^2
+      const vec gs = from_readout ? gain * load(g_readin + k * V) : load(g_spk + row + k * V);
       // reset: no gradient through a reset membrane
-      const vec pre = (o > zero ? zero : g_mem[k]) + load(g_spk + row + k * V) / (d * d);
+      const vec pre = (o > zero ? zero : g_mem[k]) + gs / (d * d);
       g_mem[k] = load(beta + k * V) * pre;
-      if (kSyn) {
-        g_syn[k] = pre + load(alpha + k * V) * g_syn[k];
-        store(g_in + row + k * V, g_syn[k]);
-      } else {
-        store(g_in + row + k * V, pre);
-      }
+      const vec gi = syn ? pre + load(alpha + k * V) * g_syn[k] : pre;
+      if (syn) g_syn[k] = gi;
+      if (inputs) store(g_in + row + k * V, gi);
+      if (t >= first) total[k] += gi;
     }
   }
+#pragma GCC unroll 16
+  for (int k = 0; k < NV; ++k) store(io.total + j0 + k * V, total[k]);
 }
 
-template <bool kSyn>
-void lif_backward_as(int n, int U, float surrogate, const float* alpha, const float* beta, const float* over,
-                     const float* g_spk, float* g_in) {
-  int j = 0;
-  auto chunk = [&](auto nv) {
-    constexpr int NV = decltype(nv)::value;
-    lif_backward_chunk<NV, kSyn>(n, U, surrogate, kSyn ? alpha + j : nullptr, beta + j, over + j, g_spk + j, g_in + j);
-    j += NV * V;
-  };
-  while (j + 4 * V <= n) chunk(std::integral_constant<int, 4>{});
-  switch ((n - j) / V) {
-    case 3: chunk(std::integral_constant<int, 3>{}); break;
-    case 2: chunk(std::integral_constant<int, 2>{}); break;
-    case 1: chunk(std::integral_constant<int, 1>{}); break;
-    default: break;
-  }
-}
-
-// One row's LIF recurrence backwards (lif_backward_chunk), four vectors of neurons at a time.
-void lif_backward(int n, int U, float surrogate, const float* alpha, const float* beta, const float* over,
-                  const float* g_spk, float* g_in) {
-  if (alpha) lif_backward_as<true>(n, U, surrogate, alpha, beta, over, g_spk, g_in);
-  else lif_backward_as<false>(n, U, surrogate, alpha, beta, over, g_spk, g_in);
+// A whole LayerRowBack, four vectors of neurons at a time (12 state registers).
+void layer_row_back(const LayerRowBack& io) {
+  const int kind = (io.alpha ? kSynaptic : 0) | (io.g_readin ? kFromReadout : 0) | (io.g_in ? kInputs : 0);
+  with_kind(kind, [&](auto k) {
+    by_chunks(io.n, [&](auto nv, int j) { layer_row_back_chunk<decltype(nv)::value, decltype(k)::value>(io, j); });
+  });
 }
 
 // The backward pass of the block's R rows from dL/dq (g_q [R, out]); adds their weight gradients
@@ -536,27 +555,36 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
         store(grow + j, load(grow + j) + ga * load(readin + j));
       }
     }
-    // the last hidden layer's spikes of update t reach the readout with gain g_t (chip: g_{t+1})
-    for (int t = 0; t < U; ++t) {
-      const int src_t = sh.chip ? t + 1 : t;
-      const vec g = splat(src_t < U ? m.gains[src_t] : 0.0f);
-      float* gl = b.at(b.g_spk, L - 1, r, t);
-      for (int j = 0; j < last; j += V) store(gl + j, g * load(g_readin + j));
-    }
   }
   for (int l = L - 1; l >= 0; --l) {
     const int n = sh.stride[l + 1];
-    // dL/d(input current) per row and update: g_in [(r * U + t) * n]
+    // dL/d(input current) per row and update: g_in [(r * U + t) * n]; row r's sum over the updates
+    // whose input reads spikes (all, for the first layer's constant current) after the block's rows
     auto g_in = [&](int r, int t) { return b.g_in.data() + static_cast<size_t>(r * U + t) * n; };
-    for (int r = 0; r < R; ++r)
-      lif_backward(n, U, sh.surrogate, l == 0 ? nullptr : m.alpha[l], m.beta[l], b.at(b.over, l, r, 0),
-                   b.at(b.g_spk, l, r, 0), g_in(r, 0));
+    auto total = [&](int r) { return b.g_in.data() + static_cast<size_t>(kRows * U + r) * n; };
+    for (int r = 0; r < R; ++r) {
+      LayerRowBack io{};
+      io.U = U;
+      io.n = n;
+      io.surrogate = sh.surrogate;
+      io.alpha = l == 0 ? nullptr : m.alpha[l];
+      io.beta = m.beta[l];
+      io.over = b.at(b.over, l, r, 0);
+      if (l == L - 1) {  // the last hidden layer's spikes of update t reach the readout with gain g_t (chip: g_{t+1})
+        io.g_readin = b.g_readin.data() + r * last;
+        io.gains = m.gains;
+        io.gain_shift = sh.chip ? 1 : 0;
+      } else {
+        io.g_spk = b.at(b.g_spk, l, r, 0);
+      }
+      io.g_in = l == 0 ? nullptr : g_in(r, 0);  // the first layer's gradient needs only the sum
+      io.total = total(r);
+      io.first = l == 0 || !sh.chip ? 0 : 1;  // chip: the first update's input reads no spikes
+      layer_row_back(io);
+    }
     if (l == 0) {  // constant current: x @ W_0 feeds every update
-      float* sum = b.g_sum.data();
       for (int r = 0; r < R; ++r) {
-        std::fill(sum, sum + n, 0.0f);
-        for (int t = 0; t < U; ++t)
-          for (int j = 0; j < n; j += V) store(sum + j, load(sum + j) + load(g_in(r, t) + j));
+        const float* sum = total(r);
         const float* xr = x + static_cast<size_t>(r) * n0;
         for (int i = 0; i < n0; ++i) {
           float* grow = grad[0].data() + static_cast<size_t>(i) * n;
@@ -579,19 +607,11 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
         for (int w = 0; w < words; ++w) every[w] &= now[w];
       }
       if (U < (sh.chip ? 2 : 1)) std::fill(every, every + words, uint64_t{0});  // no update reads spikes
-      bool any = false;
-      for (int w = 0; w < words; ++w) any |= every[w] != 0;
-      if (any) {
-        float* total = b.g_in.data() + static_cast<size_t>(kRows * U + r) * n;  // after the block's rows
-        std::fill(total, total + n, 0.0f);
-        for (int t = sh.chip ? 1 : 0; t < U; ++t)
-          for (int j = 0; j < n; j += V) store(total + j, load(total + j) + load(g_in(r, t) + j));
-        for (int w = 0; w < words; ++w)
-          for (uint64_t on = every[w]; on; on &= on - 1) {
-            const int i = w * 64 + __builtin_ctzll(on);
-            b.by_source[i * kRows * U + b.source_count[i]++] = kRows * U + r;
-          }
-      }
+      for (int w = 0; w < words; ++w)
+        for (uint64_t on = every[w]; on; on &= on - 1) {
+          const int i = w * 64 + __builtin_ctzll(on);
+          b.by_source[i * kRows * U + b.source_count[i]++] = kRows * U + r;  // the row's total
+        }
       for (int t = 0; t < U; ++t) {
         const int src_t = sh.chip ? t - 1 : t;
         if (src_t < 0) continue;  // chip: the first update sees no spikes
