@@ -137,6 +137,33 @@ def test_native_adam_steps_follow_the_torch_path():
     assert moved > 1e-3  # five Adam steps of lr 1e-3 really moved the weights
 
 
+def test_a_working_sets_kernel_arguments_follow_its_weights_and_its_rows():
+    """The working set builds the kernels' pointers once: Adam's in-place steps show through them,
+    and dropping members (`keep`) rebuilds them over the remaining rows."""
+    settings = DQNSettings(batch_size=32, sim_time=4)
+    work = WorkingSet(build_q_network(settings, MEMBERS), settings, torch.device("cpu"))
+    x = encode(torch.randn(len(MEMBERS), 1, 4, generator=torch.Generator().manual_seed(3)) * 2, "one-neuron")
+    cached = work.native_arguments()
+    for k in range(3):
+        work.update(random_batch(len(MEMBERS), seed=k, batch=32))
+    assert work.native_arguments() is cached  # the same pointers, three Adam steps later
+    fresh = native_update.Arguments(work.net, work.params, work.buffers, work.target)
+    batch = random_batch(len(MEMBERS), seed=9, batch=32)
+    for a, b in zip(native_update.td_update(work.net, {}, {}, {}, batch, GAMMA, "one-neuron", args=cached)[1],
+                    native_update.td_update(work.net, {}, {}, {}, batch, GAMMA, "one-neuron", args=fresh)[1]):
+        assert torch.equal(a, b) and a.abs().max() > 0
+    work.keep(torch.tensor([3, 1]).numpy())
+    assert work.native_arguments() is not cached and work.native_arguments().members == 2
+    actions, spikes = work.act(x[[3, 1]], "counts")
+    expected, expected_spikes = greedy_actions(work.net, work.online(), x[[3, 1]], "counts")
+    assert torch.equal(spikes, expected_spikes) and spikes.sum() > 0
+    q, _ = q_forward(work.net, work.online(), x[[3, 1]])
+    clear = (q[:, 0, 0] - q[:, 0, 1]).abs() > 1e-4
+    assert torch.equal(actions[clear], expected[clear])
+    with pytest.raises(ValueError, match="float32 and contiguous"):
+        native_update.Arguments(work.net, {n: p.double() for n, p in work.params.items()}, work.buffers, in_place=True)
+
+
 def test_the_native_update_is_the_default_only_where_it_applies():
     def update_of(**kw):
         pop = DQNPopulation(DQNSettings(episodes=3, **kw), MEMBERS[:2])

@@ -174,6 +174,15 @@ class WorkingSet:
         # one chunk size for the whole training (at most the starting population): one compiled shape
         self.chunk = min(settings.member_chunk or self.rows.size, self.rows.size)
         self._chunks = member_chunks(self.rows.size, self.chunk, pad=compile_)
+        self._native_arguments: native_update.Arguments | None = None
+
+    def native_arguments(self) -> native_update.Arguments:
+        """The native kernels' pointers into this working set's tensors, built once per set of rows:
+        the weights change in place (Adam, target copies), only `keep` replaces them."""
+        if self._native_arguments is None:
+            self._native_arguments = native_update.Arguments(self.net, self.params, self.buffers, self.target,
+                                                             in_place=True)
+        return self._native_arguments
 
     @property
     def compiled(self) -> bool:
@@ -189,7 +198,7 @@ class WorkingSet:
     def act(self, x: torch.Tensor, record: str | None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Greedy actions [M] for encoded observations [M, 1, obs'], and spikes per member per layer [M, L]."""
         if self.native and record in (None, "counts"):
-            actions, spikes = native_update.greedy_actions(self.net, self.online(), x)
+            actions, spikes = native_update.greedy_actions(self.net, self.online(), x, self.native_arguments())
             return actions, spikes if record else None
         return self.act_fn(self.net, self.online(), x, record)
 
@@ -203,7 +212,8 @@ class WorkingSet:
         """
         if self.native:
             losses, weight_grads = native_update.td_update(self.net, self.params, self.target, self.buffers, batch,
-                                                           self.settings.gamma, self.settings.encoding)
+                                                           self.settings.gamma, self.settings.encoding,
+                                                           args=self.native_arguments())
             grads = {f"weights.{i}": g for i, g in enumerate(weight_grads)}
         else:
             losses, grads = self._chunked_losses_and_grads(batch)
@@ -259,6 +269,7 @@ class WorkingSet:
                 }
         self.rows = self.rows[positions]
         self._chunks = member_chunks(self.rows.size, self.chunk, pad=self.loss_fn.active)
+        self._native_arguments = None  # it points into the tensors just replaced
 
 
 def member_seeds(members: Sequence[DQNMember], stream: int) -> list[int]:

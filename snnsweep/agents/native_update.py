@@ -156,30 +156,56 @@ def _f32(t: torch.Tensor) -> torch.Tensor:
     return t.detach().to(torch.float32).contiguous()
 
 
-def _network(net: SpikingNetwork, weights: dict[str, torch.Tensor], buffers: dict[str, torch.Tensor]):
-    """The kernel's view of a population: float32 weights per layer, (alpha, beta, theta) per hidden
-    layer [M, width], readout gains [M, T - 1], and the widths."""
-    layers = len(net.sizes) - 1
-    w = [_f32(weights[f"weights.{i}"]) for i in range(layers)]
-    members = w[0].shape[0]
-    per_neuron = [[_f32(buffers[f"{k}_{li}"].reshape(members, -1)) for li in range(layers - 1)]
-                  for k in ("alpha", "beta", "theta")]
-    gains = torch.stack(readout_gains(buffers["readout_alpha"], buffers["readout_beta"], net.sim_time - 1), dim=1)
-    width = (ctypes.c_int * len(net.sizes))(*net.sizes)
-    return w, per_neuron, _f32(gains.reshape(members, net.sim_time - 1)), width
+class Arguments:
+    """The kernels' arguments that stay fixed while a population trains: pointers into the online and
+    target weights (float32 [M, in, out] per layer), the membranes (alpha, beta, theta per hidden
+    layer [M, width]), the readout gains [M, T - 1] and the widths.
+
+    The pointers stay valid while the tensors they point into live and keep their storage: Adam
+    and target copies update the weights in place, so a working set builds this once and again
+    only when its rows change (`WorkingSet.keep`). With `in_place`, weights that are not float32 and
+    contiguous are refused (a float32 copy taken here would not see later updates); without it
+    (arguments for one call) they are converted.
+    """
+
+    def __init__(self, net: SpikingNetwork, online: dict[str, torch.Tensor], buffers: dict[str, torch.Tensor],
+                 target: dict[str, torch.Tensor] | None = None, in_place: bool = False) -> None:
+        layers = len(net.sizes) - 1
+        weights = _in_place if in_place else _f32
+        self.online = [weights(online[f"weights.{i}"]) for i in range(layers)]
+        self.target = None if target is None else [weights(target[f"weights.{i}"]) for i in range(layers)]
+        self.members = self.online[0].shape[0]
+        self.hidden = layers - 1
+        self.membranes = [[_f32(buffers[f"{k}_{li}"].reshape(self.members, -1)) for li in range(self.hidden)]
+                          for k in ("alpha", "beta", "theta")]
+        gains = torch.stack(readout_gains(buffers["readout_alpha"], buffers["readout_beta"], net.sim_time - 1), dim=1)
+        self.gains = _f32(gains.reshape(self.members, net.sim_time - 1))
+        self.width = (ctypes.c_int * len(net.sizes))(*net.sizes)
+        self.online_ptrs = _ptrs(self.online)
+        self.target_ptrs = None if self.target is None else _ptrs(self.target)
+        self.membrane_ptrs = [_ptrs(p) for p in self.membranes]
+        self.updates, self.chip = net.sim_time - 1, int(net.timing == "chip")
 
 
-def greedy_actions(net: SpikingNetwork, tensors: dict[str, torch.Tensor], x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _in_place(t: torch.Tensor) -> torch.Tensor:
+    t = t.detach()
+    if t.dtype != torch.float32 or not t.is_contiguous():
+        raise ValueError("the native kernels read weights in place: they must be float32 and contiguous")
+    return t
+
+
+def greedy_actions(net: SpikingNetwork, tensors: dict[str, torch.Tensor], x: torch.Tensor,
+                   args: Arguments | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """argmax_a Q [M] for one encoded observation per member [M, 1, obs'], and the hidden spikes per
-    member and layer [M, L], as `snnsweep.agents.dqn.greedy_actions` computes them."""
-    w, per_neuron, gains, width = _network(net, tensors, tensors)
-    members, hidden = w[0].shape[0], len(net.sizes) - 2
-    obs = _f32(x.reshape(members, -1))
-    actions = torch.empty(members, dtype=torch.int64)
-    spikes = torch.empty(members, hidden)
-    library().snn_greedy(members, hidden, width, net.sim_time - 1, int(net.timing == "chip"), _ptrs(w),
-                         *(_ptrs(p) for p in per_neuron), _ptr(gains), _ptr(obs),
-                         ctypes.cast(actions.data_ptr(), ctypes.POINTER(ctypes.c_int64)), _ptr(spikes))
+    member and layer [M, L], as `snnsweep.agents.dqn.greedy_actions` computes them. `args`: this
+    population's `Arguments` (built from `tensors` when not given)."""
+    a = args or Arguments(net, tensors, tensors)
+    obs = _f32(x.reshape(a.members, -1))
+    actions = torch.empty(a.members, dtype=torch.int64)
+    spikes = torch.empty(a.members, a.hidden)
+    library().snn_greedy(a.members, a.hidden, a.width, a.updates, a.chip, a.online_ptrs, *a.membrane_ptrs,
+                         _ptr(a.gains), _ptr(obs), ctypes.cast(actions.data_ptr(), ctypes.POINTER(ctypes.c_int64)),
+                         _ptr(spikes))
     return actions, spikes
 
 
@@ -192,24 +218,25 @@ def td_update(
     gamma: float,
     encoding: str,
     lib: ctypes.CDLL | None = None,
+    args: Arguments | None = None,
 ) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """(per-member TD losses [M], d(sum of losses)/d weights.l [M, in, out] per layer), as
     `td_losses(...).sum().backward()` computes them; online/target hold the weights by state-dict name.
-    `lib`: another build of the kernel (`build`), for benchmarks; by default `library()`."""
-    w_on, per_neuron, gains, width = _network(net, online, buffers)
-    w_tg = [_f32(target[f"weights.{i}"]) for i in range(len(w_on))]
-    members, rows, hidden = w_on[0].shape[0], batch["reward"].shape[1], len(net.sizes) - 2
+    `lib`: another build of the kernel (`build`), for benchmarks; by default `library()`. `args`: this
+    population's `Arguments` with its target weights (built from the dicts when not given)."""
+    a = args or Arguments(net, online, buffers, target)
     x, x_next = _f32(encode(batch["obs"], encoding)), _f32(encode(batch["next_obs"], encoding))
     action = batch["action"].detach().to(torch.int64).contiguous()
     reward, terminated = _f32(batch["reward"]), _f32(batch["terminated"])
-    weight = torch.ones(members)
-    losses = torch.empty(members)
-    grads = [torch.empty_like(w) for w in w_on]
+    rows = batch["reward"].shape[1]
+    weight = torch.ones(a.members)
+    losses = torch.empty(a.members)
+    grads = [torch.empty_like(w) for w in a.online]
     status = (lib or library()).snn_td_update(
-        members, rows, hidden, width, net.sim_time - 1, int(net.timing == "chip"),
-        _ptrs(w_on), _ptrs(w_tg), *(_ptrs(p) for p in per_neuron), _ptr(gains), _ptr(x), _ptr(x_next),
-        ctypes.cast(action.data_ptr(), ctypes.POINTER(ctypes.c_int64)), _ptr(reward), _ptr(terminated),
-        _ptr(weight), float(gamma), float(SURROGATE_SCALE), _ptr(losses), _ptrs(grads))
+        a.members, rows, a.hidden, a.width, a.updates, a.chip, a.online_ptrs, a.target_ptrs, *a.membrane_ptrs,
+        _ptr(a.gains), _ptr(x), _ptr(x_next), ctypes.cast(action.data_ptr(), ctypes.POINTER(ctypes.c_int64)),
+        _ptr(reward), _ptr(terminated), _ptr(weight), float(gamma), float(SURROGATE_SCALE), _ptr(losses),
+        _ptrs(grads))
     if status != 0:
         raise ValueError("an action index is outside the network's outputs")
     return losses, grads
