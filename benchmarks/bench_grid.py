@@ -7,15 +7,19 @@ exactly as a user does (spec -> embedded Ray on all cores -> SQLite -> checkpoin
 samples the machine's CPU utilisation while it runs, and reads back from the results database:
 wall time, env-steps, compile time, emulator scoring time and per-population times.
 
-The projection: every paper population is 121 members; its time is its compile time plus
-121 x (env-steps per member at 1,000 episodes) / (the population's measured env-steps/s), and the
-16 populations are scheduled longest first on the machine's cores, as the driver does. Env-steps
+The projection: every paper population is 121 members. From when the slice population's members
+finished (they step together, so the k-th finished at global step s_k with w_k members left
+before it) a fit gives what one step costs: a + b * w seconds with w members. A paper population
+then takes its compile time, plus a x (its longest member's env-steps at 1,000 episodes), plus
+b x (its 121 members' env-steps), plus its emulator scoring; the 16 populations are scheduled
+longest first on the machine's cores, as the driver does. (The older figure, each population at
+its slice's average env-steps/s, is printed beside it: that average carries the slice's own tail.) Env-steps
 per member at 1,000 episodes come from a finished full-size run when one is given (`--paper-steps`: an export such as
 docs/reproduction/cartpole-grid-reproduce.csv.gz, or a CSV with sim_time, encoding, env_steps), else
 by default from the reproduction's exports in docs/reproduction/, else from the
 constant below; simulation times without data are interpolated linearly.
 
-    .venv/bin/python benchmarks/bench_grid.py                       # plane 11 x 11, 30 episodes
+    .venv/bin/python benchmarks/bench_grid.py                       # plane 11 x 11, 100 episodes
     .venv/bin/python benchmarks/bench_grid.py --plane 4 --episodes 20 --json out.json
     .venv/bin/python benchmarks/bench_grid.py --paper-steps docs/reproduction/cartpole-grid-reproduce.csv.gz \
         docs/reproduction/cartpole-grid-reproduce-long.csv.gz   # both halves of the full-size run
@@ -43,8 +47,10 @@ from projection import (  # benchmarks/projection.py: run as a script, its folde
     TIMES,
     cpu_model,
     longest_first,
+    paper_longest,
     paper_steps,
     population_emulator_s,
+    step_cost,
 )
 
 
@@ -117,7 +123,9 @@ class CpuSampler:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--plane", type=int, default=11, help="alpha = beta and threshold values each (11: the paper's)")
-    ap.add_argument("--episodes", type=int, default=30, help="episodes per trial")
+    # 100: with the native kernels a 30-episode population lasts seconds, most of it before the
+    # replay holds a batch (no updates), so its rate overstated the steady state's (docs/BENCHMARKS.md)
+    ap.add_argument("--episodes", type=int, default=100, help="episodes per trial")
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="populations at once (default: all cores)")
     ap.add_argument("--compile", dest="compile_mode", choices=["auto", "on", "off"], default="auto")
     ap.add_argument("--native", action=argparse.BooleanOptionalAction, default=True,
@@ -158,9 +166,11 @@ def main() -> None:
     pops = []
     for (t, e), g in done.groupby(["sim_time", "encoding"]):
         pop_wall = float(g["wall_time_s"].max())  # members report their time at their own end
+        step_s, member_step_s = step_cost(g["env_steps"].to_numpy(), g["wall_time_s"].to_numpy())
         pops.append({
             "sim_time": int(t), "encoding": e, "members": len(g), "wall_s": pop_wall,
             "env_steps": int(g["env_steps"].sum()), "env_steps_per_s": float(g["env_steps"].sum()) / pop_wall,
+            "step_ms": 1e3 * step_s, "member_step_us": 1e6 * member_step_s,
             "compile_s": float(g["compile_s"].max()) if g["compile_s"].notna().any() else 0.0,
             "emulator_s": float(g["emulator_s"].max()) if g["emulator_s"].notna().any() else 0.0,
             "compiled": bool(g["compiled"].all()) if g["compiled"].notna().all() else None,
@@ -173,8 +183,17 @@ def main() -> None:
     # plus its emulator scoring: as the full-size run measured it (models trained 1,000 episodes play longer
     # episodes than the slice's), else the slice's own time, which then understates it
     emulator_at = paper_emulator or {(r.sim_time, r.encoding): r.emulator_s for r in pops_df.itertuples()}
-    paper_pop_s = [r.compile_s + PAPER_MEMBERS * steps[(r.sim_time, r.encoding)] / train_rate[(r.sim_time, r.encoding)]
+    # the projection: a paper population's steps at the cost the slice's population measured per step
+    # and per member (step_cost), its working set shrinking as the full-size run's members finished:
+    # a global step for every step of its longest member, and a member-step for each member's own.
+    # A slice's average rate would carry the slice's own tail, which at 100 episodes is far heavier
+    # than at 1,000 (its members' step counts differ by more, relative to their length).
+    longest = paper_longest(args.paper_steps, steps)
+    paper_pop_s = [r.compile_s + 1e-3 * r.step_ms * longest[(r.sim_time, r.encoding)]
+                   + 1e-6 * r.member_step_us * PAPER_MEMBERS * steps[(r.sim_time, r.encoding)]
                    + emulator_at[(r.sim_time, r.encoding)] for r in pops_df.itertuples()]
+    at_slice_rate = longest_first([r.compile_s + PAPER_MEMBERS * steps[(r.sim_time, r.encoding)] / train_rate[(r.sim_time, r.encoding)]
+                                   + emulator_at[(r.sim_time, r.encoding)] for r in pops_df.itertuples()], args.workers)
     projected_emulator = sum(emulator_at[(r.sim_time, r.encoding)] for r in pops_df.itertuples())
     projected = longest_first(paper_pop_s, args.workers)
     emulator_total = float(pops_df["emulator_s"].sum())
@@ -191,6 +210,7 @@ def main() -> None:
         "env_steps_per_trial": {"min": int(done["env_steps"].min()), "median": float(done["env_steps"].median()),
                                 "max": int(done["env_steps"].max())},
         "paper_steps_source": steps_source, "projected_paper_grid_s": projected,
+        "projected_at_slice_rate_s": at_slice_rate,
         "projected_emulator_s": projected_emulator, "projected_emulator_share": projected_emulator / sum(paper_pop_s),
         "populations": pops_df.to_dict(orient="records"),
     }
@@ -201,9 +221,11 @@ def main() -> None:
           f"{100 * (result['cpu_utilisation_mean'] or 0):.0f}% (10th percentile {100 * (result['cpu_utilisation_p10'] or 0):.0f}%) "
           f"of {os.cpu_count()} cores; load average {load_start[0]:.2f} at start")
     print(f"projected paper grid (1,936 trials, 16 populations of {PAPER_MEMBERS}, env-steps per member: {steps_source}, "
-          f"longest first on {args.workers} workers, each population at its measured env-steps/s): "
+          f"longest first on {args.workers} workers, each population at the cost per step and per member-step "
+          f"fitted to its members' finishes, step_ms + member_step_us above): "
           f"{projected / 3600:.2f} h, of which emulator scoring {100 * result['projected_emulator_share']:.1f}% of the "
-          f"populations' time ({'as the full-size run measured it' if paper_emulator else 'the slice’s own, an underestimate'})")
+          f"populations' time ({'as the full-size run measured it' if paper_emulator else 'the slice’s own, an underestimate'}); "
+          f"at each population's average env-steps/s instead (its own shorter tail included): {at_slice_rate / 3600:.2f} h")
     if args.plane < 11:
         print(f"(a {args.plane * args.plane}-member population is slower per member than the paper's 121: "
               "only --plane 11 measures the rate the projection needs)")

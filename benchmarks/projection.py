@@ -3,8 +3,10 @@ bench_grid.py (from the real path's measured per-population rates) and bench_dqn
 (from the training loop's steady-state rates).
 
 Both take the work per population from a finished full-size run: the env-steps each member needs
-over 1,000 episodes (`paper_steps`) and how the population's working set shrinks as members finish
-(`tail_inflation`); both schedule the 16 populations longest first on the workers, as the driver does.
+over 1,000 episodes (`paper_steps`, `paper_longest`) and how the population's working set shrinks
+as members finish (`tail_inflation`; bench_grid.py fits the cost of a step to the number of
+members instead, `step_cost`); both schedule the 16 populations longest first on the workers, as the
+driver does.
 Not a benchmark itself (no bench_ prefix: `make bench` does not run it).
 """
 from __future__ import annotations
@@ -76,6 +78,44 @@ def paper_steps(paths: Sequence[str | Path] | None) -> tuple[dict[tuple[int, str
     measured = sorted({int(t) for t, _ in means.index})
     return interpolated(means, names), emulator, (f"{names} (measured at T = {measured}, others interpolated, "
                                                   "held flat past the measured range)")
+
+
+def paper_longest(paths: Sequence[str | Path] | None, steps: dict[tuple[int, str], float]) -> dict[tuple[int, str], float]:
+    """The longest member's env-steps at 1,000 episodes per (T, encoding), interpolated like `paper_steps`
+    (a population steps until its last member finishes); the mean where no finished run is given."""
+    if not paths:
+        return dict(steps)
+    df = finished_trials(paths)
+    return interpolated(df.groupby(["sim_time", "encoding"])["env_steps"].max(), " + ".join(_shown(p) for p in paths))
+
+
+def step_cost(env_steps: Sequence[float], wall_s: Sequence[float]) -> tuple[float, float]:
+    """(a, b) such that one step of a population with w members takes a + b * w seconds, fitted to
+    when its members finished.
+
+    Members step together, so the member that finished k-th did so at global step s_k and wall time
+    t_k, and between two finishes the population had w_k members: t_k - t_(k-1) is about
+    (s_k - s_(k-1)) (a + b w_k). Non-negative least squares over those segments. The first segment
+    holds the steps before learning starts (cheaper), which biases a + b * w slightly low.
+    """
+    from scipy.optimize import nnls
+
+    order = np.argsort(np.asarray(env_steps, dtype=float), kind="stable")
+    s, t = np.asarray(env_steps, dtype=float)[order], np.asarray(wall_s, dtype=float)[order]
+    rows, times, prev_s, prev_t, alive, i = [], [], 0.0, 0.0, s.size, 0
+    while i < s.size:
+        j = i
+        while j < s.size and s[j] == s[i]:
+            j += 1  # the members that finished at the same step
+        end = float(t[i:j].max())
+        if s[i] > prev_s:
+            rows.append([s[i] - prev_s, (s[i] - prev_s) * alive])
+            times.append(end - prev_t)
+        prev_s, prev_t, alive, i = float(s[i]), end, alive - (j - i), j
+    if not rows:
+        return 0.0, 0.0
+    (a, b), _ = nnls(np.array(rows), np.array(times))
+    return float(a), float(b)
 
 
 def _shown(path: str | Path) -> str:
