@@ -20,12 +20,11 @@
 // products keep their accumulators in registers (a loop over memory accumulators is bound by
 // store-to-load forwarding, about 4x slower here).
 #include <algorithm>
-#include <array>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <new>
-#include <type_traits>
+#include <type_traits>  // std::integral_constant
 #include <vector>
 #if defined(__SSE__)
 #include <immintrin.h>
@@ -181,39 +180,38 @@ struct Block {
   }
 };
 
-// What a sum of rows does with out: overwrite it, add to it, or subtract from it.
-enum class Into { kSet, kAdd, kSub };
+// Whether a sum of rows is added to its accumulators or subtracted from them.
+enum class Into { kAdd, kSub };
 
-// out[0:NV V] (op)= the sum of rows base + idx[i] * st, i < count: NV accumulators in registers
+// out[0:NV V] += the sum of rows base + idx[i] * st, i < count: NV accumulators in registers
 // (at most 8: half the AVX2 registers), each row's vectors added straight from memory.
-template <int NV, Into kInto>
+template <int NV>
 inline void add_rows(const float* base, int st, const int* idx, int count, float* __restrict out) {
   vec a[NV];
 #pragma GCC unroll 16
-  for (int k = 0; k < NV; ++k) a[k] = kInto == Into::kSet ? vec{} : load(out + k * V);
+  for (int k = 0; k < NV; ++k) a[k] = load(out + k * V);
   for (int i = 0; i < count; ++i) {
     const float* r = base + static_cast<size_t>(idx[i]) * st;
 #pragma GCC unroll 16
-    for (int k = 0; k < NV; ++k) a[k] = kInto == Into::kSub ? a[k] - load(r + k * V) : a[k] + load(r + k * V);
+    for (int k = 0; k < NV; ++k) a[k] += load(r + k * V);
   }
 #pragma GCC unroll 16
   for (int k = 0; k < NV; ++k) store(out + k * V, a[k]);
 }
 
-// out[0:n] (op)= the sum of the rows idx[0:count) of [., st] rows at base; n a multiple of V,
-// taken 8 vectors per pass.
-template <Into kInto>
+// out[0:n] += the sum of the rows idx[0:count) of [., st] rows at base; n a multiple of V, taken
+// 8 vectors per pass.
 inline void add_rows(const float* base, int st, const int* idx, int count, int n, float* __restrict out) {
   int j = 0;
-  for (; j + 8 * V <= n; j += 8 * V) add_rows<8, kInto>(base + j, st, idx, count, out + j);
+  for (; j + 8 * V <= n; j += 8 * V) add_rows<8>(base + j, st, idx, count, out + j);
   switch ((n - j) / V) {
-    case 7: add_rows<7, kInto>(base + j, st, idx, count, out + j); break;
-    case 6: add_rows<6, kInto>(base + j, st, idx, count, out + j); break;
-    case 5: add_rows<5, kInto>(base + j, st, idx, count, out + j); break;
-    case 4: add_rows<4, kInto>(base + j, st, idx, count, out + j); break;
-    case 3: add_rows<3, kInto>(base + j, st, idx, count, out + j); break;
-    case 2: add_rows<2, kInto>(base + j, st, idx, count, out + j); break;
-    case 1: add_rows<1, kInto>(base + j, st, idx, count, out + j); break;
+    case 7: add_rows<7>(base + j, st, idx, count, out + j); break;
+    case 6: add_rows<6>(base + j, st, idx, count, out + j); break;
+    case 5: add_rows<5>(base + j, st, idx, count, out + j); break;
+    case 4: add_rows<4>(base + j, st, idx, count, out + j); break;
+    case 3: add_rows<3>(base + j, st, idx, count, out + j); break;
+    case 2: add_rows<2>(base + j, st, idx, count, out + j); break;
+    case 1: add_rows<1>(base + j, st, idx, count, out + j); break;
     default: break;
   }
 }
@@ -635,8 +633,8 @@ void backward_block(const Shape& sh, const Member& m, const float* x, const floa
     // and written once per block
     for (int i = 0; i < sh.width[l]; ++i) {
       if (b.source_count[i] == 0) continue;
-      add_rows<Into::kAdd>(b.g_in.data(), n, b.by_source.data() + i * kRows * U, b.source_count[i], n,
-                     grad[l].data() + static_cast<size_t>(i) * n);
+      add_rows(b.g_in.data(), n, b.by_source.data() + i * kRows * U, b.source_count[i], n,
+               grad[l].data() + static_cast<size_t>(i) * n);
       b.source_count[i] = 0;
     }
     // source gradient: g_src = W_l git = sum_j git[j] W_l^T[j], as one product over the block's rows
