@@ -288,8 +288,13 @@ sys.exit(4)
 
 @pytest.mark.slow
 def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tmp_path, capsys):
-    """query / results / report / Optuna's storage read while every write holds the lock for 0.5 s; a
-    second driver on the same sweep is refused; the resume then finishes with one result per trial."""
+    """query / results / report / Optuna's storage read while every write holds the lock for 5 s; a
+    second driver on the same sweep is refused; the resume then finishes with one result per trial.
+
+    The hold is what keeps the first driver alive while the second starts (about a second of imports
+    and setup, more on a loaded machine): its few remaining trials train in well under a second, so
+    with a short hold it could finish and release the sweep before the second driver looked. The
+    second driver only reads, so it runs inside the first held write."""
     import optuna
 
     from snnsweep.dashboards import render_sweep
@@ -299,7 +304,7 @@ def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tm
     db = d / "r.db"
     marker = d / "writes"
     marker.unlink(missing_ok=True)
-    proc = _start(life, "resume", LIFE, env={FAULT_PAUSE_ENV: str(marker), "SNNSWEEP_FAULT_PAUSE_S": "0.5"})
+    proc = _start(life, "resume", LIFE, env={FAULT_PAUSE_ENV: str(marker), "SNNSWEEP_FAULT_PAUSE_S": "5"})
     errors: list[str] = []
     rounds = [0]
 
@@ -318,11 +323,13 @@ def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tm
         _wait_for(proc, marker.exists, "a held write lock")
         reader = threading.Thread(target=read_forever)
         reader.start()
-        optuna.logging.set_verbosity(optuna.logging.WARNING)
-        assert optuna.storages.RDBStorage(f"sqlite:///{db}").get_all_studies() == []  # what optuna-dashboard does
+        # the second driver first, while the first one holds its write: it only reads the claim. (Optuna's
+        # storage writes its schema, so it waits for the held write to commit.)
         t0 = time.monotonic()  # the second driver: the console entry point in this process (another pid)
         code, second_err = _run_cli_main(_cli(d, "resume", LIFE, "--executor", "inline")[3:], capsys)
         t1 = time.monotonic()
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        assert optuna.storages.RDBStorage(f"sqlite:///{db}").get_all_studies() == []  # what optuna-dashboard does
         stdout, stderr = proc.communicate(timeout=300)
         reader.join(timeout=120)
         print(f"second driver {t1 - t0:.1f} s, the rest {time.monotonic() - t1:.1f} s, {rounds[0]} reader rounds, "

@@ -205,6 +205,15 @@ def lock_for_writing(conn) -> None:  # noqa: ANN001
 
 
 def check_schema(engine: Engine, create: bool = True) -> None:
+    if create:
+        # a database that has every table is only read: no write lock, which a running driver may be
+        # holding while it writes results (a second driver or reader would wait for it at connect)
+        with engine.connect() as conn:
+            check_version(conn)
+            found = inspect(conn)
+            if all(found.has_table(t.name) for t in SNN_TABLES) and \
+                    conn.execute(select(Meta.value).where(Meta.key == "schema_version")).scalar() is not None:
+                return
     with engine.begin() as conn:
         if create:
             lock_for_writing(conn)

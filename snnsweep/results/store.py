@@ -92,16 +92,17 @@ def _create_or_verify(
     engine: Engine, name: str, kind: str, algorithm: str, preset: str, spec_path: str, spec_toml: str,
     spec_json: dict[str, Any], spec_hash: str, trials: Sequence[dict[str, Any]],
 ) -> int:
+    # an existing sweep is only read (its spec hash never changes): no write lock, which a running
+    # driver may be holding while it writes results
+    with Session(engine) as s:
+        existing = s.scalars(select(Sweep).where(Sweep.name == name)).one_or_none()
+        if existing is not None:
+            return _verified(existing, name, spec_hash)
     with Session(engine) as s, s.begin():
         lock_for_writing(s.connection())
         existing = s.scalars(select(Sweep).where(Sweep.name == name)).one_or_none()
-        if existing is not None:
-            if existing.spec_hash != spec_hash:
-                raise UserError(
-                    f"a sweep named {echo(name)} already exists with a different spec (hash {existing.spec_hash[:12]} vs "
-                    f"{spec_hash[:12]}); choose a new --name, or `snnsweep resume {name}` to finish the old one"
-                )
-            return existing.id
+        if existing is not None:  # created since the read above
+            return _verified(existing, name, spec_hash)
         sweep = Sweep(
             name=name, kind=kind, algorithm=algorithm, preset=preset, spec_path=spec_path, spec_toml=spec_toml,
             spec_json=spec_json, spec_hash=spec_hash, status="pending", n_trials=len(trials), version=__version__,
@@ -110,6 +111,15 @@ def _create_or_verify(
         s.flush()
         s.add_all(Trial(sweep_id=sweep.id, status="pending", **t) for t in trials)
         return sweep.id
+
+
+def _verified(existing: Sweep, name: str, spec_hash: str) -> int:
+    if existing.spec_hash != spec_hash:
+        raise UserError(
+            f"a sweep named {echo(name)} already exists with a different spec (hash {existing.spec_hash[:12]} vs "
+            f"{spec_hash[:12]}); choose a new --name, or `snnsweep resume {name}` to finish the old one"
+        )
+    return existing.id
 
 
 def _alive(host: str | None, pid: int | None, heartbeat) -> bool:  # noqa: ANN001
