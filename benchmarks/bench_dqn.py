@@ -61,7 +61,7 @@ from snnsweep.snn import Membrane
 
 BATCH, HIDDEN, OBS, ACTIONS = 128, (64, 64), 4, 2  # the paper's CartPole DQN shapes
 # name -> (matmul dtype, compile, native update); "fp32-native" is the default path (the native
-# update, action selection compiled), the others the torch path's update
+# update and action selection: nothing compiles), the others the torch path's update
 VARIANTS = {"fp32-native": ("float32", True, True),
             "fp32-eager": ("float32", False, False), "fp32-compile": ("float32", True, False),
             "bf16-eager": ("bfloat16", False, False), "bf16-compile": ("bfloat16", True, False)}

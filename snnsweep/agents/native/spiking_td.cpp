@@ -143,7 +143,8 @@ void prepare(const Shape& sh, int p, const float* const* weights, const float* c
 constexpr int kRows = 8;
 
 // The block's state: per hidden layer and update, at [(r * U + t) * stride], the margins mem - theta
-// and dL/d spikes, and who fired as bits at [(r * U + t) * words]; input gradients g_in at
+// and dL/d spikes (all but the last hidden layer, whose backward forms them from the readout
+// gradient), and who fired as bits at [(r * U + t) * words]; input gradients g_in at
 // [(r * U + t) * n], row r's sum over its updates at [(kRows * U + r) * n]. All hidden arrays padded.
 // (The LIF state itself stays in registers: layer_row.)
 struct Block {
@@ -163,7 +164,7 @@ struct Block {
     for (int l = 1; l <= L; ++l) widest = std::max(widest, sh.stride[l]);
     for (int l = 0; l < L; ++l) {
       const size_t n = sh.stride[l + 1];
-      over.emplace_back(kRows * U * n); g_spk.emplace_back(kRows * U * n);
+      over.emplace_back(kRows * U * n); g_spk.emplace_back(l + 1 < L ? kRows * U * n : 0);
       bits.emplace_back(kRows * U * ((n + 63) / 64));
     }
     inj.resize(kRows * sh.stride[1]); readin.resize(kRows * sh.stride[L]); q.resize(kRows * sh.width[L + 1]);
