@@ -31,6 +31,7 @@ from torch.func import functional_call
 from snnsweep.agents import compiling, native_update
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import METRIC_WINDOW, MemberResult, paper_metrics, state_dict_bytes
+from snnsweep.agents.native_step import NativeStep
 from snnsweep.agents.replay import PopulationReplay
 from snnsweep.agents.settings import MEMBER_CHUNK, NETWORKS, DQNSettings  # noqa: F401  (re-exported)
 from snnsweep.envs import BatchedCartPole, make_cartpole
@@ -115,19 +116,55 @@ class ExplorationStreams:
         self.block = np.empty((len(seeds), self.BLOCK, 2))
         self.pos = np.full(len(seeds), self.BLOCK)
 
-    def draw(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(u, v) per member in `rows`: act greedily where u > epsilon, else take action floor(v * actions)."""
+    def refill(self, rows: np.ndarray) -> None:
+        """A new block for each member in `rows` that has read all of its own."""
         for r in rows[self.pos[rows] == self.BLOCK]:
             self.block[r] = self.rngs[r].random((self.BLOCK, 2))
             self.pos[r] = 0
+
+    def draw(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(u, v) per member in `rows`: act greedily where u > epsilon, else take action floor(v * actions)."""
+        self.refill(rows)
         uv = self.block[rows, self.pos[rows]]
         self.pos[rows] += 1
         return uv[:, 0], uv[:, 1]
 
 
-def adam(params, lr: float) -> torch.optim.Adam:
-    """Adam with torch's defaults; the fused kernel (one pass, ~4x faster than foreach here) gives the same steps."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
+class FusedAdam(torch.optim.Adam):
+    """torch's fused Adam (one pass, ~4x faster than foreach here), with `fused_step`: the step
+    straight through its kernel once every parameter has its state. torch.optim's per-call
+    bookkeeping around `step` (profiler scope, hooks, grouping by device, checks) costs 100 us an
+    update, more than the kernel's update of a few members. The same kernel call torch.optim makes,
+    so the same steps, bit for bit. Its lists are built at the first such step: replace a
+    parameter's state before it (as `WorkingSet.keep` does), not after."""
+
+    def __init__(self, params, lr: float) -> None:
+        super().__init__(params, lr=lr, fused=True)
+        self._direct: tuple[list[torch.Tensor], ...] | None = None
+
+    @torch.no_grad()
+    def fused_step(self) -> None:
+        params = self.param_groups[0]["params"]
+        grads = [p.grad for p in params]
+        if self._direct is None:
+            if not hasattr(torch, "_fused_adam_") or len(self.param_groups) != 1 or any(p not in self.state for p in params):
+                self.step()  # the first step creates the moments
+                return
+            self._direct = tuple([self.state[p][k] for p in params] for k in ("exp_avg", "exp_avg_sq", "step"))
+        if any(g is None for g in grads):  # torch.optim skips those parameters
+            self.step()
+            return
+        group = self.param_groups[0]
+        exp_avgs, exp_avg_sqs, steps = self._direct
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False,
+                           lr=group["lr"], beta1=group["betas"][0], beta2=group["betas"][1],
+                           weight_decay=group["weight_decay"], eps=group["eps"], maximize=False)
+
+
+def adam(params, lr: float) -> FusedAdam:
+    """Adam with torch's defaults, fused (`FusedAdam`)."""
+    return FusedAdam(params, lr)
 
 
 def member_chunks(count: int, size: int, pad: bool) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -218,8 +255,9 @@ class WorkingSet:
         else:
             losses, grads = self._chunked_losses_and_grads(batch)
         for n, p in self.params.items():
-            p.grad = grads[n]
-        self.optimizer.step()
+            if p.grad is not grads[n]:  # the native kernel writes into the same buffers every update
+                p.grad = grads[n]
+        self.optimizer.fused_step()
         return losses.isfinite().cpu().numpy()
 
     def _chunked_losses_and_grads(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -300,10 +338,12 @@ class DQNPopulation:
         self.episode_return = np.zeros(P)
         self.returns: list[list[float]] = [[] for _ in range(P)]
         self.updates = np.zeros(P, dtype=np.int64)
-        self.spike_totals = torch.zeros(P, len(s.hidden), dtype=torch.float64, device=self.device)
+        self.spike_totals = np.zeros((P, len(s.hidden)))  # float64: counts stay exact over a million steps
         self.best: list[tuple[float, int, dict[str, torch.Tensor]] | None] = [None] * P  # (average, episode, state)
         self.results: list[MemberResult | None] = [None] * P
         self.obs = self.env.observations()
+        # the environment step in one native call where it applies (same numbers as the numpy path below)
+        self.native_step = NativeStep(self) if NativeStep.applies(self) else None
         self.total_episodes, self.done_episodes = P * s.episodes, 0
         self.start = time.perf_counter()
         self.step_count = 0  # every working member's environment step count (they step together)
@@ -318,20 +358,13 @@ class DQNPopulation:
         self.step_count += 1
         step = self.step_count
         # act: one batched forward for all working members, epsilon-greedy with each member's own stream
-        x = encode(torch.as_tensor(self.obs[rows], device=dev).unsqueeze(1), s.encoding)
+        obs = self.obs[rows]
+        x = encode(torch.from_numpy(obs).to(dev).unsqueeze(1), s.encoding)
         greedy, counts = work.act(x, "counts" if s.network == "snn" else None)
-        if counts is not None:
-            self.spike_totals[torch.as_tensor(rows, device=dev)] += counts.double()
-        u, v = self.streams.draw(rows)
-        explore = (v * self.env.num_actions).astype(np.int64)
-        actions = np.where(u > self.epsilon[rows], greedy.cpu().numpy(), explore)
-        out = self.env.step(actions, rows)
-        done_flag = out.terminated | out.truncated if s.truncation_as_terminal else out.terminated
-        self.replay.add(torch.from_numpy(self.obs[rows]), torch.from_numpy(actions), torch.from_numpy(out.reward),
-                        torch.from_numpy(out.next_obs), torch.from_numpy(done_flag), members=rows)
-        self.obs[rows] = out.obs
-        self.episode_return[rows] += out.reward
-        self.epsilon[rows] = np.maximum(s.eps_end, self.epsilon[rows] * s.eps_decay)
+        if self.native_step is not None:
+            _, terminated, truncated = self.native_step(rows, greedy, counts)
+        else:
+            terminated, truncated = self._numpy_step(obs, greedy, counts)
 
         leaving: dict[int, str | None] = {}  # position in the working set -> failure reason (None: finished)
         # learn every `learn_every` steps once a member holds more than a batch (the published condition)
@@ -343,7 +376,7 @@ class DQNPopulation:
             if step % s.target_every == 0:
                 work.copy_target()
 
-        ended = np.flatnonzero(out.terminated | out.truncated)
+        ended = np.flatnonzero(terminated | truncated)
         for pos in ended:
             self._end_episode(int(pos), leaving)
         if leaving:
@@ -351,6 +384,24 @@ class DQNPopulation:
                 self._finish(pos, error)
             work.keep(np.array([p for p in range(rows.size) if p not in leaving], dtype=np.int64))
         return bool(ended.size or leaving)
+
+    def _numpy_step(self, obs: np.ndarray, greedy: torch.Tensor, counts: torch.Tensor | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Everything of a step after action selection, in numpy: epsilon-greedy, the environment, the
+        replay and the counters; (terminated, truncated) [M]. `NativeStep` does the same in one call."""
+        s, rows = self.settings, self.work.rows
+        if counts is not None:
+            self.spike_totals[rows] += counts.cpu().numpy()
+        u, v = self.streams.draw(rows)
+        explore = (v * self.env.num_actions).astype(np.int64)
+        actions = np.where(u > self.epsilon[rows], greedy.cpu().numpy(), explore)
+        out = self.env.step(actions, rows)
+        done_flag = out.terminated | out.truncated if s.truncation_as_terminal else out.terminated
+        self.replay.add(obs, actions, out.reward, out.next_obs, done_flag, members=rows)
+        self.obs[rows] = out.obs
+        self.episode_return[rows] += out.reward
+        self.epsilon[rows] = np.maximum(s.eps_end, self.epsilon[rows] * s.eps_decay)
+        return out.terminated, out.truncated
 
     def _end_episode(self, pos: int, leaving: dict[int, str | None]) -> None:
         m = int(self.work.rows[pos])

@@ -31,9 +31,12 @@ from snnsweep.snn import SURROGATE_SCALE, SpikingNetwork, encode
 from snnsweep.snn.neurons import readout_gains
 
 SOURCE = Path(__file__).with_name("native") / "spiking_td.cpp"
+# built into the same library: one build, one notice where it cannot build (snnsweep.agents.native_step)
+STEP_SOURCE = Path(__file__).with_name("native") / "cartpole_step.cpp"
 FLAGS = ("-O3", "-march=native", "-mprefer-vector-width=512", "-shared", "-fPIC", "-std=c++17")
 _F = ctypes.POINTER(ctypes.c_float)
 _FF = ctypes.POINTER(_F)
+_I64 = ctypes.POINTER(ctypes.c_int64)
 
 
 class NativeUnavailable(RuntimeError):
@@ -67,16 +70,17 @@ def built_now() -> bool:
 @functools.cache
 def library() -> ctypes.CDLL:
     """The built kernel (built once per source, flags and CPU; raises NativeUnavailable)."""
-    return build(SOURCE)
+    return build(SOURCE, STEP_SOURCE)
 
 
-def build(path: Path) -> ctypes.CDLL:
-    """The kernel built from the source at `path`, cached by source, flags and CPU (benchmarks build
-    other revisions of it with this; training uses `library()`)."""
+def build(path: Path, *more: Path) -> ctypes.CDLL:
+    """The kernel built from the source at `path` (and `more` sources into the same library), cached
+    by sources, flags and CPU (benchmarks build other revisions of it with this; training uses
+    `library()`)."""
     compiler = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
     if compiler is None:
         raise NativeUnavailable("no C++ compiler found")
-    source = path.read_bytes()
+    source = b"\0".join(p.read_bytes() for p in (path, *more))
     key = hashlib.sha256(source + " ".join((compiler, *FLAGS, _cpu_key())).encode()).hexdigest()[:16]
     target = _cache_dir() / f"spiking_td-{key}.so"
     if not target.exists():
@@ -86,7 +90,8 @@ def build(path: Path) -> ctypes.CDLL:
         os.close(fd)
         try:
             try:
-                done = subprocess.run([compiler, *FLAGS, "-o", tmp, str(path)], capture_output=True, text=True)
+                done = subprocess.run([compiler, *FLAGS, "-o", tmp, str(path), *map(str, more)],
+                                      capture_output=True, text=True)
             except OSError as exc:  # the compiler named is not there or cannot run
                 raise NativeUnavailable(f"the C++ compiler {compiler} cannot run: {exc.strerror or exc}") from None
             if done.returncode != 0:
@@ -99,13 +104,18 @@ def build(path: Path) -> ctypes.CDLL:
             if os.path.exists(tmp):
                 os.unlink(tmp)
     lib = ctypes.CDLL(str(target))
-    _int, _ints, _i64 = ctypes.c_int, ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int64)
+    _int, _ints, _i64 = ctypes.c_int, ctypes.POINTER(ctypes.c_int), _I64
     lib.snn_td_update.restype = ctypes.c_int
     lib.snn_td_update.argtypes = [_int, _int, _int, _ints, _int, _int, _FF, _FF, _FF, _FF, _FF, _F, _F, _F, _i64,
                                   _F, _F, _F, ctypes.c_float, ctypes.c_float, _F, _FF]
     if hasattr(lib, "snn_greedy"):  # an earlier revision's build (a benchmark's) may have the update alone
         lib.snn_greedy.restype = None
         lib.snn_greedy.argtypes = [_int, _int, _ints, _int, _int, _FF, _FF, _FF, _FF, _F, _F, _i64, _F]
+    if hasattr(lib, "cartpole_dqn_step"):  # pointers as plain addresses: numpy arrays' .ctypes.data
+        _p, _d, _i64v = ctypes.c_void_p, ctypes.c_double, ctypes.c_int64
+        lib.cartpole_dqn_step.restype = ctypes.c_int
+        lib.cartpole_dqn_step.argtypes = [_int, _p, _p, _p, _int, _p, _d, _d, _p, _p, _p, _int, _d, _d, _p, _p,
+                                          _p, _i64v, _p, _p, _int, _p, _p, _int, _p, _p]
     return lib
 
 
@@ -184,7 +194,26 @@ class Arguments:
         self.online_ptrs = _ptrs(self.online)
         self.target_ptrs = None if self.target is None else _ptrs(self.target)
         self.membrane_ptrs = [_ptrs(p) for p in self.membranes]
+        self.gains_ptr = _ptr(self.gains)
         self.updates, self.chip = net.sim_time - 1, int(net.timing == "chip")
+        # the kernels' outputs, allocated on first use and overwritten by every call: a working set
+        # calls them at every step, where allocating and casting pointers cost more than the kernel
+        self._greedy_out: tuple[torch.Tensor, torch.Tensor, _I64, _F] | None = None
+        self._update_out: tuple[torch.Tensor, list[torch.Tensor], torch.Tensor, _F, _FF, _F] | None = None
+
+    def greedy_outputs(self) -> tuple[torch.Tensor, torch.Tensor, _I64, _F]:
+        """(actions [M] int64, spikes [M, L], their pointers)."""
+        if self._greedy_out is None:
+            actions, spikes = torch.empty(self.members, dtype=torch.int64), torch.empty(self.members, self.hidden)
+            self._greedy_out = (actions, spikes, ctypes.cast(actions.data_ptr(), _I64), _ptr(spikes))
+        return self._greedy_out
+
+    def update_outputs(self) -> tuple[torch.Tensor, list[torch.Tensor], torch.Tensor, _F, _FF, _F]:
+        """(losses [M], weight gradients like the online weights, member weights [M] of ones, their pointers)."""
+        if self._update_out is None:
+            losses, grads, weight = torch.empty(self.members), [torch.empty_like(w) for w in self.online], torch.ones(self.members)
+            self._update_out = (losses, grads, weight, _ptr(losses), _ptrs(grads), _ptr(weight))
+        return self._update_out
 
 
 def _in_place(t: torch.Tensor) -> torch.Tensor:
@@ -198,14 +227,15 @@ def greedy_actions(net: SpikingNetwork, tensors: dict[str, torch.Tensor], x: tor
                    args: Arguments | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """argmax_a Q [M] for one encoded observation per member [M, 1, obs'], and the hidden spikes per
     member and layer [M, L], as `snnsweep.agents.dqn.greedy_actions` computes them. `args`: this
-    population's `Arguments` (built from `tensors` when not given)."""
+    population's `Arguments` (built from `tensors` when not given); the tensors returned are then its
+    buffers, which the next call overwrites."""
     a = args or Arguments(net, tensors, tensors)
-    obs = _f32(x.reshape(a.members, -1))
-    actions = torch.empty(a.members, dtype=torch.int64)
-    spikes = torch.empty(a.members, a.hidden)
+    obs = x.reshape(a.members, -1)
+    if obs.dtype != torch.float32 or not obs.is_contiguous():
+        obs = _f32(obs)
+    actions, spikes, actions_ptr, spikes_ptr = a.greedy_outputs()
     library().snn_greedy(a.members, a.hidden, a.width, a.updates, a.chip, a.online_ptrs, *a.membrane_ptrs,
-                         _ptr(a.gains), _ptr(obs), ctypes.cast(actions.data_ptr(), ctypes.POINTER(ctypes.c_int64)),
-                         _ptr(spikes))
+                         a.gains_ptr, _ptr(obs), actions_ptr, spikes_ptr)
     return actions, spikes
 
 
@@ -223,20 +253,18 @@ def td_update(
     """(per-member TD losses [M], d(sum of losses)/d weights.l [M, in, out] per layer), as
     `td_losses(...).sum().backward()` computes them; online/target hold the weights by state-dict name.
     `lib`: another build of the kernel (`build`), for benchmarks; by default `library()`. `args`: this
-    population's `Arguments` with its target weights (built from the dicts when not given)."""
+    population's `Arguments` with its target weights (built from the dicts when not given); the losses
+    and gradients returned are then its buffers, which the next call overwrites."""
     a = args or Arguments(net, online, buffers, target)
     x, x_next = _f32(encode(batch["obs"], encoding)), _f32(encode(batch["next_obs"], encoding))
     action = batch["action"].detach().to(torch.int64).contiguous()
     reward, terminated = _f32(batch["reward"]), _f32(batch["terminated"])
     rows = batch["reward"].shape[1]
-    weight = torch.ones(a.members)
-    losses = torch.empty(a.members)
-    grads = [torch.empty_like(w) for w in a.online]
+    losses, grads, _, losses_ptr, grads_ptr, weight_ptr = a.update_outputs()
     status = (lib or library()).snn_td_update(
         a.members, rows, a.hidden, a.width, a.updates, a.chip, a.online_ptrs, a.target_ptrs, *a.membrane_ptrs,
-        _ptr(a.gains), _ptr(x), _ptr(x_next), ctypes.cast(action.data_ptr(), ctypes.POINTER(ctypes.c_int64)),
-        _ptr(reward), _ptr(terminated), _ptr(weight), float(gamma), float(SURROGATE_SCALE), _ptr(losses),
-        _ptrs(grads))
+        a.gains_ptr, _ptr(x), _ptr(x_next), ctypes.cast(action.data_ptr(), _I64),
+        _ptr(reward), _ptr(terminated), weight_ptr, float(gamma), float(SURROGATE_SCALE), losses_ptr, grads_ptr)
     if status != 0:
         raise ValueError("an action index is outside the network's outputs")
     return losses, grads

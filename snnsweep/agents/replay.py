@@ -47,6 +47,7 @@ class PopulationReplay:
         self.width = max(act_dim, 1)
         # columns: obs, next_obs, action (width columns), reward, terminated
         self.data = torch.zeros(P, C, 2 * obs_dim + self.width + 2, device=self.device)
+        self._host = self.data.numpy() if self.device.type == "cpu" else None  # the same memory, for `add`
         self.position = np.zeros(P, dtype=np.int64)
         self.size = np.zeros(P, dtype=np.int64)
         self.rngs = [np.random.default_rng(int(s)) for s in seeds]
@@ -77,24 +78,37 @@ class PopulationReplay:
 
     def add(
         self,
-        obs: torch.Tensor,
-        action: torch.Tensor,
-        reward: torch.Tensor,
-        next_obs: torch.Tensor,
-        terminated: torch.Tensor,
+        obs: torch.Tensor | np.ndarray,
+        action: torch.Tensor | np.ndarray,
+        reward: torch.Tensor | np.ndarray,
+        next_obs: torch.Tensor | np.ndarray,
+        terminated: torch.Tensor | np.ndarray,
         members: np.ndarray | None = None,
     ) -> None:
-        """Store one transition for each member in `members` (all when None); inputs are [len(members), ...]."""
+        """Store one transition for each member in `members` (all when None); inputs are [len(members), ...],
+        numpy arrays or tensors."""
         rows = np.arange(self.num_members) if members is None else np.asarray(members)
         if rows.size == 0:
             return
         pos = self.position[rows]
         n = rows.size
-        f32 = torch.float32
-        self.data[torch.as_tensor(rows, device=self.device), torch.as_tensor(pos, device=self.device)] = torch.cat([
-            obs.to(self.device, f32).reshape(n, -1), next_obs.to(self.device, f32).reshape(n, -1),
-            action.to(self.device, f32).reshape(n, self.width), reward.to(self.device, f32).reshape(n, 1),
-            terminated.to(self.device, f32).reshape(n, 1)], dim=1)
+        fields = (obs, next_obs, action, reward, terminated)
+        widths = (self.obs_dim, self.obs_dim, self.width, 1, 1)
+        if self._host is not None:
+            # on the CPU, one numpy scatter into the tensor's own memory: a tenth of the time of
+            # torch's indexing at one environment step's few rows
+            row = np.empty((n, self.data.shape[-1]), dtype=np.float32)
+            start = 0
+            for field, width in zip(fields, widths, strict=True):
+                value = field.detach().cpu().numpy() if isinstance(field, torch.Tensor) else field
+                row[:, start : start + width] = np.reshape(value, (n, width))
+                start += width
+            self._host[rows, pos] = row
+        else:
+            f32 = torch.float32
+            self.data[torch.as_tensor(rows, device=self.device), torch.as_tensor(pos, device=self.device)] = torch.cat(
+                [torch.as_tensor(f).to(self.device, f32).reshape(n, w) for f, w in zip(fields, widths, strict=True)],
+                dim=1)
         self.position[rows] = (pos + 1) % self.capacity
         self.size[rows] = np.minimum(self.size[rows] + 1, self.capacity)
 

@@ -66,7 +66,8 @@ class BatchedCartPole:
             self.state[r] = self.rngs[r].uniform(low=-RESET_BOUND, high=RESET_BOUND, size=(4,))
         self.elapsed[rows] = 0
 
-    def _reset(self, rows: np.ndarray) -> None:
+    def reset_members(self, rows: np.ndarray) -> None:
+        """Start the next episode of members `rows` (what `step` does where an episode ended)."""
         if self.first_state is None:
             self._draw_initial(rows)
         else:
@@ -83,7 +84,8 @@ class BatchedCartPole:
         actions = np.asarray(actions)
         if actions.shape != rows.shape:
             raise ValueError(f"expected {rows.size} actions, got shape {actions.shape}")
-        x, x_dot, theta, theta_dot = self.state[rows].T
+        state = self.state[rows]  # a copy: updated in place below, then written back
+        x, x_dot, theta, theta_dot = state.T
         force = np.where(actions == 1, FORCE_MAG, -FORCE_MAG)
         costheta = np.cos(theta)
         sintheta = np.sin(theta)
@@ -93,22 +95,28 @@ class BatchedCartPole:
             LENGTH * (4.0 / 3.0 - MASSPOLE * np.square(costheta) / TOTAL_MASS)
         )
         xacc = temp - POLEMASS_LENGTH * thetaacc * costheta / TOTAL_MASS
-        new = np.stack(
-            [x + TAU * x_dot, x_dot + TAU * xacc, theta + TAU * theta_dot, theta_dot + TAU * thetaacc], axis=1
-        )
-        self.state[rows] = new
-        self.elapsed[rows] += 1
-        terminated = (new[:, 0] < -X_THRESHOLD) | (new[:, 0] > X_THRESHOLD) | (
-            new[:, 2] < -THETA_THRESHOLD) | (new[:, 2] > THETA_THRESHOLD)
-        truncated = self.elapsed[rows] >= self.max_steps  # gymnasium's TimeLimit
-        next_obs = new.astype(np.float32)
-        done = rows[terminated | truncated]
+        # the euler step in place, in gymnasium's order (each line reads only values not yet updated);
+        # few numpy calls, since at a step of a few members their number is the cost
+        x += TAU * x_dot
+        x_dot += TAU * xacc
+        theta += TAU * theta_dot
+        theta_dot += TAU * thetaacc
+        self.state[rows] = state
+        elapsed = self.elapsed[rows] + 1
+        self.elapsed[rows] = elapsed
+        # |x| > bound is gymnasium's x < -bound or x > bound (NaN neither)
+        terminated = (np.abs(x) > X_THRESHOLD) | (np.abs(theta) > THETA_THRESHOLD)
+        truncated = elapsed >= self.max_steps  # gymnasium's TimeLimit
+        next_obs = state.astype(np.float32)
+        obs = next_obs.copy()
+        done = np.flatnonzero(terminated | truncated)
         if done.size:
-            self._reset(done)
+            self.reset_members(rows[done])
+            obs[done] = self.state[rows[done]]
         return CartPoleStep(
             next_obs=next_obs,
             reward=np.ones(rows.size, dtype=np.float32),  # +1 every step, the terminating one included
             terminated=terminated,
             truncated=truncated,
-            obs=self.state[rows].astype(np.float32),
+            obs=obs,
         )
