@@ -258,7 +258,7 @@ class WorkingSet:
             if p.grad is not grads[n]:  # the native kernel writes into the same buffers every update
                 p.grad = grads[n]
         self.optimizer.fused_step()
-        return losses.isfinite().cpu().numpy()
+        return np.isfinite(losses.detach().cpu().numpy())
 
     def _chunked_losses_and_grads(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The torch path: per-member losses [M] and gradients by parameter name, chunk by chunk."""
@@ -411,9 +411,12 @@ class DQNPopulation:
         self.done_episodes += 1
         if len(returns) >= METRIC_WINDOW and pos not in leaving:
             # keep the weights of the best full 100-episode window (the published code saves its best average)
-            average = float(np.mean(returns[-METRIC_WINDOW:]))
+            # CartPole's returns are whole numbers: this sum is exact, so it equals np.mean's (6x its cost)
+            average = sum(returns[-METRIC_WINDOW:]) / METRIC_WINDOW
             if self.best[m] is None or average > self.best[m][0]:
-                self.best[m] = (average, len(returns), {k: v.clone() for k, v in self.work.member_state(pos).items()})
+                # the weights copied; the membranes never change while training: their rows as they are
+                state = {k: v.clone() if k in self.work.params else v for k, v in self.work.member_state(pos).items()}
+                self.best[m] = (average, len(returns), state)
         if len(returns) == self.settings.episodes and pos not in leaving:
             leaving[pos] = None
 
