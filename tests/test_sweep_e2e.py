@@ -158,13 +158,17 @@ def test_smoke_grid_on_local_ray_then_inline_is_identical(tmp_path, ray_tmp):
     engine2.dispose()
 
 
-RESUME_SPEC = """
+# long enough that the last two trials (which start when the first two finish) cannot also finish
+# between the first completion the test sees and its signal: about 2 s a trial here (12 episodes
+# took 0.05 s once the step went native, and a run finished all four before the signal arrived)
+RESUME_EPISODES = 600
+RESUME_SPEC = f"""
 [sweep]
 name = "resume-test"
 kind = "grid"
 algorithm = "dqn"
 [agent]
-episodes = 12
+episodes = {RESUME_EPISODES}
 [grid]
 alpha = [0.4, 0.6, 0.8, 1.0]
 beta = "alpha"
@@ -242,7 +246,7 @@ def _interrupt_then_resume(tmp_path: Path, sig: int, resume_executor: str) -> No
     con = sqlite3.connect(db)
     rows = con.execute("SELECT key, status, finished_at, metric, json_array_length(returns) FROM snn_trials").fetchall()
     assert len(rows) == 4 and {r[1] for r in rows} == {"completed"} and len({r[0] for r in rows}) == 4
-    assert all(r[4] == 12 for r in rows)
+    assert all(r[4] == RESUME_EPISODES for r in rows)
     # what was recorded before the interruption was kept, not trained again
     assert {k: f for k, _, f, _, _ in rows if k in done_before} == done_before
     assert con.execute("SELECT status, driver_pid FROM snn_sweeps").fetchone() == ("completed", None)
