@@ -336,7 +336,9 @@ def test_smoke_grid_through_address_trains_on_both_nodes_and_lands_every_result(
     assert set(node_of.values()) == {HEAD_IP, WORKER_IP}, {r["host"] for r in rows}
 
 
-ELASTIC_SPEC = _grid_spec("elastic", [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], episodes=60)  # 8 one-trial populations, seconds each
+# 8 one-trial populations of a second or more each, so the head cannot train all of them before the
+# late node joins (at 60 episodes a trial took 0.2 s with the native step: 1 run in 10 did)
+ELASTIC_SPEC = _grid_spec("elastic", [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], episodes=400)
 
 
 @pytest.mark.slow
