@@ -42,6 +42,7 @@ pytestmark = pytest.mark.timeout(300)  # a hung subprocess fails its test instea
 SMOKE = "cartpole-grid-smoke"
 LIFE = "life"
 LIFE_TRIALS = 6
+LIFE_EPISODES = 200
 
 
 def _grid_spec(name: str, alpha: list[float], *, episodes: int, threshold: tuple = (0.5,), encoding: str = "one-neuron",
@@ -67,7 +68,10 @@ population_size = {population_size}
 """
 
 
-LIFE_SPEC = _grid_spec(LIFE, [0.5, 0.6, 0.7, 0.8, 0.9, 1.0], episodes=10)
+# at LIFE_EPISODES a trial trains for about a second, longer than a seeded kill's delay (up to 0.4 s),
+# so the kills leave trials for the full-disk and resume tests (at 10 episodes a trial took 0.1 s and
+# one seeded kill saw four results)
+LIFE_SPEC = _grid_spec(LIFE, [0.5, 0.6, 0.7, 0.8, 0.9, 1.0], episodes=LIFE_EPISODES)
 # one member of the smoke preset, alone: the same DQN settings (CartPole-v0, 12 episodes)
 ONE_OF_SMOKE = _grid_spec("one-of-smoke", [1.0], episodes=12, encoding="two-neuron")
 # a learning rate so large that Adam's second step overflows the loss of every member whose hidden
@@ -347,7 +351,7 @@ def test_readers_and_a_second_driver_while_the_sweep_resumes_to_the_end(life, tm
     assert len(kept) == LIFE_TRIALS
     con = sqlite3.connect(db)
     assert con.execute("SELECT status, driver_pid FROM snn_sweeps WHERE name = ?", (LIFE,)).fetchone() == ("completed", None)
-    assert all(json.loads(r) and len(json.loads(r)) == 10 for (r,) in con.execute("SELECT returns FROM snn_trials"))
+    assert all(json.loads(r) and len(json.loads(r)) == LIFE_EPISODES for (r,) in con.execute("SELECT returns FROM snn_trials"))
     con.close()
 
 
