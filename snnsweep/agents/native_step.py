@@ -44,7 +44,7 @@ class NativeStep:
         )
         self.env_args = (_address(env.state, np.float64), _address(env.elapsed, np.int64), int(env.max_steps),
                          float(X_THRESHOLD), float(THETA_THRESHOLD), _address(pop.obs, np.float32),
-                         _address(pop.episode_return, np.float64), _address(replay._host, np.float32),
+                         _address(pop.episode_return, np.float64), _address(replay.host_rows, np.float32),
                          int(replay.capacity), _address(replay.position, np.int64), _address(replay.size, np.int64),
                          int(s.truncation_as_terminal))
         self.totals = _address(pop.spike_totals, np.float64)
@@ -55,7 +55,7 @@ class NativeStep:
         """CPU replay of CartPole rows and the library built here (else the numpy path, silently: the
         native update's notice already says why)."""
         replay = pop.replay
-        return (pop.settings.native_update and isinstance(pop.env, BatchedCartPole) and replay._host is not None
+        return (pop.settings.native_update and isinstance(pop.env, BatchedCartPole) and replay.host_rows is not None
                 and replay.data.shape[-1] == REPLAY_COLUMNS and native_update.unavailable_reason() is None)
 
     def __call__(self, rows: np.ndarray, greedy: torch.Tensor, spikes: torch.Tensor | None

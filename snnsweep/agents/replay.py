@@ -54,6 +54,12 @@ class PopulationReplay:
         self._draws: np.ndarray | None = None  # [P, BLOCK * batch] uniform draws in [0, 1)
         self._drawn = np.zeros(P, dtype=np.int64)  # draws consumed from each member's block
 
+    @property
+    def host_rows(self) -> np.ndarray | None:
+        """The buffer as a numpy array [P, C, columns] sharing the tensor's memory, None off the CPU: for
+        native code that writes transitions in place (columns: obs, next_obs, action, reward, terminated)."""
+        return self._host
+
     # the stored fields as views [P, C, ...] (for inspection; writes go through `add`)
     @property
     def obs(self) -> torch.Tensor:
