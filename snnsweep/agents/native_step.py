@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from snnsweep.agents import native_update
-from snnsweep.envs.cartpole import THETA_THRESHOLD, X_THRESHOLD, BatchedCartPole
+from snnsweep.envs.cartpole import PHYSICS, BatchedCartPole
 
 if TYPE_CHECKING:
     from snnsweep.agents.dqn import DQNPopulation
@@ -43,7 +43,7 @@ class NativeStep:
             _address(pop.epsilon, np.float64), float(s.eps_end), float(s.eps_decay),
         )
         self.env_args = (_address(env.state, np.float64), _address(env.elapsed, np.int64), int(env.max_steps),
-                         float(X_THRESHOLD), float(THETA_THRESHOLD), _address(pop.obs, np.float32),
+                         _address(PHYSICS, np.float64), _address(pop.obs, np.float32),
                          _address(pop.episode_return, np.float64), _address(replay.host_rows, np.float32),
                          int(replay.capacity), _address(replay.position, np.int64), _address(replay.size, np.int64),
                          int(s.truncation_as_terminal))

@@ -114,7 +114,7 @@ def build(path: Path, *more: Path) -> ctypes.CDLL:
     if hasattr(lib, "cartpole_dqn_step"):  # pointers as plain addresses: numpy arrays' .ctypes.data
         _p, _d, _i64v = ctypes.c_void_p, ctypes.c_double, ctypes.c_int64
         lib.cartpole_dqn_step.restype = ctypes.c_int
-        lib.cartpole_dqn_step.argtypes = [_int, _p, _p, _p, _int, _p, _d, _d, _p, _p, _p, _int, _d, _d, _p, _p,
+        lib.cartpole_dqn_step.argtypes = [_int, _p, _p, _p, _int, _p, _d, _d, _p, _p, _p, _int, _p, _p, _p,
                                           _p, _i64v, _p, _p, _int, _p, _p, _int, _p, _p]
     return lib
 

@@ -28,6 +28,11 @@ TAU = 0.02  # seconds between state updates
 THETA_THRESHOLD = 12 * 2 * math.pi / 360
 X_THRESHOLD = 2.4
 RESET_BOUND = 0.05
+# the constants in the order the native step (snnsweep/agents/native/cartpole_step.cpp) reads them,
+# so the dynamics are written down once
+PHYSICS = np.array([GRAVITY, MASSPOLE, TOTAL_MASS, LENGTH, POLEMASS_LENGTH, FORCE_MAG, TAU, X_THRESHOLD,
+                    THETA_THRESHOLD], dtype=np.float64)
+PHYSICS.setflags(write=False)
 
 
 @dataclass

@@ -17,21 +17,14 @@
 #pragma clang fp contract(off)  // clang ignores GCC's optimize attribute below
 #endif
 
-namespace {
-
-// gymnasium's CartPoleEnv constants (snnsweep.envs.cartpole): the polemass_length and total_mass
-// products are formed as Python forms them (masspole * length, masspole + masscart)
-constexpr double kGravity = 9.8, kMassCart = 1.0, kMassPole = 0.1, kLength = 0.5, kForceMag = 10.0, kTau = 0.02;
-constexpr double kTotalMass = kMassPole + kMassCart, kPoleMassLength = kMassPole * kLength;
-
-}  // namespace
-
 extern "C" {
 
 // For the M working members rows[r] (indices into the population's arrays):
 //   uv [P, block, 2] exploration draws, uv_pos [P] the next unread draw of each member (the caller
 //   refills a member's block before it runs out); epsilon [P]; greedy [M] the network's actions;
-//   state [P, 4] float64 and elapsed [P] the CartPoles; obs [P, 4] the observations acted on,
+//   state [P, 4] float64 and elapsed [P] the CartPoles, physics [9] their constants (gravity,
+//   masspole, total mass, length, polemass_length, force, tau, x and theta thresholds, as
+//   snnsweep.envs.cartpole.PHYSICS gives them); obs [P, 4] the observations acted on,
 //   overwritten with the next ones (a member whose episode ended gets its reset state from the
 //   caller); episode_return [P]; replay [P, capacity, 11] rows (obs, next obs, action, reward,
 //   done), position / size [P]; spikes [M, L] and spike_totals [P, L] (L = 0: none).
@@ -39,10 +32,13 @@ extern "C" {
 __attribute__((optimize("fp-contract=off")))
 int cartpole_dqn_step(int M, const int64_t* rows, const double* uv, int64_t* uv_pos, int block, double* epsilon,
                       double eps_end, double eps_decay, const int64_t* greedy, double* state, int64_t* elapsed,
-                      int max_steps, double x_threshold, double theta_threshold, float* obs, double* episode_return,
+                      int max_steps, const double* physics, float* obs, double* episode_return,
                       float* replay, int64_t capacity, int64_t* position, int64_t* size, int truncation_as_terminal,
                       const float* spikes, double* spike_totals, int layers, int64_t* action, uint8_t* ended) {
   constexpr int kColumns = 11;
+  const double gravity = physics[0], masspole = physics[1], total_mass = physics[2], length = physics[3],
+               polemass_length = physics[4], force_mag = physics[5], tau = physics[6],
+               x_threshold = physics[7], theta_threshold = physics[8];
   int count = 0;
   for (int r = 0; r < M; ++r) {
     const int64_t m = rows[r];
@@ -56,16 +52,16 @@ int cartpole_dqn_step(int M, const int64_t* rows, const double* uv, int64_t* uv_
 
     double* s = state + m * 4;
     const double x = s[0], x_dot = s[1], theta = s[2], theta_dot = s[3];
-    const double force = a == 1 ? kForceMag : -kForceMag;
+    const double force = a == 1 ? force_mag : -force_mag;
     const double costheta = std::cos(theta), sintheta = std::sin(theta);
-    const double temp = (force + kPoleMassLength * (theta_dot * theta_dot) * sintheta) / kTotalMass;
-    const double thetaacc = (kGravity * sintheta - costheta * temp) /
-                            (kLength * (4.0 / 3.0 - kMassPole * (costheta * costheta) / kTotalMass));
-    const double xacc = temp - kPoleMassLength * thetaacc * costheta / kTotalMass;
-    s[0] = x + kTau * x_dot;
-    s[1] = x_dot + kTau * xacc;
-    s[2] = theta + kTau * theta_dot;
-    s[3] = theta_dot + kTau * thetaacc;
+    const double temp = (force + polemass_length * (theta_dot * theta_dot) * sintheta) / total_mass;
+    const double thetaacc = (gravity * sintheta - costheta * temp) /
+                            (length * (4.0 / 3.0 - masspole * (costheta * costheta) / total_mass));
+    const double xacc = temp - polemass_length * thetaacc * costheta / total_mass;
+    s[0] = x + tau * x_dot;
+    s[1] = x_dot + tau * xacc;
+    s[2] = theta + tau * theta_dot;
+    s[3] = theta_dot + tau * thetaacc;
     const int64_t steps = ++elapsed[m];
     const bool terminated = std::fabs(s[0]) > x_threshold || std::fabs(s[2]) > theta_threshold;
     const bool truncated = steps >= max_steps;
