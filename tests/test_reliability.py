@@ -603,7 +603,7 @@ def test_serve_binds_loopback_by_default(reference, tmp_path):
     render_sweep(str(reference["db"]), SMOKE, tmp_path / "dash")
     proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "serve", "--out", str(tmp_path / "dash"), "--port", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, preexec_fn=default_sigint)
     try:
         line = proc.stdout.readline()
         port = int(re.search(r"at http://127\.0\.0\.1:(\d+)/", line).group(1))
