@@ -8,9 +8,19 @@ functions of the trials frame of `snnsweep.results.load_trials`: grid.py (Sectio
 (Section 4), study.py, optuna_figs.py, emulator.py; the numbers behind the tables live in stats.py;
 text.py prints `snnsweep results`.
 """
-from snnsweep.dashboards.images import write_figure
+import importlib
+
+# serve.py needs only the standard library: imported here, so `snnsweep serve` starts without
+# pandas, pyarrow, plotly or SQLAlchemy (and without their thread pools in a long-lived server)
 from snnsweep.dashboards.serve import serve
-from snnsweep.dashboards.site import render_index, render_sweep
-from snnsweep.dashboards.study import render_study
+
+_LAZY = {"render_index": "site", "render_sweep": "site", "render_study": "study", "write_figure": "images"}
+
+
+def __getattr__(name: str):  # noqa: ANN202  (PEP 562: the renderers are imported on first use)
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"snnsweep.dashboards.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = ["render_index", "render_study", "render_sweep", "serve", "write_figure"]
