@@ -122,7 +122,9 @@ def test_a_driver_sigkilled_mid_sweep_on_postgresql_resumes_without_loss(server,
 
     url = server.fresh_url()
     spec = tmp_path / "kill.toml"
-    spec.write_text(_grid_spec("kill-pg", [0.4, 0.6, 0.8, 1.0], episodes=40))
+    # 200 episodes: about a second a trial, so the kill (within a 0.2 s poll of the first result) lands
+    # before the other three finish (at 40 a trial took ~0.3 s with the native step)
+    spec.write_text(_grid_spec("kill-pg", [0.4, 0.6, 0.8, 1.0], episodes=200))
     common = ["--db", url, "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "dash")]
     proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "grid", str(spec), "--workers", "2", *common],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
