@@ -35,7 +35,7 @@ from snnsweep.results import connect, load_trials, run_query
 from snnsweep.results.store import FAULT_PAUSE_ENV
 from snnsweep.spec import find_spec, load_spec, parse_spec
 from snnsweep.sweep.driver import run_sweep
-from test_sweep_e2e import _alive, _children, _cli, _statuses, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
+from test_sweep_e2e import _alive, _children, _cli, _statuses, default_sigint, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
 
 pytestmark = pytest.mark.timeout(300)  # a hung subprocess fails its test instead of the whole run
 
@@ -116,12 +116,6 @@ def _run_cli_main(argv: list[str], capsys) -> tuple[int, str]:  # noqa: ANN001
         sys.argv = old
         signal.signal(signal.SIGINT, handler)  # main() ignores Ctrl-C once its command ended: not pytest's
     return code, capsys.readouterr().err
-
-
-def default_sigint() -> None:
-    """preexec_fn: the child starts with SIGINT's default action. A shell runs a background job (`pytest &`,
-    a CI step) with SIGINT ignored, the child would inherit that, and a Python child then ignores Ctrl-C."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _one_error_line(stderr: str) -> str:

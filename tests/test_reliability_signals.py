@@ -22,8 +22,7 @@ from pathlib import Path
 import pytest
 
 from reliability_data import BIG, big_grid_db
-from test_reliability import default_sigint
-from test_sweep_e2e import _alive, _children, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
+from test_sweep_e2e import _alive, _children, default_sigint, ray_tmp  # noqa: F401  (ray_tmp is a fixture)
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -198,15 +198,19 @@ def _statuses(db: Path) -> dict[str, int]:
         con.close()
 
 
+def default_sigint() -> None:
+    """preexec_fn: the child starts with SIGINT's default action. A shell runs a background job (`pytest &`,
+    a CI step) with SIGINT ignored, the child would inherit that, and a Python child then ignores Ctrl-C."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt_then_resume(tmp_path: Path, sig: int, resume_executor: str) -> None:
     spec = tmp_path / "resume-test.toml"
     spec.write_text(RESUME_SPEC)
     db = tmp_path / "r.db"
-    # the driver starts with SIGINT's default action: a background job (`pytest &`, a CI step) runs with
-    # SIGINT ignored, and a Python child inheriting that would ignore the test's Ctrl-C
+    # the driver starts with SIGINT's default action (default_sigint says why)
     proc = subprocess.Popen(_cli(tmp_path, "grid", str(spec), "--workers", "2"), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path, preexec_fn=default_sigint)
     try:
         deadline = time.monotonic() + 150
         while _statuses(db).get("completed", 0) < 1:
