@@ -86,7 +86,7 @@ def _train_td3_command(env: str):
     ) -> None:
         from pathlib import Path
 
-        from snnsweep.agents.td3_run import run_training
+        from snnsweep.agents.td3.run import run_training
 
         run_training(env, variants, seeds, steps, timing, sim_time, alpha, beta, threshold, replay_size,
                      eval_every, bf16, Path(out) if out else None, command=f"train {env}",

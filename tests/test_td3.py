@@ -302,7 +302,7 @@ def snnsweep_cli(*args, cwd):
 def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
     r = snnsweep_cli("train", "hopper", "--variants", "ann,lstm", "--out", str(tmp_path / "run"), cwd=tmp_path)
     assert r.returncode == 2 and "unknown variant" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    from snnsweep.agents.td3_run import run_training
+    from snnsweep.agents.td3.run import run_training
 
     common = dict(env="hopper", variants="ann,snn-uniform", seeds=5, steps=1000, timing="reference", sim_time=5,
                   alpha=None, beta=None, threshold=None, replay_size=1000, eval_every=0, bf16=False,
