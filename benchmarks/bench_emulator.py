@@ -6,8 +6,8 @@ weighted observation (13-bit mantissa + exponent) plus the integer engine in chi
 `SpikingNetwork.forward` (P = 1, fp32) in chip timing, no grad. Both on the same CPU, same batch,
 with one torch thread (what `score_checkpoint` uses) and, for the float model, also with the
 default thread count; the engine also with `compile=True` (torch.compile fuses each LIF update;
-the first call compiles, outside the timed blocks). The median of several repeats is reported, because the dev box's 2 cores
-are shared with other jobs.
+the first call compiles, outside the timed blocks). The median of several repeats is reported, because a shared machine's
+rates vary from block to block.
 
     .venv/bin/python benchmarks/bench_emulator.py [--quick] [--device cuda]
 

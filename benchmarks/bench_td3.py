@@ -31,7 +31,7 @@ from compare_bf16 import paired
 
 from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings, train_population
 
-PUBLISHED_SNN_STEPS_PER_S = 77.0  # the published code, spiking actor, Hopper-v5, on this machine (issue 4)
+PUBLISHED_SNN_STEPS_PER_S = 77.0  # the published code, spiking actor, Hopper-v5, measured on a 2-core Intel Xeon VM (AMX)
 
 
 def steps_per_second(members, steps: int, warmup: int, dtype: str, device: str, compile_: bool = False,

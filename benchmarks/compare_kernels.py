@@ -1,4 +1,4 @@
-"""The native DQN update of this tree against an earlier revision's, alternating in one process.
+"""The native DQN update of the working copy against an earlier revision's, alternating in one process.
 
 Both kernels are built from source (`snnsweep.agents.native_update.build`: the earlier one from
 `git show REV:snnsweep/agents/native/spiking_td.cpp`) and run on bench_bptt.py's problem (P members,
@@ -43,7 +43,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         old_path = Path(tmp) / "spiking_td.cpp"
         old_path.write_text(old_source)
-        kernels = {args.against: native_update.build(old_path), "this tree": native_update.build(REPO / KERNEL)}
+        kernels = {args.against: native_update.build(old_path), "working copy": native_update.build(REPO / KERNEL)}
     rows = []
     for T in [int(t) for t in args.times.split(",")]:
         torch.manual_seed(T)  # the same problem in every run
@@ -62,13 +62,13 @@ def main() -> None:
         # against float64 autograd.
         deviation = max(((a - b).abs().max() / b.abs().max()).item() for a, b in zip([l1, *g1], [l0, *g0]))
         assert deviation < 5e-2, f"T = {T}: the kernels disagree by {deviation:.2g} of the largest value"
-        old, new = times[args.against], times["this tree"]
+        old, new = times[args.against], times["working copy"]
         ratios = [o / n for o, n in zip(old, new)]
         row = {"sim_time": T, "members": args.members, "old_ms": [1e3 * x for x in old], "new_ms": [1e3 * x for x in new],
                "median_ratio": statistics.median(ratios), "max_relative_deviation": deviation}
         rows.append(row)
-        print(f"T = {T:2d}: {args.against} median {1e3 * statistics.median(old):6.1f} ms, this tree "
-              f"{1e3 * statistics.median(new):6.1f} ms; per round {args.against} / this tree: median "
+        print(f"T = {T:2d}: {args.against} median {1e3 * statistics.median(old):6.1f} ms, working copy "
+              f"{1e3 * statistics.median(new):6.1f} ms; per round {args.against} / working copy: median "
               f"{row['median_ratio']:.2f}, range {min(ratios):.2f}-{max(ratios):.2f}; results agree to {deviation:.1e}")
     load = os.getloadavg()
     print(f"load average at the end: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")

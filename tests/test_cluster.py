@@ -1,4 +1,4 @@
-"""A real two-node Ray cluster on loopback runs a `smoke` grid through `--address` (issue 9).
+"""A real two-node Ray cluster on loopback runs a `smoke` grid through `--address`.
 
 Two `ray start` nodes on this machine, each with its own CPUs, memory, object store and temp dir,
 token authentication on, all traffic on loopback:

@@ -147,7 +147,7 @@ def test_grid_overview_reports_wall_busy_time_and_throughput_not_a_per_trial_sum
     assert use.runs == len(runs) and use.busy_s == pytest.approx(sum(r.w for r in runs))
     total = sql(db, "SELECT SUM(wall_time_s) AS w FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id "
                     "WHERE s.name = :n", n=data.GRID)[0].w
-    assert use.busy_s < total / 5  # a member's time is no longer counted once per member
+    assert use.busy_s < total / 5  # a population's time is counted once, not once per member
 
 
 def _cells(tr) -> set[tuple[float, float]]:

@@ -1,4 +1,4 @@
-"""Fault injection (issue 8): crashes, kills, full disks, concurrent readers and bad input never cost results.
+"""Fault injection: crashes, kills, full disks, concurrent readers and bad input never cost results.
 
 Real parts only: the real CLI in subprocesses, real SQLite files, real Ray, real training (the smoke
 preset and tiny budgets). What other test files already prove is not repeated here; docs/RELIABILITY.md

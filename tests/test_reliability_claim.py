@@ -1,4 +1,4 @@
-"""One driver per sweep (issue 14, case 1): drivers that race for the same sweep on a fresh database.
+"""One driver per sweep: drivers that race for the same sweep on a fresh database.
 
 The race is run where it is decided, many times: 8 processes x 20 rounds, each round a fresh database
 (SQLite file, or a new database on a throwaway PostgreSQL server on loopback), released together by a

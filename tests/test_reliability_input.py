@@ -1,4 +1,4 @@
-"""Bad input, round two (issue 14, cases 2 and 4): every error path is one line on stderr, exit 2, and
+"""Bad input: every error path is one line on stderr, exit 2, and
 nothing is written; a cluster address that answers nothing fails within seconds.
 
 All through the console entry point (`snnsweep.cli.main`) in this process, on loopback only.

@@ -1,11 +1,10 @@
-"""Ctrl-C at the moments that were not handled (issue 14, case 6).
+"""Ctrl-C at the two moments that need care of their own.
 
 - After a command has done its work, while Python exits: the interpreter puts SIGINT back to its
-  default action before it finishes, so a Ctrl-C there killed the process (exit -2, nothing on
-  stderr). This is what made `test_sigint_while_report_renders_leaves_a_whole_page_and_can_be_rerun`
-  fail now and then: its SIGINT came 0.84 s after the database was opened, when `report` had
-  finished rendering and was exiting.
-- A double Ctrl-C while the embedded Ray starts: Ray agents outlived the driver for 60-90 s.
+  default action before it finishes, so an unguarded Ctrl-C there kills the process (exit -2,
+  nothing on stderr), e.g. a SIGINT 0.84 s after `report` opened the database, when it has
+  finished rendering and is exiting.
+- A double Ctrl-C while the embedded Ray starts: unguarded, Ray agents outlive the driver for 60-90 s.
 
 Real CLI in subprocesses, real Ray (loopback), real SQLite.
 """
