@@ -25,8 +25,10 @@ per member at 1,000 episodes (from the reproduction's exports) over the P = 121 
 between the measured times), times its tail inflation (the plane's members leave as they finish;
 below a working set of `member_chunk` members the per-member cost rises towards the measured
 P = 1 cost), plus compile and emulator time; 16 populations longest first on the cores. Beside it,
-a floor no implementation of this update can beat on this machine: the grid's matmul work alone
-(every member's updates, one per 4 env-steps, at `update_flops`) at the bmm peak measured here.
+the floor of any implementation that does the update's dense products: the grid's matmul work alone
+(every member's updates, one per 4 env-steps, at `update_flops`) at the bmm peak measured here. The
+native update does not do them (a product with binary spikes is a sum of the weight rows of the
+neurons that fired), so it can run below that floor.
 
     .venv/bin/python benchmarks/bench_dqn.py                      # the full grid
     .venv/bin/python benchmarks/bench_dqn.py --sizes 1,121 --times 3 --variants fp32-eager,fp32-compile
@@ -179,7 +181,7 @@ def project(rows: list[Row], solo_rates: dict[tuple[str, int], float], variant: 
             train = PAPER_MEMBERS * steps[(t, e)] * float(np.interp(t, times, member_step_s)) * inflation[(t, e)]
             pops[f"T{t}-{e}"] = train + compile_s + (emulator or {}).get((t, e), 0.0)
     wall = longest_first(list(pops.values()), workers)
-    # a floor no design of this update can beat: its matmul work alone, at the bmm peak measured at its shapes
+    # the floor of a design that does the dense products: their work alone, at the bmm peak measured at its shapes
     peak = full[times[0]].peak_gflops * 1e9
     floor = longest_first([PAPER_MEMBERS * steps[(t, e)] / DQNSettings.learn_every * update_flops(t) / peak
                            for t in TIMES for e in ENCODINGS], workers)
