@@ -14,8 +14,8 @@ from snnsweep.errors import UserError
 
 NETWORKS = ("snn", "ann")
 MATMUL_DTYPE_NAMES = ("float32", "bfloat16")  # the agents map them to torch dtypes (MATMUL_DTYPES)
-# members per compiled update call: a chunk's LIF state stays near the 2 MB L2 (1.4-1.5x at T = 10
-# against the whole population in one call; docs/BENCHMARKS.md), and every call has the same shape,
+# members per compiled update call: a chunk's LIF state stays near the 2 MB L2 (at T = 10 on a 2-core
+# Xeon: 1.55x the update, 1.35x the training loop, against the whole population in one call), and every call has the same shape,
 # so members leaving never recompile
 MEMBER_CHUNK = 16
 
