@@ -1,7 +1,9 @@
 """The native DQN update of this tree against an earlier revision's, alternating in one process.
 
-Both kernels are built from source (`snnsweep.agents.native_update.build`: the earlier one from
-`git show REV:snnsweep/agents/native/spiking_td.cpp`) and run on bench_bptt.py's problem (P members,
+Both kernels are built from source (`snnsweep.native.build.load` with explicit sources: the earlier
+one from `git show REV:<path>`, at snnsweep/native/spiking_td.cpp or, before it moved,
+snnsweep/agents/native/spiking_td.cpp), bound to this tree's declaration of `snn_td_update`
+(`snnsweep.native.boundary`: a revision whose signature differs cannot be compared), and run on bench_bptt.py's problem (P members,
 batch 128, random weights, grid-like membranes), alternately, so both see the same machine state;
 CPU time of this process, one thread. It checks that both give the same losses and gradients
 (to a few parts in a thousand, see below) and prints each one's median and the ratio per round.
@@ -24,9 +26,31 @@ import torch
 from bench_bptt import problem
 
 from snnsweep.agents import native_update
+from snnsweep.native import boundary, build
 
 REPO = Path(__file__).resolve().parent.parent
-KERNEL = "snnsweep/agents/native/spiking_td.cpp"
+KERNEL = "snnsweep/native/spiking_td.cpp"
+OLD_KERNEL = "snnsweep/agents/native/spiking_td.cpp"  # where it lived in earlier revisions
+
+
+def kernel_at(revision: str) -> str:
+    for path in (KERNEL, OLD_KERNEL):
+        shown = subprocess.run(["git", "show", f"{revision}:{path}"], cwd=REPO, capture_output=True, text=True)
+        if shown.returncode == 0:
+            return shown.stdout
+    raise SystemExit(f"{revision} has neither {KERNEL} nor {OLD_KERNEL}")
+
+
+def update_kernel(source: Path, name: str) -> boundary.Library:
+    """The TD update alone, built from `source` into the private cache under its own name."""
+    return boundary.Library(build.load([source], name=name), entries=["snn_td_update"])
+
+
+def td_update(kernel: boundary.Library, *problem_args) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """native_update.td_update through `kernel` (its own arguments: the outputs are not shared)."""
+    kwargs = native_update.td_update_arguments(*problem_args)
+    assert kernel.snn_td_update(**kwargs) == 0
+    return kwargs["losses"], kwargs["grad"].arrays
 
 
 def main() -> None:
@@ -38,12 +62,12 @@ def main() -> None:
     ap.add_argument("--json", help="also write the measurements to this file")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    old_source = subprocess.run(["git", "show", f"{args.against}:{KERNEL}"], cwd=REPO, capture_output=True,
-                                text=True, check=True).stdout
+    old_source = kernel_at(args.against)
     with tempfile.TemporaryDirectory() as tmp:
         old_path = Path(tmp) / "spiking_td.cpp"
         old_path.write_text(old_source)
-        kernels = {args.against: native_update.build(old_path), "this tree": native_update.build(REPO / KERNEL)}
+        kernels = {args.against: update_kernel(old_path, "compare-td-update"),
+                   "this tree": update_kernel(REPO / KERNEL, "compare-td-update")}
     rows = []
     for T in [int(t) for t in args.times.split(",")]:
         torch.manual_seed(T)  # the same problem in every run
@@ -53,7 +77,7 @@ def main() -> None:
         for _ in range(args.rounds):
             for name, lib in kernels.items():
                 t = time.process_time()
-                results[name] = native_update.td_update(net, params, target, buffers, batch, 0.99, encoding, lib=lib)
+                results[name] = td_update(lib, net, params, target, buffers, batch, 0.99, encoding)
                 times[name].append(time.process_time() - t)
         (l0, g0), (l1, g1) = results.values()
         # the kernels sum in different orders, so a margin within rounding of the threshold can

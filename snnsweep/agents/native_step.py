@@ -1,4 +1,4 @@
-"""One environment step of a CartPole DQN population in native code (`native/cartpole_step.cpp`).
+"""One environment step of a CartPole DQN population in native code (`snnsweep/native/cartpole_step.cpp`).
 
 At a step of a few members, the Python of epsilon-greedy, the batched CartPole, the replay write
 and the counters costs ten times the network's forward: some eighty numpy calls of a microsecond
@@ -17,18 +17,10 @@ import numpy as np
 import torch
 
 from snnsweep.agents import native_update
-from snnsweep.envs.cartpole import PHYSICS, BatchedCartPole
+from snnsweep.envs.cartpole import PHYSICS, REWARD, BatchedCartPole
 
 if TYPE_CHECKING:
     from snnsweep.agents.dqn import DQNPopulation
-
-REPLAY_COLUMNS = 11  # obs (4), next obs (4), action, reward, done: PopulationReplay's row for CartPole
-
-
-def _address(a: np.ndarray, dtype: type) -> int:
-    if a.dtype != dtype or not a.flags.c_contiguous:
-        raise ValueError(f"the native step needs contiguous {np.dtype(dtype).name} arrays, got {a.dtype}")
-    return a.ctypes.data
 
 
 class NativeStep:
@@ -38,25 +30,29 @@ class NativeStep:
         s, env, replay, streams = pop.settings, pop.env, pop.replay, pop.streams
         self.lib = native_update.library()
         self.layers = pop.spike_totals.shape[1] if s.network == "snn" else 0
-        self.fixed = (
-            _address(streams.block, np.float64), _address(streams.pos, np.int64), streams.BLOCK,
-            _address(pop.epsilon, np.float64), float(s.eps_end), float(s.eps_decay),
+        # everything but the working members, their actions and the outputs: the population's own
+        # arrays, which never move while it trains (the boundary checks them at every call)
+        self.fixed = dict(
+            P=len(pop.members), uv=streams.block, uv_pos=streams.pos, block=streams.BLOCK, epsilon=pop.epsilon,
+            eps_end=float(s.eps_end), eps_decay=float(s.eps_decay), actions=int(env.num_actions),
+            state=env.state, elapsed=env.elapsed, max_steps=int(env.max_steps), physics=PHYSICS,
+            reward=float(np.float32(REWARD)),  # the float32 reward the numpy path adds
+            obs=pop.obs, episode_return=pop.episode_return, replay=replay.host_rows,
+            capacity=int(replay.capacity), columns=int(replay.host_rows.shape[-1]),
+            position=replay.position, size=replay.size, truncation_as_terminal=int(s.truncation_as_terminal),
+            spike_totals=pop.spike_totals if self.layers else np.zeros((len(pop.members), 0)), layers=self.layers,
         )
-        self.env_args = (_address(env.state, np.float64), _address(env.elapsed, np.int64), int(env.max_steps),
-                         _address(PHYSICS, np.float64), _address(pop.obs, np.float32),
-                         _address(pop.episode_return, np.float64), _address(replay.host_rows, np.float32),
-                         int(replay.capacity), _address(replay.position, np.int64), _address(replay.size, np.int64),
-                         int(s.truncation_as_terminal))
-        self.totals = _address(pop.spike_totals, np.float64)
         self.env, self.obs, self.streams = env, pop.obs, streams
 
     @staticmethod
     def applies(pop: DQNPopulation) -> bool:
-        """CPU replay of CartPole rows and the library built here (else the numpy path, silently: the
-        native update's notice already says why)."""
+        """CPU replay of CartPole rows (observation, next observation, one action column, reward, done)
+        and the library built here (else the numpy path, silently: the native update's notice already
+        says why)."""
         replay = pop.replay
         return (pop.settings.native_update and isinstance(pop.env, BatchedCartPole) and replay.host_rows is not None
-                and replay.data.shape[-1] == REPLAY_COLUMNS and native_update.unavailable_reason() is None)
+                and replay.obs_dim == BatchedCartPole.observation_size and replay.width == 1
+                and native_update.unavailable_reason() is None)
 
     def __call__(self, rows: np.ndarray, greedy: torch.Tensor, spikes: torch.Tensor | None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -70,9 +66,10 @@ class NativeStep:
         if self.layers:
             spikes = spikes.detach().cpu().to(torch.float32).contiguous()
         action, ended = np.empty(M, dtype=np.int64), np.empty(M, dtype=np.uint8)
-        count = self.lib.cartpole_dqn_step(
-            M, rows.ctypes.data, *self.fixed, greedy.data_ptr(), *self.env_args,
-            spikes.data_ptr() if self.layers else None, self.totals, self.layers, action.ctypes.data, ended.ctypes.data)
+        count = self.lib.cartpole_dqn_step(**self.fixed, M=M, rows=rows, greedy=greedy,
+                                           spikes=spikes if self.layers else None, action=action, ended=ended)
+        if count < 0:
+            raise ValueError("the native step was given a member outside the population or one with no draw left")
         terminated, truncated = (ended & 1).astype(bool), (ended & 2).astype(bool)
         if count:  # the next episode's start, drawn from the member's own generator as BatchedCartPole.step does
             done = rows[ended != 0]

@@ -28,7 +28,8 @@ TAU = 0.02  # seconds between state updates
 THETA_THRESHOLD = 12 * 2 * math.pi / 360
 X_THRESHOLD = 2.4
 RESET_BOUND = 0.05
-# the constants in the order the native step (snnsweep/agents/native/cartpole_step.cpp) reads them,
+REWARD = 1.0  # every step, the terminating one included
+# the constants in the order the native step (snnsweep/native/cartpole_step.cpp) reads them,
 # so the dynamics are written down once
 PHYSICS = np.array([GRAVITY, MASSPOLE, TOTAL_MASS, LENGTH, POLEMASS_LENGTH, FORCE_MAG, TAU, X_THRESHOLD,
                     THETA_THRESHOLD], dtype=np.float64)
@@ -120,7 +121,7 @@ class BatchedCartPole:
             obs[done] = self.state[rows[done]]
         return CartPoleStep(
             next_obs=next_obs,
-            reward=np.ones(rows.size, dtype=np.float32),  # +1 every step, the terminating one included
+            reward=np.full(rows.size, REWARD, dtype=np.float32),
             terminated=terminated,
             truncated=truncated,
             obs=obs,

@@ -19,23 +19,28 @@
 
 extern "C" {
 
-// For the M working members rows[r] (indices into the population's arrays):
+// For the M working members rows[r] (indices into the population's P members):
 //   uv [P, block, 2] exploration draws, uv_pos [P] the next unread draw of each member (the caller
-//   refills a member's block before it runs out); epsilon [P]; greedy [M] the network's actions;
-//   state [P, 4] float64 and elapsed [P] the CartPoles, physics [9] their constants (gravity,
-//   masspole, total mass, length, polemass_length, force, tau, x and theta thresholds, as
-//   snnsweep.envs.cartpole.PHYSICS gives them); obs [P, 4] the observations acted on,
-//   overwritten with the next ones (a member whose episode ended gets its reset state from the
-//   caller); episode_return [P]; replay [P, capacity, 11] rows (obs, next obs, action, reward,
-//   done), position / size [P]; spikes [M, L] and spike_totals [P, L] (L = 0: none).
-// Out: action [M] and ended [M] (bit 0 terminated, bit 1 truncated). Returns how many ended.
+//   refills a member's block before it runs out); epsilon [P]; greedy [M] the network's actions,
+//   `actions` how many there are; state [P, 4] float64 and elapsed [P] the CartPoles, physics [9]
+//   their constants (gravity, masspole, total mass, length, polemass_length, force, tau, x and
+//   theta thresholds, as snnsweep.envs.cartpole.PHYSICS gives them), `reward` what every step
+//   earns; obs [P, 4] the observations acted on, overwritten with the next ones (a member whose
+//   episode ended gets its reset state from the caller); episode_return [P]; replay
+//   [P, capacity, columns] rows (obs, next obs, action, reward, done), position / size [P];
+//   spikes [M, L] and spike_totals [P, L] (L = 0: none). The Python side (snnsweep.native.boundary)
+//   checks every shape; the values are checked here, before anything is written.
+// Out: action [M] and ended [M] (bit 0 terminated, bit 1 truncated). Returns how many ended, or -1
+// where a row is outside the population or a member has no unread draw left.
 __attribute__((optimize("fp-contract=off")))
-int cartpole_dqn_step(int M, const int64_t* rows, const double* uv, int64_t* uv_pos, int block, double* epsilon,
-                      double eps_end, double eps_decay, const int64_t* greedy, double* state, int64_t* elapsed,
-                      int max_steps, const double* physics, float* obs, double* episode_return,
-                      float* replay, int64_t capacity, int64_t* position, int64_t* size, int truncation_as_terminal,
-                      const float* spikes, double* spike_totals, int layers, int64_t* action, uint8_t* ended) {
-  constexpr int kColumns = 11;
+int cartpole_dqn_step(int M, int P, const int64_t* rows, const double* uv, int64_t* uv_pos, int block,
+                      double* epsilon, double eps_end, double eps_decay, const int64_t* greedy, int actions,
+                      double* state, int64_t* elapsed, int max_steps, const double* physics, double reward,
+                      float* obs, double* episode_return, float* replay, int64_t capacity, int columns,
+                      int64_t* position, int64_t* size, int truncation_as_terminal, const float* spikes,
+                      double* spike_totals, int layers, int64_t* action, uint8_t* ended) {
+  for (int r = 0; r < M; ++r)
+    if (rows[r] < 0 || rows[r] >= P || uv_pos[rows[r]] < 0 || uv_pos[rows[r]] >= block) return -1;
   const double gravity = physics[0], masspole = physics[1], total_mass = physics[2], length = physics[3],
                polemass_length = physics[4], force_mag = physics[5], tau = physics[6],
                x_threshold = physics[7], theta_threshold = physics[8];
@@ -46,7 +51,7 @@ int cartpole_dqn_step(int M, const int64_t* rows, const double* uv, int64_t* uv_
     const double* draw = uv + (m * block + uv_pos[m]) * 2;
     ++uv_pos[m];
     // numpy: (v * actions).astype(int64) truncates; where(u > epsilon, greedy, explore)
-    const int64_t explore = static_cast<int64_t>(draw[1] * 2.0);
+    const int64_t explore = static_cast<int64_t>(draw[1] * static_cast<double>(actions));
     const int64_t a = draw[0] > epsilon[m] ? greedy[r] : explore;
     action[r] = a;
 
@@ -68,19 +73,19 @@ int cartpole_dqn_step(int M, const int64_t* rows, const double* uv, int64_t* uv_
     ended[r] = static_cast<uint8_t>(terminated | (truncated << 1));
     count += terminated || truncated;
 
-    float* row = replay + (m * capacity + position[m]) * kColumns;
+    float* row = replay + (m * capacity + position[m]) * columns;
     float* o = obs + m * 4;
     for (int k = 0; k < 4; ++k) {
       row[k] = o[k];
       o[k] = row[4 + k] = static_cast<float>(s[k]);
     }
     row[8] = static_cast<float>(a);
-    row[9] = 1.0f;  // +1 every step, the terminating one included
+    row[9] = static_cast<float>(reward);  // every step, the terminating one included
     row[10] = (terminated || (truncation_as_terminal && truncated)) ? 1.0f : 0.0f;
     position[m] = (position[m] + 1) % capacity;
     size[m] = size[m] + 1 < capacity ? size[m] + 1 : capacity;
 
-    episode_return[m] += 1.0;
+    episode_return[m] += static_cast<double>(static_cast<float>(reward));  // numpy adds the float32 reward
     const double decayed = epsilon[m] * eps_decay;
     epsilon[m] = decayed > eps_end ? decayed : eps_end;  // numpy's maximum(eps_end, decayed), no NaN here
   }

@@ -13,7 +13,7 @@
 // per block; the dense product of the backward (input gradients through W^T) is a register-blocked
 // product over all of the block's rows and updates, each weight vector loaded once for six rows.
 // Sums run in a fixed order, so results equal the batched matmuls' up to float rounding. No torch
-// headers: plain pointers, called through ctypes.
+// headers: plain pointers, called through ctypes with the arguments snnsweep.native.boundary declares and checks.
 //
 // Hidden widths are padded to whole vectors of V floats inside (zero weights, threshold 1: padded
 // neurons never fire and carry no gradient), so every loop runs on whole vectors, and
