@@ -2,7 +2,7 @@
 
 Both kernels are built from source (`snnsweep.native.build.load` with explicit sources: the earlier
 one from `git show REV:<path>`, at snnsweep/native/spiking_td.cpp or, before it moved,
-snnsweep/agents/native/spiking_td.cpp), bound to this tree's declaration of `snn_td_update`
+snnsweep/agents/native/spiking_td.cpp), bound to the current declaration of `snn_td_update`
 (`snnsweep.native.boundary`: a revision whose signature differs cannot be compared), and run on bench_bptt.py's problem (P members,
 batch 128, random weights, grid-like membranes), alternately, so both see the same machine state;
 CPU time of this process, one thread. It checks that both give the same losses and gradients

@@ -69,6 +69,12 @@ def kernel_name(compiler: str) -> str:
     return f"{build.NAME}-{build.library_key(build.SOURCES, compiler)}.so"
 
 
+TRAIN = """
+    from snnsweep.agents.dqn import DQNMember, DQNSettings, train_population
+    from snnsweep.snn import Membrane
+    results = train_population(DQNSettings(episodes=2), [DQNMember(Membrane(0.5, 0.5, 0.2), 0)])
+    print("RESULT", [(r.status, r.extra["update"]) for r in results])
+"""
 UNAVAILABLE = "from snnsweep.agents import native_update as n; print('REASON', n.unavailable_reason())"
 
 
@@ -166,14 +172,8 @@ def test_no_private_folder_anywhere_trains_on_the_torch_path_after_one_notice(tm
     (shared / "native").mkdir(parents=True)
     (shared / "native").chmod(0o777)
     (tmp_path / "xdg-file").write_text("")  # the per-user cache's parent is a file: it cannot be created
-    script = """
-        from snnsweep.agents.dqn import DQNMember, DQNSettings, train_population
-        from snnsweep.snn import Membrane
-        results = train_population(DQNSettings(episodes=2), [DQNMember(Membrane(0.5, 0.5, 0.2), 0)])
-        print("RESULT", [(r.status, r.extra["update"]) for r in results])
-    """
     env = clean_env(tmp_path, **{CACHE_ENV: str(shared), "XDG_CACHE_HOME": str(tmp_path / "xdg-file")})
-    proc = python(script, env)
+    proc = python(TRAIN, env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "RESULT [('completed', 'torch')]" in proc.stdout
     [line] = notices(proc)
@@ -212,13 +212,7 @@ def test_a_library_without_the_entry_points_trains_on_the_torch_path_after_one_n
     cache = tmp_path / "cache"
     stub = compile_so(tmp_path, PROBE, "stub")
     target = plant(cache / "native", stub, kernel_name(GXX), 0o700)
-    script = """
-        from snnsweep.agents.dqn import DQNMember, DQNSettings, train_population
-        from snnsweep.snn import Membrane
-        results = train_population(DQNSettings(episodes=2), [DQNMember(Membrane(0.5, 0.5, 0.2), 0)])
-        print("RESULT", [(r.status, r.extra["update"]) for r in results])
-    """
-    proc = python(script, clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(cache)}))
+    proc = python(TRAIN, clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(cache)}))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "RESULT [('completed', 'torch')]" in proc.stdout
     assert notices(proc) == [f"notice: the native update cannot run here (the native library {target} has no "
@@ -246,3 +240,20 @@ def test_processes_that_build_at_once_compile_once(tmp_path):
     assert [kind for kind, _ in events] == ["start", "end"]  # one compilation
     starts = [float(line.split()[1]) for out, _ in outs for line in out.splitlines() if line.startswith("START")]
     assert max(starts) < float(events[1][1])  # both were loading while it compiled
+
+
+@pytest.mark.slow
+def test_a_truncated_kernel_library_is_rebuilt_and_training_stays_native(tmp_path):
+    """The damage that gave SIGBUS at the first update: one notice, a rebuild, native training."""
+    env = clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(tmp_path / "cache")})
+    first = python(TRAIN, env)
+    assert "RESULT [('completed', 'native')]" in first.stdout, first.stderr[-2000:]
+    target = tmp_path / "cache" / "native" / kernel_name(GXX)
+    data = target.read_bytes()
+    target.write_bytes(data[: len(data) // 2])
+    proc = python(TRAIN, env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "RESULT [('completed', 'native')]" in proc.stdout
+    assert notices(proc) == [f"notice: the cached native library cannot be used ({target} does not match its "
+                             f"recorded sha256 ({len(data) // 2} bytes)); rebuilding it"]
+    assert target.read_bytes() == data
