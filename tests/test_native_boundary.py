@@ -53,13 +53,13 @@ def test_every_entry_point_is_declared_and_bound():
 def test_a_missing_extra_or_positional_argument_raises_before_the_kernel_runs():
     lib, kwargs = native_update.library(), td_arguments()
     missing = {k: v for k, v in kwargs.items() if k != "gamma"}
-    with pytest.raises(TypeError, match=r"^snn_td_update: missing argument\(s\) gamma$"):
+    with pytest.raises(TypeError, match=r"^snn_td_update\(\) missing 1 required keyword-only argument: 'gamma'$"):
         lib.snn_td_update(**missing)
-    with pytest.raises(TypeError, match=r"^snn_td_update: unexpected argument\(s\) lr$"):
+    with pytest.raises(TypeError, match=r"^snn_td_update\(\) got an unexpected keyword argument 'lr'$"):
         lib.snn_td_update(**kwargs, lr=1e-3)
-    with pytest.raises(TypeError, match=r"missing argument\(s\) surrogate; unexpected argument\(s\) scale"):
+    with pytest.raises(TypeError, match=r"unexpected keyword argument 'scale'"):
         lib.snn_td_update(**{("scale" if k == "surrogate" else k): v for k, v in kwargs.items()})
-    with pytest.raises(TypeError):
+    with pytest.raises(TypeError, match=r"takes 0 positional arguments but 22 were given"):
         lib.snn_td_update(*kwargs.values())  # positional: the order is not trusted at all
     assert untouched(kwargs)
 
@@ -88,9 +88,9 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("change,error,message", [
     (lambda kw: _swap(kw, "x", "action"), TypeError, "x must be float32, got torch.int64"),
-    (lambda kw: _swap(kw, "reward", "weight"), ValueError, r"reward has shape \(3,\), expected 2 dimensions"),
-    (lambda kw: kw.update(x=kw["x"][:, :-1].contiguous()), ValueError, "x has shape .*: axis 1 should be 16 \\(B\\)"),
-    (lambda kw: kw.update(B=ROWS + 1), ValueError, "x has shape .*: axis 1 should be 17 \\(B\\)"),
+    (lambda kw: _swap(kw, "reward", "weight"), ValueError, r"reward has shape \(3,\), expected \(3, 16\)"),
+    (lambda kw: kw.update(x=kw["x"][:, :-1].contiguous()), ValueError, r"x has shape \(3, 15, 4\), expected \(3, 16, 4\)"),
+    (lambda kw: kw.update(B=ROWS + 1), ValueError, r"x has shape \(3, 16, 4\), expected \(3, 17, 4\)"),
     (lambda kw: kw.update(x_next=kw["x_next"].transpose(0, 1)), ValueError, "x_next must be a contiguous CPU tensor"),
     (lambda kw: kw.update(online=kw["online"].arrays[:2]), ValueError, "online holds 2 arrays, expected 3"),
     (lambda kw: kw.update(online=[w.transpose(1, 2).contiguous() for w in kw["online"].arrays]), ValueError,
@@ -100,12 +100,13 @@ def _read_only(a: np.ndarray) -> np.ndarray:
     (lambda kw: kw.update(B=np.int64(ROWS)), TypeError, "B must be int, got int64"),
     (lambda kw: kw.update(hidden=2 ** 31), ValueError, "does not fit a 32-bit integer"),
     (lambda kw: kw.update(reward=kw["reward"].double()), TypeError, "reward must be float32, got torch.float64"),
-    (lambda kw: kw.update(width=kw["width"].tolist()), TypeError, "width must be a numpy array or a torch tensor"),
+    (lambda kw: kw.update(width=list(kw["width"])), TypeError, "width must be a tuple of ints, got list"),
+    (lambda kw: kw.update(width=kw["width"][:-1]), ValueError, "width holds 3 numbers, expected 4"),
     (lambda kw: kw.update(losses=_read_only(np.full(3, np.nan, dtype=np.float32))), ValueError,
      "losses is written by the native code but is read-only"),
 ], ids=["swapped-x-action", "swapped-reward-weight", "fewer-rows", "wrong-B", "not-contiguous", "layer-missing",
         "transposed-weights", "membranes-missing", "int-gamma", "numpy-int", "int-overflow", "float64-reward",
-        "list-width", "read-only-output"])
+        "list-width", "short-width", "read-only-output"])
 def test_a_swapped_or_misshapen_argument_raises_before_the_kernel_runs(change, error, message):
     lib, kwargs = native_update.library(), td_arguments()
     change(kwargs)
@@ -125,9 +126,10 @@ def test_the_native_step_checks_its_arrays_and_its_member_rows_before_writing():
                    action=np.empty(M, dtype=np.int64), ended=np.empty(M, dtype=np.uint8))
     pop.streams.refill(np.arange(M))
     wrong_columns = {**step.fixed, "replay": np.zeros((M, pop.replay.capacity, 10), dtype=np.float32)}
-    with pytest.raises(ValueError, match=r"replay has shape .*: axis 2 should be 11 \(columns\)"):
+    C = pop.replay.capacity
+    with pytest.raises(ValueError, match=rf"replay has shape \(3, {C}, 10\), expected \(3, {C}, 11\)"):
         lib.cartpole_dqn_step(**wrong_columns, **outputs, rows=np.arange(M))
-    with pytest.raises(ValueError, match=r"uv has shape \(3, 1024, 2\): axis 0 should be 2 \(P\)"):
+    with pytest.raises(ValueError, match=r"uv has shape \(3, 1024, 2\), expected \(2, 1024, 2\)"):
         lib.cartpole_dqn_step(**{**step.fixed, "P": M - 1}, **outputs, rows=np.arange(M))
     # a member row outside the population: refused by the kernel before it writes anything
     assert lib.cartpole_dqn_step(**step.fixed, **outputs, rows=np.array([0, 1, M])) == -1
@@ -170,8 +172,10 @@ def test_a_new_entry_point_is_one_declaration(probe):
     last = boundary.EntryPoint("probe_last", boundary.DOUBLE,
                                dict(n=boundary.INT, xs=boundary.Arrays("float64", "n", lambda d, i: (1,))))
     probe_sum, probe_last = total.bind(probe.probe_sum), last.bind(probe.probe_last)
+    with pytest.raises(ValueError, match="plan, lambda cannot name"):  # the generated function's own names
+        boundary.EntryPoint("probe_sum", None, {"plan": boundary.INT, "lambda": boundary.INT})
     assert probe_sum(n=3, x=np.array([1.0, 2.0, 4.0])) == 7
-    with pytest.raises(ValueError, match=r"probe_sum: x has shape \(2,\): axis 0 should be 3 \(n\)"):
+    with pytest.raises(ValueError, match=r"probe_sum: x has shape \(2,\), expected \(3,\)"):
         probe_sum(n=3, x=np.array([1.0, 2.0]))
     pointers = boundary.Pointers([np.array([1.0]), np.array([2.0])])
     assert probe_last(n=2, xs=pointers) == 2.0

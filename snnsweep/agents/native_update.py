@@ -97,7 +97,7 @@ class Arguments:
                           for k in ("alpha", "beta", "theta")]
         gains = torch.stack(readout_gains(buffers["readout_alpha"], buffers["readout_beta"], net.sim_time - 1), dim=1)
         self.gains = _f32(gains.reshape(self.members, net.sim_time - 1))
-        self.width = torch.tensor(net.sizes, dtype=torch.int32)
+        self.width = tuple(int(w) for w in net.sizes)
         self.updates, self.chip = net.sim_time - 1, int(net.timing == "chip")
         alpha, beta, theta = (Pointers(m) for m in self.membranes)
         # what every kernel of the network takes (snnsweep.native.boundary's _NETWORK and _MEMBRANES)
