@@ -20,7 +20,7 @@ from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
 from netutil import free_port
-from snnsweep.optuna.search import INTERRUPTED
+from snnsweep.optuna.study import INTERRUPTED
 from snnsweep.results.schema import Trial
 
 STUDY = "optuna-pendulum-smoke"

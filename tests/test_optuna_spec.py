@@ -5,7 +5,7 @@ import optuna
 import pytest
 
 from snnsweep.errors import UserError
-from snnsweep.optuna.search import constants, define_space, n_reports, population_for, trial_plans
+from snnsweep.optuna.space import constants, define_space, n_reports, population_for, trial_plans
 from snnsweep.optuna.spec import load_optuna_spec, parse_optuna_spec
 
 ENVS = {"pendulum": "Pendulum-v1", "hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "ant": "Ant-v5"}

@@ -8,9 +8,10 @@ from optuna.trial import TrialState, create_trial
 from sqlalchemy import inspect, select, text
 from sqlalchemy.orm import Session
 
-from snnsweep.optuna.search import (
+from snnsweep.optuna.space import trial_plans
+from snnsweep.optuna.spec import load_optuna_spec
+from snnsweep.optuna.study import (
     INTERRUPTED,
-    InterruptGuard,
     fail_unfinished,
     finished_count,
     open_study,
@@ -18,11 +19,10 @@ from snnsweep.optuna.search import (
     reconcile_rows,
     storage_for,
     summarize_study,
-    trial_plans,
 )
-from snnsweep.optuna.spec import load_optuna_spec
 from snnsweep.results import connect
 from snnsweep.results.schema import SNN_TABLES, Sweep, Trial
+from snnsweep.sweep.interrupts import InterruptGuard
 
 
 def _schema(engine) -> dict[str, str]:  # noqa: ANN001
@@ -92,7 +92,7 @@ def interrupted_trials_case(url: str) -> None:
 def test_ctrl_c_waits_for_the_end_of_a_guarded_section() -> None:
     import threading
 
-    guard = InterruptGuard(threading.Event())
+    guard = InterruptGuard("stopping", threading.Event())
     steps = []
     with guard.raising():  # inside Tune's fit
         with pytest.raises(KeyboardInterrupt):
@@ -112,11 +112,11 @@ def test_ctrl_c_waits_for_the_end_of_a_guarded_section() -> None:
 def test_ctrl_c_stops_at_once_only_inside_tunes_fit() -> None:
     import threading
 
-    armed = InterruptGuard(threading.Event())
+    armed = InterruptGuard("stopping", threading.Event())
     with armed.raising(), pytest.raises(KeyboardInterrupt):
         armed.interrupt()  # inside fit, outside a section: at once
     assert armed.flag.is_set() and not armed.armed
-    stopping = InterruptGuard(threading.Event())
+    stopping = InterruptGuard("stopping", threading.Event())
     stopping.interrupt()  # Ray starting or stopping, the study being settled: noted, the step finishes
     assert stopping.flag.is_set()
     with stopping.raising():
@@ -138,35 +138,3 @@ def test_pareto_front_of_a_multi_objective_study(tmp_path) -> None:  # noqa: ANN
     # maximise return, minimise spikes: (-300, 60) is dominated by (-200, 50); (-150, 90) by (-150, 80)
     assert sorted(tuple(p["values"]) for p in outcome.pareto) == [(-250.0, 10.0), (-200.0, 50.0), (-150.0, 80.0)]
     assert outcome.best is None and outcome.completed == 5
-
-
-def test_resume_seeds_asha_rungs_from_the_studys_finished_trials() -> None:
-    import optuna
-    from ray.tune.schedulers import ASHAScheduler
-    from ray.tune.schedulers.trial_scheduler import TrialScheduler
-
-    from snnsweep.optuna.search import seed_asha_rungs
-
-    study = optuna.create_study(direction="maximize")
-    dist = {"alpha": FloatDistribution(0.0, 1.0)}
-    # intermediate values keyed by env steps, deliberately added out of order
-    study.add_trial(create_trial(state=TrialState.COMPLETE, value=-100.0, params={"alpha": 0.1}, distributions=dist,
-                                 intermediate_values={300: -150.0, 100: -900.0, 200: -400.0}))
-    study.add_trial(create_trial(state=TrialState.PRUNED, params={"alpha": 0.2}, distributions=dist,
-                                 intermediate_values={100: -1200.0}))
-    study.add_trial(create_trial(state=TrialState.FAIL, params={"alpha": 0.3}, distributions=dist,
-                                 intermediate_values={100: 5.0}))  # failed trials never count
-    scheduler = ASHAScheduler(time_attr="training_iteration", metric="eval_return", mode="max", max_t=4,
-                              grace_period=1, reduction_factor=3)
-    assert seed_asha_rungs(scheduler, study) == 3
-    rungs = {milestone: recorded for milestone, recorded in scheduler._brackets[0]._rungs}
-    assert rungs == {3: {"optuna-0": -150.0}, 1: {"optuna-0": -900.0, "optuna-1": -1200.0}}
-
-    class NewTrial:  # what the bracket reads of a Tune trial
-        trial_id = "resumed_00000"
-
-    bracket = scheduler._brackets[0]
-    # the first trial after a resume is judged against the earlier ones at the first rung
-    assert bracket.on_result(NewTrial(), 1, -1300.0) == TrialScheduler.STOP
-    NewTrial.trial_id = "resumed_00001"
-    assert bracket.on_result(NewTrial(), 1, -800.0) == TrialScheduler.CONTINUE

@@ -52,7 +52,7 @@ def sweep_tables(trials: pd.DataFrame, top: int) -> list[ResultTable]:
 def optuna_tables(sweep: str, db: str | None, top: int) -> tuple[str, list[ResultTable]]:
     """An Optuna search: its summary, its trials best first (Optuna's number and our row ids), its Pareto front."""
     from snnsweep.optuna.commands import study_frame
-    from snnsweep.optuna.search import load_study, spec_of_sweep, summarize_study
+    from snnsweep.optuna.study import load_study, spec_of_sweep, summarize_study
     from snnsweep.results import connect_readonly, resolve_url
 
     engine = connect_readonly(db)

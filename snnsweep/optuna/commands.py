@@ -14,15 +14,20 @@ from typing import Any
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+from sqlalchemy import select
 
 from snnsweep.errors import UserError
-from snnsweep.sweep.core import preflight, report_interrupted, show_dashboards, sigterm_as_interrupt
+from snnsweep.optuna.spec import load_optuna_spec
+from snnsweep.results import connect, connect_readonly, resolve_url
+from snnsweep.results.schema import Sweep
+from snnsweep.sweep.core import default_sweep_name, preflight, report_interrupted, show_dashboards
+from snnsweep.sweep.interrupts import sigterm_as_interrupt
 
 out = Console(highlight=False)
 
 
 class SearchProgress:
-    """Implements snnsweep.optuna.search.SearchReporter on the terminal (rich); `header` is printed when the search starts
+    """Implements snnsweep.optuna.recorder.SearchReporter on the terminal (rich); `header` is printed when the search starts
     (after the sweep is claimed and Ray is up, so that a refusal before it is one line on its own)."""
 
     def __init__(self, console: Console | None = None, header: str | None = None) -> None:
@@ -60,8 +65,6 @@ def run_optuna(
     address: str | None, concurrency: int | None, device: str | None, dashboards: Path | None,
 ) -> int:
     """`snnsweep optuna <env>`: validate the spec (nothing written if bad), then run or continue the search."""
-    from snnsweep.optuna.spec import load_optuna_spec
-
     spec = load_optuna_spec(study, preset).with_overrides(trials=trials, concurrency=concurrency)
     return _run(spec, name=name, db=db, storage=storage, address=address, device=device, dashboards=dashboards)
 
@@ -69,8 +72,7 @@ def run_optuna(
 def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Path, address: str | None,
                   device: str | None, dashboards: Path | None) -> int:
     """`snnsweep resume <optuna sweep>`: continue the study from its stored spec and trial budget."""
-    from snnsweep.optuna.search import spec_of_sweep
-    from snnsweep.results import connect
+    from snnsweep.optuna.study import spec_of_sweep  # optuna on first use: see study_frame
 
     engine = connect(db, create=False)
     try:
@@ -82,8 +84,7 @@ def resume_optuna(sweep: str, *, trials: int | None, db: str | None, storage: Pa
 
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, device: str | None,
          dashboards: Path | None) -> int:
-    from snnsweep.optuna.search import SearchInterrupted, default_sweep_name, run_search
-    from snnsweep.results import connect, resolve_url
+    from snnsweep.optuna.search import SearchInterrupted, run_search  # Ray, optuna: only when a search runs
 
     label, address = preflight(name, default_sweep_name(spec), address, device)  # before the database is opened
     sigterm_as_interrupt()
@@ -143,6 +144,7 @@ def print_outcome(outcome: Any, spec: Any) -> None:
 
 def study_frame(study: Any, spec: Any) -> list[dict[str, Any]]:
     """Finished trials as rows, best first (pruned trials by their last intermediate value)."""
+    # optuna on first use: `resume` and `results` of a grid sweep ask is_optuna_sweep, and load neither Ray nor optuna
     from optuna.trial import TrialState
 
     sign = -1.0 if spec.directions[0] == "maximize" else 1.0
@@ -161,11 +163,6 @@ def study_frame(study: Any, spec: Any) -> list[dict[str, Any]]:
 
 def is_optuna_sweep(sweep: str, db: str | None) -> bool:
     """Whether `sweep` is a recorded Optuna search (False when there is no such sweep or database)."""
-    from sqlalchemy import select
-
-    from snnsweep.results import connect_readonly
-    from snnsweep.results.schema import Sweep
-
     try:
         engine = connect_readonly(db)
     except UserError:

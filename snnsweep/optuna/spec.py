@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ from snnsweep.spec import (
     read_toml,
     sweeps_dir,
 )
+from snnsweep.sweep.algorithms import get_algorithm
 
 SECTIONS = ("sweep", "agent", "search", "optuna", "pruning", "execution", "presets")
 SWEEP_KEYS = ("name", "kind", "algorithm", "description", "default_preset")
@@ -54,6 +55,8 @@ SEARCH_OWNED_SETTINGS = ("sim_time", "encoding", "timing", "network")
 # objective name -> Optuna direction. return: mean final deterministic evaluation return over the
 # trial's seeds; spikes: hidden-layer spikes per inference; energy: the emulator's estimate per inference
 OBJECTIVES = {"return": "maximize", "spikes": "minimize", "energy": "minimize"}
+# objective name -> the key of a trial's reports that carries it (the study's metric names)
+METRICS = {"return": "eval_return", "spikes": "spikes_per_inference", "energy": "energy_nj_per_inference"}
 UNHASHED = ("trials", "concurrency")  # budget and parallelism: not what a trial computes
 
 
@@ -105,10 +108,12 @@ class OptunaSpec(SpecCommon):
     def directions(self) -> list[str]:
         return [OBJECTIVES[o] for o in self.objectives]
 
+    @property
+    def metrics(self) -> list[str]:
+        return [METRICS[o] for o in self.objectives]
+
     def with_overrides(self, trials: int | None = None, concurrency: int | None = None) -> OptunaSpec:
         """The same search with another trial budget or parallelism (neither changes the spec hash)."""
-        import dataclasses
-
         changes: dict[str, Any] = {}
         params.check_option("--trials", trials)
         params.check_option("--concurrency", concurrency)  # >= 1: the spec's 0 (one per CPU) is the default
@@ -119,7 +124,7 @@ class OptunaSpec(SpecCommon):
         if not changes:
             return self
         optuna = {**self.resolved.get("optuna", {}), **changes}
-        return dataclasses.replace(self, resolved={**self.resolved, "optuna": optuna}, **changes)
+        return replace(self, resolved={**self.resolved, "optuna": optuna}, **changes)
 
 
 def copy_without(doc: dict[str, Any], section: str, keys: tuple[str, ...]) -> dict[str, Any]:
@@ -231,8 +236,6 @@ def parse_optuna_spec(text: str, path: str = "<spec>", preset: str | None = None
         reduction_factor=_setting(where, "pruning", "reduction_factor", prune_raw.get("reduction_factor", 3)),
     )
     if pruning.enabled:
-        from snnsweep.sweep.algorithms import get_algorithm
-
         defaults = get_algorithm(head["algorithm"]).default_settings()
         steps, every = agent.get("steps", defaults.steps), agent.get("eval_every", defaults.eval_every)
         if not 0 < every < steps:

@@ -22,7 +22,8 @@ from rich.table import Table
 
 from snnsweep import params
 from snnsweep.errors import UserError, echo
-from snnsweep.sweep.core import default_sweep_name, preflight, report_interrupted, show_dashboards, sigterm_as_interrupt
+from snnsweep.sweep.core import default_sweep_name, preflight, report_interrupted, show_dashboards
+from snnsweep.sweep.interrupts import sigterm_as_interrupt
 
 QUERY_FORMATS = ("table", "csv", "json")
 QUERY_TABLE_ROWS = 1000  # rows the table form of `query` shows (--limit); csv and json stream every row

@@ -5,8 +5,8 @@
   (store.claim_sweep / store.release_sweep);
 - the names and the record: `default_sweep_name()`, `trial_row()` (a trial's row before it trains), `trial_records()` (a population's
   worker outcomes, or the exception it died of, as store.TrialRecord);
-- interrupts: `Interrupted` (the base of SweepInterrupted and SearchInterrupted), EXIT_INTERRUPTED,
-  `sigterm_as_interrupt()`, `ctrl_c_deferred()` (sections a Ctrl-C must not cut), `report_interrupted()` (what was kept, and the resume command);
+- after an interrupt (snnsweep.sweep.interrupts: the rules both drivers follow): `report_interrupted()`
+  (what was kept, and the resume command);
 - the commands' plumbing: `preflight()` (checks before the database is opened), `resume_hint()`,
   `show_dashboards()`.
 
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import shlex
-import signal
 import sys
 import threading
 import traceback
@@ -25,26 +24,21 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from snnsweep.results import store
+from snnsweep.results.store import TrialRecord
+from snnsweep.spec import check_sweep_name
+from snnsweep.sweep.algorithms import get_algorithm
+from snnsweep.sweep.executors import check_address, check_device
+from snnsweep.sweep.interrupts import EXIT_INTERRUPTED
+from snnsweep.sweep.populations import budget_of, settings_json
+
 if TYPE_CHECKING:
     from rich.console import Console
     from sqlalchemy import Engine
 
-    from snnsweep.results.store import TrialRecord
     from snnsweep.sweep.grid import TrialPlan
     from snnsweep.sweep.populations import Population
     from snnsweep.sweep.worker import WorkerOutcome
-
-EXIT_INTERRUPTED = 130
-
-
-class Interrupted(Exception):
-    """Ctrl-C (or SIGTERM) stopped a run; the database is consistent and the run can be resumed."""
-
-    what = "run"
-
-    def __init__(self, sweep: str, done: int, total: int) -> None:
-        super().__init__(f"{self.what} {sweep!r} interrupted after {done}/{total} trials")
-        self.sweep, self.done, self.total = sweep, done, total
 
 
 @contextlib.contextmanager
@@ -57,8 +51,6 @@ def claimed(
     `resumable`) or as failed (anything else). A `release_errors` exception from the release itself is
     dropped unless the body completed: the claim is left (a dead driver's claim is taken over by the next
     one) and the error that ended the body speaks."""
-    from snnsweep.results import store
-
     store.claim_sweep(engine, sweep_id)
     status = "interrupted"
     beat = Heartbeat(engine, sweep_id)
@@ -103,8 +95,6 @@ class Heartbeat:
         self._thread.start()
 
     def _run(self, engine: Engine, sweep_id: int, every_s: float) -> None:
-        from snnsweep.results import store
-
         while not self._stop.wait(every_s):
             try:
                 store.heartbeat(engine, sweep_id)
@@ -119,9 +109,6 @@ class Heartbeat:
 
 def trial_row(algorithm: str, settings: Any, plan: TrialPlan, *, index: int, key: str, population: str) -> dict[str, Any]:
     """The columns of a trial's row that say what it trains: its parameters, settings and budget."""
-    from snnsweep.sweep.algorithms import get_algorithm
-    from snnsweep.sweep.populations import budget_of, settings_json
-
     algo = get_algorithm(algorithm)
     p = plan
     return dict(
@@ -135,8 +122,6 @@ def trial_row(algorithm: str, settings: Any, plan: TrialPlan, *, index: int, key
 
 def trial_records(pop: Population, out: list[WorkerOutcome] | BaseException) -> list[TrialRecord]:
     """What to record for a finished population: one record per member, or all failed with the exception's reason."""
-    from snnsweep.results.store import TrialRecord
-
     if isinstance(out, BaseException):
         reason = _failure_reason(out)
         return [
@@ -164,51 +149,6 @@ def _failure_reason(exc: BaseException) -> str:
     return f"population failed: {text[-1] if text else type(cause).__name__}"
 
 
-def sigterm_as_interrupt() -> None:
-    """`kill` stops a sweep as cleanly as Ctrl-C does."""
-
-    def handler(signum: int, frame: Any) -> None:  # noqa: ARG001
-        raise KeyboardInterrupt
-
-    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
-        signal.signal(signal.SIGTERM, handler)
-
-
-FORCE_PRESSES = 3  # Ctrl-C presses inside a deferred section that interrupt it at once
-
-
-@contextlib.contextmanager
-def ctrl_c_deferred(stopping: str) -> Iterator[None]:
-    """Ctrl-C inside the section is raised when the section ends; the third press raises at once.
-
-    For what must not be cut half-way: ray.init / ray.shutdown (interrupted there, Ray's core worker can
-    abort the driver in C++, "terminate called without an active exception", exit -6, no resume hint;
-    1 in 16 double Ctrl-C runs of tests/test_reliability_signals.py). `stopping` says what the driver
-    finishes first. Where SIGINT already has another handler (an Optuna search's InterruptGuard), that
-    handler stays in charge.
-    """
-    if threading.current_thread() is not threading.main_thread() or \
-            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
-        yield  # not ours to change (a thread, an outer section, or SIGINT ignored or handled by the caller)
-        return
-    pressed = []
-
-    def note(signum: int, frame: Any) -> None:  # noqa: ARG001
-        pressed.append(signum)
-        if len(pressed) >= FORCE_PRESSES:
-            raise KeyboardInterrupt
-        if len(pressed) == 1:
-            print(f"interrupt: {stopping} (Ctrl-C {FORCE_PRESSES - 1} more times to stop at once)", file=sys.stderr)
-
-    signal.signal(signal.SIGINT, note)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-    if pressed:
-        raise KeyboardInterrupt
-
-
 def resume_hint(name: str, db: str | None, storage: Path) -> str:
     """The command that continues the sweep, with the options it was run with."""
     parts = ["snnsweep", "resume", name]
@@ -230,9 +170,6 @@ def preflight(name: str | None, default_name: str, address: str | None, device: 
     """What a sweep or search command checks before it opens the database (nothing is written if one fails):
     the sweep name (`--name ""` is refused, not the default), the torch device, and the cluster address
     (--address or $RAY_ADDRESS; bounded by CONNECT_TIMEOUT_S). Returns (sweep name, cluster address or None)."""
-    from snnsweep.spec import check_sweep_name
-    from snnsweep.sweep.executors import check_address, check_device
-
     label = check_sweep_name(name if name is not None else default_name)
     check_device(device, local=not address)
     return label, check_address(address) if address else None
@@ -247,7 +184,7 @@ def show_dashboards(out: Console, url: str, sweep: str, out_dir: Path | None) ->
 
 def _render_dashboards(url: str, sweep: str, out_dir: Path | None) -> Path | None:
     """Render the sweep's dashboards when the dashboards package offers render_sweep."""
-    try:
+    try:  # plotly and pandas on first use: a run that renders no dashboards never loads them
         from snnsweep.dashboards import render_sweep
     except ImportError:
         return None

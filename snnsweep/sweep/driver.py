@@ -20,9 +20,10 @@ from sqlalchemy.exc import OperationalError
 from snnsweep.errors import UserError
 from snnsweep.results import store
 from snnsweep.spec import SweepSpec, check_sweep_name
-from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
+from snnsweep.sweep.core import claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.executors import Executor, InlineExecutor, make_executor
 from snnsweep.sweep.grid import TrialPlan, expand
+from snnsweep.sweep.interrupts import Interrupted
 from snnsweep.sweep.populations import Population, settings_for, split_populations
 
 WAIT_S = 1.0

@@ -26,7 +26,7 @@ from typing import Any, Protocol
 
 from snnsweep.errors import UserError, echo
 from snnsweep.sweep import reaper
-from snnsweep.sweep.core import ctrl_c_deferred
+from snnsweep.sweep.interrupts import ctrl_c_deferred
 from snnsweep.sweep.populations import Population
 from snnsweep.sweep.worker import WorkerOutcome, run_population
 
