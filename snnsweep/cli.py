@@ -20,6 +20,8 @@ app = typer.Typer(
 )
 
 # Commands are added below, one block per area; each block only parses and calls into its package.
+# Each command imports its package when it runs (function-local imports): `snnsweep --help`, `serve` and the
+# database commands never load torch, Ray or plotly.
 
 train_app = typer.Typer(
     help="Train one configuration, its seeds as one population; writes a run folder (checkpoints, results.json).",

@@ -1,6 +1,7 @@
 """User-facing errors: the CLI prints their message as one line and exits non-zero."""
 from __future__ import annotations
 
+import difflib
 from typing import Any
 
 ECHO_CHARS = 80  # what an error message quotes of the user's input at most
@@ -20,7 +21,5 @@ def echo(value: Any, limit: int = ECHO_CHARS) -> str:
 
 def did_you_mean(word: str, options: Any) -> str:
     """' (did you mean 'quick'?)' when one of `options` is close to `word`, else ''."""
-    import difflib
-
     close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
     return f" (did you mean {close[0]!r}?)" if close else ""

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.stats import binomtest
 
 from snnsweep.dashboards import paper_values, stats
 from snnsweep.results import crossing_counts, emulator_summary
@@ -311,8 +312,6 @@ def learning_rule(grid: pd.DataFrame, rule: pd.DataFrame) -> tuple[pd.DataFrame,
     a = both["solved_pub"].fillna(False).astype(bool)
     b = both["solved_boot"].fillna(False).astype(bool)
     only_pub, only_boot = int((a & ~b).sum()), int((~a & b).sum())
-    from scipy.stats import binomtest
-
     p = binomtest(only_pub, only_pub + only_boot).pvalue if only_pub + only_boot else 1.0
     faster = (both["episodes_to_solve_pub"] - both["episodes_to_solve_boot"])[a & b]
     return pd.DataFrame(rows), {"pairs": len(both), "both": int((a & b).sum()), "only_published": only_pub,
@@ -359,6 +358,7 @@ def fill(document: str, exports: Exports) -> str:
 def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[Path]:
     """Fig. 3 (surfaces per T), Fig. 4, Table 1 against the paper and Fig. 5, as PNG files made by snnsweep's
     own figures."""
+    # plotly and the figure modules on first use: `--check` renders no figure
     from snnsweep.dashboards.grid import mean_reward_vs_sim_time, reward_surfaces
     from snnsweep.dashboards.images import write_figure
     from snnsweep.dashboards.study import table1_vs_paper_figure

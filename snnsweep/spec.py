@@ -31,6 +31,7 @@ from typing import Any
 from snnsweep import params
 from snnsweep.agents.compiling import is_mode as is_compile_mode
 from snnsweep.errors import UserError, did_you_mean, echo
+from snnsweep.sweep.algorithms import get_algorithm
 
 SPEC_KINDS = ("grid", "td3")
 NETWORKS = ("snn", "ann")
@@ -209,8 +210,6 @@ def _check_axis_values(where: str, axis: str, values: tuple[Any, ...], variants:
 def check_agent(where: str, algorithm: str, agent: dict[str, Any]) -> None:
     """An [agent] section: known settings of `algorithm`, of the default's type, in params.AGENT's ranges,
     then the settings dataclass's own checks (all without torch: snnsweep.agents.settings)."""
-    from snnsweep.sweep.algorithms import get_algorithm
-
     fields = get_algorithm(algorithm).settings_fields()
     settable = [n for n in fields if n not in GRID_OWNED_SETTINGS]
     for key, value in agent.items():
@@ -258,7 +257,7 @@ def _same_type(default: Any, value: Any) -> bool:
 
 
 def _check_env(where: str, env_id: Any) -> None:
-    import gymnasium
+    import gymnasium  # on first use: a spec without an environment setting, and `snnsweep --help`, never load it
 
     if not isinstance(env_id, str) or env_id not in gymnasium.envs.registry:
         ids = [k for k in gymnasium.envs.registry if "/" not in k]

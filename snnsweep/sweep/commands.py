@@ -21,9 +21,15 @@ from rich.console import Console
 from rich.table import Table
 
 from snnsweep import params
+from snnsweep.agents.compiling import use_cache_under
 from snnsweep.errors import UserError, echo
+from snnsweep.results import connect, load_sweeps, resolve_url
+from snnsweep.results.queries import open_query
+from snnsweep.spec import find_spec, load_spec
 from snnsweep.sweep.core import default_sweep_name, preflight, report_interrupted, show_dashboards
+from snnsweep.sweep.driver import SweepInterrupted, resume_spec, run_sweep
 from snnsweep.sweep.interrupts import sigterm_as_interrupt
+from snnsweep.sweep.progress import RichReporter
 
 QUERY_FORMATS = ("table", "csv", "json")
 QUERY_TABLE_ROWS = 1000  # rows the table form of `query` shows (--limit); csv and json stream every row
@@ -37,8 +43,6 @@ def run_study(
     compile_mode: bool | None = None, population_size: int | None = None,
 ) -> int:
     """`grid <study>` / `td3 <env>`: validate the spec (nothing written if bad), then run or resume it."""
-    from snnsweep.spec import find_spec, load_spec
-
     spec = load_spec(find_spec(study, kind), preset)
     if spec.kind != kind:
         raise UserError(f"{spec.path} is a {spec.kind} spec; run it with `snnsweep {spec.kind} {study}`")
@@ -54,9 +58,6 @@ def resume(
 ) -> int:
     """`resume <grid or td3 sweep>` from its stored spec (the CLI sends an Optuna search to
     snnsweep.optuna.commands.resume_optuna)."""
-    from snnsweep.results import connect
-    from snnsweep.sweep.driver import resume_spec
-
     engine = connect(db, create=False)
     try:
         spec = resume_spec(engine, sweep)
@@ -70,11 +71,6 @@ def resume(
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, executor: str,
          workers: int | None, device: str | None, dashboards: Path | None, retry_failed: bool,
          compile_mode: bool | None = None, population_size: int | None = None) -> int:
-    from snnsweep.agents.compiling import use_cache_under
-    from snnsweep.results import connect, resolve_url
-    from snnsweep.sweep.driver import SweepInterrupted, run_sweep
-    from snnsweep.sweep.progress import RichReporter
-
     params.check_option("--workers", workers)
     params.check_option("--population-size", population_size)
     if executor not in EXECUTORS:
@@ -129,8 +125,6 @@ def print_frame(df: pd.DataFrame, title: str | None = None) -> None:
 
 
 def list_sweeps(db: str | None) -> int:
-    from snnsweep.results import load_sweeps
-
     df = load_sweeps(db)
     if df.empty:
         out.print("no sweeps yet (start one with `snnsweep grid cartpole --preset quick`)")
@@ -144,8 +138,6 @@ def query(sql: str, db: str | None, fmt: str, limit: int | None = None) -> int:
     """Print one read-only statement's result. CSV and JSON are written row by row as the database sends them
     (memory stays bounded however large the result); the table shows the first `limit` rows, then says how
     many it left out."""
-    from snnsweep.results.queries import open_query
-
     if fmt not in QUERY_FORMATS:
         raise UserError(f"unknown --format {echo(fmt)}; expected one of {', '.join(QUERY_FORMATS)}")
     params.check_option("--limit", limit)

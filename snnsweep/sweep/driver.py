@@ -14,12 +14,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from sqlalchemy import Engine
+from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
 
 from snnsweep.errors import UserError
 from snnsweep.results import store
-from snnsweep.spec import SweepSpec, check_sweep_name
+from snnsweep.results.schema import Trial
+from snnsweep.spec import SweepSpec, check_sweep_name, parse_spec
 from snnsweep.sweep.core import claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.executors import Executor, InlineExecutor, make_executor
 from snnsweep.sweep.grid import TrialPlan, expand
@@ -112,11 +114,6 @@ def run_sweep(
 
 
 def _counts(engine: Engine, sweep_id: int) -> tuple[int, int, int]:
-    from sqlalchemy import func, select
-    from sqlalchemy.orm import Session
-
-    from snnsweep.results.schema import Trial
-
     with Session(engine) as s:
         rows = dict(s.execute(select(Trial.status, func.count()).where(Trial.sweep_id == sweep_id).group_by(Trial.status)).all())
     total = sum(rows.values())
@@ -197,8 +194,6 @@ def _write(name: str, engine: Engine, fn: Any, *args: Any) -> None:
 
 def resume_spec(engine: Engine, name: str) -> SweepSpec:
     """The spec a recorded sweep was created from (its stored TOML and preset), hash-checked."""
-    from snnsweep.spec import parse_spec
-
     sweep = store.sweep_by_name(engine, name)
     spec = parse_spec(sweep.spec_toml, sweep.spec_path or f"{name}.toml", sweep.preset or None)
     if spec.spec_hash != sweep.spec_hash:

@@ -104,8 +104,6 @@ def _loopback_only() -> None:
     before the import, and correct the constant when Ray was imported earlier in this process.
     """
     os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
-    import sys
-
     constants = sys.modules.get("ray._private.ray_constants")
     if constants is not None:
         constants.ENABLE_RAY_CLUSTER = False
@@ -159,7 +157,7 @@ def check_address(address: str) -> str:
                         "its own local Ray instance)")
     client = address.startswith("ray://")
     if client:
-        from ray._private.utils import get_ray_client_dependency_error
+        from ray._private.utils import get_ray_client_dependency_error  # Ray on first use (see RayExecutor)
 
         if get_ray_client_dependency_error() is not None:
             raise UserError(f"{where}: Ray Client requires pip package `ray[client]` (not installed); give the head's "
@@ -191,7 +189,7 @@ def check_device(device: str | None, local: bool) -> None:
     otherwise every trial would start, fail and be recorded as failed."""
     if device is None:
         return
-    import torch
+    import torch  # on first use: the driver of a CPU sweep never loads it
 
     try:
         dev = torch.device(device)
@@ -223,7 +221,7 @@ class RayExecutor:
         address = address or os.environ.get("RAY_ADDRESS") or None
         if address is None or _is_loopback(address):
             _loopback_only()
-        import ray
+        import ray  # here, after _loopback_only: the inline executor and the commands that check a spec never import it
 
         self.ray = ray
         self.temp_dir: str | None = None

@@ -57,7 +57,7 @@ def budget_of(algo: Algorithm, settings: Any) -> int:
 
 
 def make_member(algo: Algorithm, plan: TrialPlan) -> Any:
-    from snnsweep.snn import Membrane
+    from snnsweep.snn import Membrane  # torch on first use: the driver plans populations, its workers train them
 
     membrane = None
     if plan.network == "snn":

@@ -32,7 +32,7 @@ class WorkerOutcome:
 def run_population(
     pop: Population, threads: int = 1, progress: Progress | None = None, device: str | None = None
 ) -> list[WorkerOutcome]:
-    import torch
+    import torch  # in the worker: the driver imports this module (through the executors) and never trains
 
     torch.set_num_threads(max(1, threads))  # one thread per task: tasks, not threads, fill the CPUs
     algo = get_algorithm(pop.algorithm)
@@ -55,7 +55,7 @@ def worker_host() -> str:
 def emulator_config(pop: Population, i: int) -> Any:
     """Everything the emulator needs to rebuild member i's network besides its weights: its plan's
     parameters, as `snnsweep emulate` reads them back from the trial's row (snnsweep.emulator.ScoreConfig)."""
-    from snnsweep.emulator.score import ScoreConfig
+    from snnsweep.emulator.score import ScoreConfig  # torch and gymnasium: in the worker only (see run_population)
 
     plan = pop.plans[i]
     env_id = getattr(pop.settings, get_algorithm(pop.algorithm).env_field)
@@ -72,7 +72,7 @@ def emulator_scores(pop: Population, results: list[Any], device: str | None) -> 
     out: list[dict[str, Any] | None] = [None] * len(results)
     if pop.emulator_episodes <= 0:
         return out
-    from snnsweep.agents.common import load_state_dict_bytes
+    from snnsweep.agents.common import load_state_dict_bytes  # torch: in the worker only (see run_population)
     from snnsweep.emulator.score import prepare_member, score_prepared
 
     start = time.perf_counter()
