@@ -312,7 +312,7 @@ def emulate_checkpoint_command(
 ) -> None:
     """Score a checkpoint file on the emulator without a results database."""
     from snnsweep.emulator import load_checkpoint, score_checkpoint
-    from snnsweep.emulator.score import parse_config
+    from snnsweep.emulator.trials import parse_config
 
     check_option("--episodes", episodes)
     check_option("--seed", seed)

@@ -444,3 +444,11 @@ def test_serve_on_loopback(db, tmp_path):
         server.server_close()
     with pytest.raises(UserError, match="no dashboards"):
         make_server(tmp_path / "empty", "127.0.0.1", 0)
+
+
+@pytest.mark.parametrize("name", ["t\n", "../x", "", ".hidden", "x" * 65])
+def test_a_page_is_refused_for_a_name_that_is_no_sweep_name(tmp_path: Path, name: str) -> None:
+    """The page's folder is named by the sweep: the spec's one rule decides (a trailing newline included)."""
+    with pytest.raises(UserError, match="invalid sweep name"):
+        site.check_sweep_name(name, tmp_path)
+    assert site.check_sweep_name("optuna-pendulum-smoke", tmp_path) == "optuna-pendulum-smoke"

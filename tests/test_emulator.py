@@ -296,3 +296,14 @@ def test_range_checks_the_engine_skips_could_not_have_fired():
                 assert all(torch.equal(a[k], b[k]) for k in ("u", "v", "s"))
             fired += int(sum(x.sum() for x in rec1.wraps) > 0) + int(sum(x.sum() for x in rec1.saturations) > 0)
     assert skipped > 20 and fired > 20, (skipped, fired)  # both happen: the comparison is not vacuous
+
+
+def test_the_emulator_config_names_environments_as_the_agents_do():
+    """Short names and ids of the TD3 environments (snnsweep.envs.ids), CartPole versions; nothing else."""
+    from snnsweep.emulator.score import ScoreConfig
+
+    assert ScoreConfig.from_dict({"env": "hopper", "sim_time": 3}).env_id == "Hopper-v5"
+    assert ScoreConfig.from_dict({"env_id": "Pendulum-v1", "sim_time": 3}).env_id == "Pendulum-v1"
+    assert ScoreConfig.from_dict({"env_id": "CartPole-v0", "sim_time": 3}).env_id == "CartPole-v0"
+    with pytest.raises(UserError, match=r"unknown environment 'MountainCar-v0'; expected one of pendulum, .*CartPole-v1"):
+        ScoreConfig.from_dict({"env_id": "MountainCar-v0", "sim_time": 3})

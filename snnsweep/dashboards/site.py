@@ -21,6 +21,7 @@ import plotly
 import plotly.graph_objects as go
 import plotly.offline
 
+from snnsweep import spec
 from snnsweep.dashboards import common, emulator, grid, optuna_figs, queries, stats, td3
 from snnsweep.dashboards.page import PLOTLY_JS, Block, Cell, Note, Section, Table, render_page
 from snnsweep.errors import UserError
@@ -33,10 +34,8 @@ TOP_N = 20
 
 
 def check_sweep_name(name: str, out_dir: Path | None = None) -> str:
-    """A sweep name is a folder name under the output folder: refuse anything that could escape it."""
-    if not isinstance(name, str) or not SWEEP_NAME.match(name):
-        raise UserError(f"invalid sweep name {name!r}: use 1-64 letters, digits, '.', '_' or '-', not starting with "
-                        "'.' or '-'")
+    """A sweep name (snnsweep.spec's rule) is a folder name under the output folder: refuse anything that could escape it."""
+    spec.check_sweep_name(name)
     if out_dir is not None:
         root = Path(out_dir).resolve()
         target = (root / name).resolve()

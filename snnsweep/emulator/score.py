@@ -39,6 +39,7 @@ from snnsweep.emulator.convert import ChipNetwork, bias_saturations, convert, ho
 from snnsweep.emulator.energy import ann_energy_pj, chip_energy_pj
 from snnsweep.emulator.engine import TIMINGS, ChipEngine
 from snnsweep.emulator.rollout import episodes_for, make_env, rollout
+from snnsweep.envs.ids import CARTPOLE_SPECS, resolve_env_id
 from snnsweep.errors import UserError
 from snnsweep.params import ENCODINGS, PARAMETERS
 from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
@@ -81,7 +82,7 @@ class ScoreConfig:
             raise UserError("emulator config needs 'sim_time'")
         sizes = config.get("sizes")
         cfg = cls(
-            env_id=resolve_env(str(env)),
+            env_id=_env_id(str(env)),
             sim_time=int(pick("sim_time")),
             timing=str(pick("timing", "reference")),
             readout=str(pick("readout", "leaky")),
@@ -101,31 +102,15 @@ class ScoreConfig:
         return cfg
 
 
-def parse_config(text: str) -> dict[str, Any]:
-    """A config given on the command line: JSON text, or the path of a JSON file."""
-    import json
-    from pathlib import Path
-
-    source = text
-    if not text.lstrip().startswith("{"):
-        path = Path(text)
-        if not path.is_file():
-            raise UserError(f"--config is neither JSON nor a file: {text}")
-        source = path.read_text()
+def _env_id(name: str) -> str:
+    """The gymnasium id of an environment an snnsweep agent trains on: a CartPole version (DQN), or a TD3
+    environment by short name or id (snnsweep.envs.ids, the one table of them)."""
+    if name in CARTPOLE_SPECS:
+        return name
     try:
-        config = json.loads(source)
-    except json.JSONDecodeError as exc:
-        raise UserError(f"--config is not valid JSON: {exc}") from None
-    if not isinstance(config, dict):
-        raise UserError("--config must be a JSON object")
-    return config
-
-
-def resolve_env(name: str) -> str:
-    """Short names of the project's environments (hopper, pendulum, ...) or gymnasium ids."""
-    from snnsweep.envs.gym_population import GYM_ENVS
-
-    return GYM_ENVS.get(name.lower(), name)
+        return resolve_env_id(name)
+    except UserError as exc:
+        raise UserError(f"emulator config: {exc} (or {', '.join(CARTPOLE_SPECS)})") from None
 
 
 @dataclass

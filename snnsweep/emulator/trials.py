@@ -1,11 +1,14 @@
-"""Scoring a stored trial on demand (`snnsweep emulate <trial-id>`): look up its checkpoint and
-parameters in the results database, score it, optionally store the score in its table.
+"""What the emulate commands do besides scoring: read `emulate-checkpoint --config` (`parse_config`),
+score a stored trial on demand (`snnsweep emulate <trial-id>`: look up its checkpoint and parameters
+in the results database, score it, optionally store the score in its table), and the rows both print.
 
 This is the one place the emulator reads the results database; scoring itself
 (`score_checkpoint`) only ever sees weights and a config dict.
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -13,6 +16,24 @@ from sqlalchemy.orm import Session
 from snnsweep.emulator.checkpoint import load_checkpoint
 from snnsweep.emulator.score import ScoreConfig, score_checkpoint
 from snnsweep.errors import UserError
+from snnsweep.results import EmulatorScore, Trial, connect
+
+
+def parse_config(text: str) -> dict[str, Any]:
+    """A config given on the command line: JSON text, or the path of a JSON file."""
+    source = text
+    if not text.lstrip().startswith("{"):
+        path = Path(text)
+        if not path.is_file():
+            raise UserError(f"--config is neither JSON nor a file: {text}")
+        source = path.read_text()
+    try:
+        config = json.loads(source)
+    except json.JSONDecodeError as exc:
+        raise UserError(f"--config is not valid JSON: {exc}") from None
+    if not isinstance(config, dict):
+        raise UserError("--config must be a JSON object")
+    return config
 
 
 def trial_config(trial: Any) -> ScoreConfig:
@@ -30,8 +51,6 @@ def score_trial(
     device: str | None = None,
 ) -> dict[str, Any]:
     """Score trial `trial_id`; with save=True its row in snn_emulator_scores is replaced by this score."""
-    from snnsweep.results import EmulatorScore, Trial, connect
-
     engine = connect(db, create=False)
     try:
         with Session(engine) as session:
