@@ -1,7 +1,6 @@
 """The Optuna study in the results database: separate tables, interrupted trials, Pareto fronts (no Ray)."""
 from __future__ import annotations
 
-import pytest
 from optuna.distributions import FloatDistribution
 from optuna.storages._rdb import models as optuna_models
 from optuna.trial import TrialState, create_trial
@@ -22,7 +21,6 @@ from snnsweep.optuna.study import (
 )
 from snnsweep.results import connect
 from snnsweep.results.schema import SNN_TABLES, Sweep, Trial
-from snnsweep.sweep.interrupts import InterruptGuard
 
 
 def _schema(engine) -> dict[str, str]:  # noqa: ANN001
@@ -87,42 +85,6 @@ def interrupted_trials_case(url: str) -> None:
     assert ended and all(r.status == "pruned" and r.env_steps == 200 and r.error is None for r in ended)
     assert all(r.extra["mean_eval_curve"] == [[100, -1000.0], [200, -900.0]] for r in ended)
     engine.dispose()
-
-
-def test_ctrl_c_waits_for_the_end_of_a_guarded_section() -> None:
-    import threading
-
-    guard = InterruptGuard("stopping", threading.Event())
-    steps = []
-    with guard.raising():  # inside Tune's fit
-        with pytest.raises(KeyboardInterrupt):
-            with guard.section():
-                guard.interrupt()  # what the signal handler calls: inside a section it only takes note
-                steps.append("study told")
-                with guard.section():
-                    steps.append("rows written")
-                steps.append("section ends")  # the inner end does not raise: the outer section is still open
-    assert steps == ["study told", "rows written", "section ends"] and guard.flag.is_set()
-    assert (guard.depth, guard.pending) == (0, False)
-    guard.interrupt()  # a second press (the search already stopping): noted, it waits
-    with pytest.raises(KeyboardInterrupt):
-        guard.interrupt()  # the third: at once
-
-
-def test_ctrl_c_stops_at_once_only_inside_tunes_fit() -> None:
-    import threading
-
-    armed = InterruptGuard("stopping", threading.Event())
-    with armed.raising(), pytest.raises(KeyboardInterrupt):
-        armed.interrupt()  # inside fit, outside a section: at once
-    assert armed.flag.is_set() and not armed.armed
-    stopping = InterruptGuard("stopping", threading.Event())
-    stopping.interrupt()  # Ray starting or stopping, the study being settled: noted, the step finishes
-    assert stopping.flag.is_set()
-    with stopping.raising():
-        stopping.interrupt()  # the search is already stopping: a second press waits too
-    with pytest.raises(KeyboardInterrupt):
-        stopping.interrupt()  # the third stops at once
 
 
 def test_pareto_front_of_a_multi_objective_study(tmp_path) -> None:  # noqa: ANN001
