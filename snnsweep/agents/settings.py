@@ -99,6 +99,9 @@ class TD3Settings:
     weight_scale: float = 1.0
     matmul_dtype: str = "float32"  # or "bfloat16" (AMX matmuls; elementwise stays float32)
     compile: bool | str = "auto"  # torch.compile the losses: true, false, or "auto" (where training outlasts compiling)
+    # CPU float32 spiking actors: forward and backward in native code (snnsweep.agents.td3.native);
+    # false, or where it cannot build: the torch path
+    native_actor: bool = True
     memory_fraction: float = 0.8  # refuse a replay that needs more than this share of MemAvailable
     progress_every: int = 100  # env steps between progress callbacks
 

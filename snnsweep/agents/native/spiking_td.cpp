@@ -649,6 +649,21 @@ Shape make_shape(int hidden, const int* width, int updates, int chip, float surr
   return sh;
 }
 
+// Member p's padded gradients g (as backward_block adds them) into the caller's [P, in, out] rows.
+void unpad_gradients(const Shape& sh, int p, const std::vector<floats>& g, float* const* grad) {
+  const int L = sh.hidden;
+  for (int l = 0; l <= L; ++l) {
+    const int rows = sh.width[l], cols = sh.width[l + 1], st = sh.stride[l + 1];
+    float* dst = grad[l] + static_cast<size_t>(p) * rows * cols;
+    if (l == L) {  // the readout's gradient is kept transposed, [out, stride[L]]
+      for (int k = 0; k < rows; ++k)
+        for (int a = 0; a < cols; ++a) dst[k * cols + a] = g[L][static_cast<size_t>(a) * sh.stride[L] + k];
+    } else {
+      for (int k = 0; k < rows; ++k) std::copy(g[l].begin() + k * st, g[l].begin() + k * st + cols, dst + k * cols);
+    }
+  }
+}
+
 }  // namespace
 
 extern "C" {
@@ -736,18 +751,69 @@ int snn_td_update(int P, int B, int hidden, const int* width, int updates, int c
       backward_block(sh, on, x + row * n0, g_q.data(), R, blk, g);
     }
     losses[p] = loss / static_cast<float>(B);
-    for (int l = 0; l <= L; ++l) {  // unpad into the caller's [in, out] rows
-      const int rows = width[l], cols = width[l + 1], st = sh.stride[l + 1];
-      float* dst = grad[l] + static_cast<size_t>(p) * rows * cols;
-      if (l == L) {
-        for (int k = 0; k < rows; ++k)
-          for (int a = 0; a < cols; ++a) dst[k * cols + a] = g[L][static_cast<size_t>(a) * sh.stride[L] + k];
-      } else {
-        for (int k = 0; k < rows; ++k) std::copy(g[l].begin() + k * st, g[l].begin() + k * st + cols, dst + k * cols);
-      }
-    }
+    unpad_gradients(sh, p, g, grad);
   }
   return 0;
+}
+
+// The readout membranes of B rows per member (a spiking actor: TD3's inference, its target actor,
+// the first half of its actor loss): out[p, b, a]. With `spikes` [P, B, L], also each row's spikes
+// of hidden layer l summed over its neurons and updates (the margins are then kept to count them).
+//   weights[l]: [P, width[l], width[l+1]]; alpha/beta/theta[l]: [P, width[l+1]]; gains [P, U];
+//   x [P, B, width[0]].
+void snn_forward(int P, int B, int hidden, const int* width, int updates, int chip, const float* const* weights,
+                 const float* const* alpha, const float* const* beta, const float* const* theta,
+                 const float* gains, const float* x, float* out, float* spikes) {
+  const Shape sh = make_shape(hidden, width, updates, chip, 0.0f);
+  const int L = hidden, n0 = width[0], n_out = width[L + 1];
+  Block blk(sh);
+  Member m;
+  for (int p = 0; p < P; ++p) {
+    prepare(sh, p, weights, alpha, beta, theta, false, m);
+    m.gains = gains + static_cast<size_t>(p) * updates;
+    for (int r0 = 0; r0 < B; r0 += kRows) {
+      const int R = std::min(kRows, B - r0);
+      const size_t row = static_cast<size_t>(p) * B + r0;
+      forward_block(sh, m, x + row * n0, R, blk, spikes != nullptr);
+      std::copy(blk.q.begin(), blk.q.begin() + static_cast<size_t>(R) * n_out, out + row * n_out);
+      if (spikes == nullptr) continue;
+      for (int r = 0; r < R; ++r)
+        for (int l = 0; l < L; ++l) {  // the margins of the real neurons that are positive: the spikes
+          int fired_total = 0;
+          for (int t = 0; t < updates; ++t) {
+            const float* over = blk.at(blk.over, l, r, t);
+            for (int j = 0; j < width[l + 1]; ++j) fired_total += over[j] > 0.0f;
+          }
+          spikes[(row + r) * L + l] = static_cast<float>(fired_total);
+        }
+    }
+  }
+}
+
+// d(sum_{p,b,a} g_out[p, b, a] out[p, b, a])/dW_l [P, in_l, out_l] (overwritten) for the readout
+// membranes `out` that snn_forward gives for x: the spiking actor's backward from dL/d readout
+// (TD3's actor loss through tanh). Arguments as snn_forward's, g_out [P, B, out].
+void snn_backward(int P, int B, int hidden, const int* width, int updates, int chip, const float* const* weights,
+                  const float* const* alpha, const float* const* beta, const float* const* theta,
+                  const float* gains, const float* x, const float* g_out, float surrogate, float* const* grad) {
+  const Shape sh = make_shape(hidden, width, updates, chip, surrogate);
+  const int L = hidden, n0 = width[0], n_out = width[L + 1];
+  Block blk(sh);
+  Member m;
+  std::vector<floats> g(L + 1);
+  for (int p = 0; p < P; ++p) {
+    prepare(sh, p, weights, alpha, beta, theta, true, m);
+    m.gains = gains + static_cast<size_t>(p) * updates;
+    for (int l = 0; l <= L; ++l)
+      g[l].assign(static_cast<size_t>(l == L ? n_out : width[l]) * sh.stride[l == L ? L : l + 1], 0.0f);
+    for (int r0 = 0; r0 < B; r0 += kRows) {
+      const int R = std::min(kRows, B - r0);
+      const size_t row = static_cast<size_t>(p) * B + r0;
+      forward_block(sh, m, x + row * n0, R, blk, true);
+      backward_block(sh, m, x + row * n0, g_out + row * n_out, R, blk, g);
+    }
+    unpad_gradients(sh, p, g, grad);
+  }
 }
 
 }  // extern "C"

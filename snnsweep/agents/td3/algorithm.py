@@ -19,7 +19,7 @@ follow Fujimoto et al. wherever they differ.
 """
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -132,7 +132,10 @@ class PopulationActor(nn.Module):
         self.register_buffer("ann_index", torch.as_tensor(self.ann_rows, dtype=torch.long), persistent=False)
         self.register_buffer("snn_index", torch.as_tensor(self.snn_rows, dtype=torch.long), persistent=False)
 
-    def forward(self, obs: torch.Tensor, obs_max: torch.Tensor, record: str | None = None):
+    def forward(self, obs: torch.Tensor, obs_max: torch.Tensor, record: str | None = None,
+                snn_readout: Callable[[torch.Tensor], torch.Tensor] | None = None):
+        """`snn_readout(x)`, if given, computes the spiking members' readout membranes from their encoded
+        input x [P_snn, B, in] instead of `self.snn` (the native backend: `snnsweep.agents.td3.native`)."""
         outs = []
         spikes = None
         if self.ann is not None:
@@ -140,7 +143,10 @@ class PopulationActor(nn.Module):
         if self.snn is not None:
             rows = self.snn_index
             x = encode(obs[rows] / obs_max[rows].unsqueeze(1), self.encoding)
-            mem, spikes = self.snn(x, record=record)
+            if snn_readout is None:
+                mem, spikes = self.snn(x, record=record)
+            else:
+                mem = snn_readout(x)
             outs.append(torch.tanh(mem) * self.max_action)
         action = outs[0] if len(outs) == 1 else torch.cat(outs)[self.inverse]
         return action, spikes

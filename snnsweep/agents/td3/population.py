@@ -35,6 +35,7 @@ from snnsweep.agents.td3.algorithm import (
     td3_targets,
     twin_critics,
 )
+from snnsweep.agents.td3.native import native_actor
 from snnsweep.envs.gym_population import GymPopulation, ObsNormaliser
 from snnsweep.errors import UserError
 
@@ -78,9 +79,17 @@ class TD3Population:
         compile_, notice = compiling.decide(s.compile, P * s.steps >= AUTO_COMPILE_MEMBER_STEPS, dev)
         if notice:
             compiling.notice(notice)
-        # the two losses hold nearly all of a step's arithmetic; compiled, inductor fuses the actor's LIF chain
-        self._critic_loss = compiling.CompiledOrEager(self.critic_loss_with, compile_)
-        self._actor_loss = compiling.CompiledOrEager(self.actor_loss_with, compile_)
+        # the spiking actors in native code where it runs (the critics and any ANN actors stay in torch)
+        self.native = native_actor(self.actor, self.actor_target, s, dev)
+        # the two losses hold nearly all of a step's arithmetic; compiled, inductor fuses the actor's LIF
+        # chain (torch path) or the critics' products, biases and ReLUs (native actor: the kernel computes
+        # the actions outside the compiled part)
+        if self.native is None:
+            self._critic_loss = compiling.CompiledOrEager(self.critic_loss_with, compile_)
+            self._actor_loss = compiling.CompiledOrEager(self.actor_loss_with, compile_)
+        else:
+            self._critic_loss = compiling.CompiledOrEager(self.critic_loss_given, compile_)
+            self._actor_loss = compiling.CompiledOrEager(self.actor_q_loss, compile_)
         self.replay = PopulationReplay([stream_seed(x, STREAM_REPLAY) for x in seeds], capacity, obs_dim, act_dim, device=dev)
         self.normaliser = ObsNormaliser(P, self.env.obs_high, device=dev)
         self.explore_rngs = [np.random.default_rng(stream_seed(x, STREAM_EXPLORE)) for x in seeds]
@@ -106,8 +115,7 @@ class TD3Population:
             return np.stack([rng.uniform(-hi, hi, A) for rng in self.explore_rngs]).astype(np.float32)
         with torch.no_grad():
             x = torch.as_tensor(obs, device=self.device).unsqueeze(1)
-            mu = functional_call(self.actor, self.actor_w.tensors, (x, self.normaliser.max_abs))[0]
-            mu = mu.squeeze(1).float().cpu().numpy()
+            mu = self.policy(x).squeeze(1).cpu().numpy()
         noise = np.stack([rng.normal(0.0, s.exploration_noise * hi, A) for rng in self.explore_rngs])
         return np.clip(mu + noise, -hi, hi).astype(np.float32)
 
@@ -138,6 +146,21 @@ class TD3Population:
         if self.env_steps > self.settings.warmup_steps:
             self.learn()
 
+    def policy(self, obs: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """mu(s) [P, B, act_dim] float32 of the online (or target) actors, without gradient."""
+        actor, weights = (self.actor_target, self.actor_target_w) if target else (self.actor, self.actor_w)
+        with torch.no_grad():
+            if self.native is not None:
+                return actor(obs, self.normaliser.max_abs, snn_readout=lambda x: self.native.forward(x, target)[0])[0]
+            return functional_call(actor, weights.tensors, (obs, self.normaliser.max_abs))[0].float()
+
+    @property
+    def backends(self) -> dict[str, str]:
+        """Which code computes each part of a step (recorded in every member's result)."""
+        actor = "native" if self.native is not None else "torch"
+        losses = "compiled" if self.compiled else "eager"
+        return {"actor": actor if self.actor.snn is not None else "torch", "critics": f"torch-{losses}"}
+
     @property
     def compiled(self) -> bool:
         return self._critic_loss.active
@@ -160,6 +183,9 @@ class TD3Population:
 
     def critic_loss(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
         """Per-member critic loss [P]: MSE(Q1, y) + MSE(Q2, y) with the smoothed, twin-min target."""
+        if self.native is not None:
+            a_next = self.policy(batch["next_obs"], target=True)
+            return self._critic_loss(batch, a_next, noise, self.critics_w.tensors, self.critics_target_w.tensors)
         return self._critic_loss(batch, noise, self.critics_w.tensors, self.critics_target_w.tensors,
                                  self.actor_target_w.tensors)
 
@@ -169,11 +195,19 @@ class TD3Population:
     ) -> torch.Tensor:
         """`critic_loss` with the networks' bf16 weight copies passed in (`MatmulCopies.tensors`; empty in
         float32), so that the compiled function takes them as inputs."""
+        with torch.no_grad():
+            a_next = functional_call(self.actor_target, actor_target_w, (batch["next_obs"], self.normaliser.max_abs))[0]
+        return self.critic_loss_given(batch, a_next.float(), noise, critics_w, critics_target_w)
+
+    def critic_loss_given(
+        self, batch: dict[str, torch.Tensor], a_next: torch.Tensor, noise: torch.Tensor,
+        critics_w: dict[str, torch.Tensor], critics_target_w: dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """`critic_loss_with` from the target actors' actions a_next = mu'(s') [P, B, act_dim] (before smoothing)."""
         s, P = self.settings, self.num_members
         obs, act = batch["obs"], batch["action"]
         with torch.no_grad():
             nxt = batch["next_obs"]
-            a_next = functional_call(self.actor_target, actor_target_w, (nxt, self.normaliser.max_abs))[0].float()
             a_next = smoothed_target_actions(a_next, noise, s, self.max_action)
             x_next = torch.cat([nxt, a_next], dim=-1)
             q_next = functional_call(self.critics_target, critics_target_w, (torch.cat([x_next, x_next]),)).squeeze(-1)
@@ -192,7 +226,30 @@ class TD3Population:
                         critics_fixed: dict[str, torch.Tensor]) -> torch.Tensor:
         """`actor_loss` with the actor's weight copies and the critics' constant weights passed in."""
         a = functional_call(self.actor, actor_w, (obs, self.normaliser.max_abs))[0].float()
+        return self.actor_q_loss(obs, a, critics_fixed)
+
+    def actor_q_loss(self, obs: torch.Tensor, a: torch.Tensor, critics_fixed: dict[str, torch.Tensor]) -> torch.Tensor:
+        """-mean Q1(s, a) per member [P] for the actions a [P, B, act_dim]."""
         return -functional_call(self.critics, critics_fixed, (torch.cat([obs, a], dim=-1),)).mean(dim=(1, 2))
+
+    def native_actor_step(self, obs: torch.Tensor, rows: torch.Tensor,
+                          critics_fixed: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The actor loss [P] and its gradients in the actors' .grad, with the spiking actors in native code:
+        the kernel's readout membranes enter autograd as a leaf, whose gradient (through the critic and the
+        tanh) the kernel's backward turns into the spiking weights' gradients."""
+        kept: dict[str, torch.Tensor] = {}
+
+        def readout(x: torch.Tensor) -> torch.Tensor:
+            kept["x"], kept["mem"] = x, self.native.forward(x)[0].requires_grad_()
+            return kept["mem"]
+
+        a = self.actor(obs, self.normaliser.max_abs, snn_readout=readout)[0]
+        losses = self._actor_loss(obs, a, critics_fixed)
+        losses[rows].sum().backward()
+        g_mem = kept["mem"].grad if kept["mem"].grad is not None else torch.zeros_like(kept["mem"])
+        for w, g in zip(self.actor.snn.weights, self.native.backward(kept["x"], g_mem)):
+            w.grad = g
+        return losses
 
     def learn(self) -> None:
         """One critic update for every member; every `policy_delay` updates also the actor and the targets."""
@@ -209,10 +266,14 @@ class TD3Population:
         self.critic_updates += 1
         self._check_finite(self.last_critic_loss, "critic loss")
         if self.critic_updates % s.policy_delay == 0:
-            a_losses = self.actor_loss(batch["obs"])
             self.actor_opt.zero_grad(set_to_none=True)
             rows = torch.as_tensor(np.flatnonzero(self.active), device=self.device)
-            a_losses[rows].sum().backward()
+            if self.native is not None:
+                fixed = {n: p.detach() for n, p in self.critics.named_parameters()}
+                a_losses = self.native_actor_step(batch["obs"], rows, fixed)
+            else:
+                a_losses = self.actor_loss(batch["obs"])
+                a_losses[rows].sum().backward()
             self.actor_w.grads_to_masters()
             self.actor_opt.step()
             self.actor_w.refresh()
@@ -400,6 +461,7 @@ def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float 
             "train_metric": train_metric,
             "critic_updates": pop.critic_updates,
             "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": pop.compiled, "compile_s": pop.compile_s,
+            "backends": pop.backends,
         },
         checkpoint=state_dict_bytes(pop.actor_checkpoint(p)),
         artifacts=artifacts,
