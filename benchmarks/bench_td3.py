@@ -1,135 +1,270 @@
-"""TD3 throughput: env-steps/s including learning, spiking actor (400/300, T = 5) on Hopper-v5.
+"""TD3 throughput on one core: env-steps/s including learning, spiking actor (400/300, T = 5), Hopper-v5.
 
-Measures, in one process so the ratios share the machine's load:
-  * one member (snn-uniform) alone;
-  * a population of 10 (5 seeds x snn-uniform/snn-random) trained together, against the same 10
-    members trained one by one (aggregate env-steps/s = 10 x steps / total time);
-  * fp32 against bf16 matmuls for the population, eager and with both losses compiled
-    (`TD3Settings.compile`; compilation happens in the untimed steps and is reported apart).
-Each measurement runs `--warmup` steps of random actions (not timed), then times `--steps`
-learning steps (env step + actor inference + one critic update, actor/targets every 2nd).
+Measures, in one process so that compared figures share the machine's load (alternating rounds,
+the best round of each kept):
+  * populations of 10 spiking members (5 seeds x snn-uniform/snn-random): the native actor (the
+    default on a CPU) and the torch actor, eager and with the losses compiled; 10 ANN members;
+    one spiking member alone;
+  * where the time of a native population step goes (environment, acting, replay, critic loss,
+    backward passes, Adam, target update), as shares of the step;
+  * the floor: the critics' and the actor's dense products per member-step at the batched-matmul
+    rate measured here at the critics' shapes (the products that no kernel can skip);
+  * with --study, the paper presets' wall time on this machine, projected from short runs through
+    the real `snnsweep td3 <env>` path (Ray, two workers): each population's per-step learning cost,
+    its evaluation cost per evaluated env step (episodes assumed full length: an upper bound) and its
+    set-up, scaled to the paper's 1e6 steps, the populations scheduled longest first over the workers.
 
-    .venv/bin/python benchmarks/bench_td3.py            # full (a few minutes on 2 cores)
-    .venv/bin/python benchmarks/bench_td3.py --quick    # smoke run
-    .venv/bin/python benchmarks/bench_td3.py --pendulum-learning   # also: bf16 vs fp32 learning on Pendulum
+    .venv/bin/python benchmarks/bench_td3.py --threads 1                  # throughput, ~5 min
+    .venv/bin/python benchmarks/bench_td3.py --threads 1 --study hopper   # + the Hopper paper preset
+    .venv/bin/python benchmarks/bench_td3.py --study all --no-throughput  # the four environments' presets
+    .venv/bin/python benchmarks/bench_td3.py --quick                      # smoke run
 
-Prints a JSON summary (also written to --json if given). Results: docs/BENCHMARKS.md, TD3 section.
+Prints a JSON summary (also written to --json). Results: docs/BENCHMARKS.md, "bench_td3.py".
+bf16 matmuls are measured only where the processor has bf16 matrix units (snnsweep.agents.hardware).
 """
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
-from compare_bf16 import paired
+from projection import cpu_model, emit, longest_first
 
-from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings, train_population
+from snnsweep.agents import hardware
+from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings
 
-PUBLISHED_SNN_STEPS_PER_S = 77.0  # the published code, spiking actor, Hopper-v5, on this machine (issue 4)
+ROOT = Path(__file__).resolve().parents[1]
+SPIKING_10 = [TD3Member(v, None, s) for v in ("snn-uniform", "snn-random") for s in range(5)]
+ANN_10 = [TD3Member("ann", None, s) for s in range(10)]
+PAPER_STEPS = 1_000_000
+STUDY_ENVS = ("pendulum", "hopper", "halfcheetah", "ant")
 
 
-def steps_per_second(members, steps: int, warmup: int, dtype: str, device: str, compile_: bool = False,
-                     timings: dict | None = None) -> float:
-    s = TD3Settings(env="hopper", steps=warmup + steps + 1, warmup_steps=warmup, eval_every=0,
-                    replay_size=warmup + steps + 1, matmul_dtype=dtype, compile=compile_)
-    pop = TD3Population(s, members, device=device)
-    for _ in range(warmup + 2):  # random actions, then two updates (allocations, compilation) before the clock starts
+def machine() -> dict:
+    flags = hardware.cpu_flags()
+    isa = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "isa": isa, "torch": torch.__version__,
+            "threads": torch.get_num_threads(), "python": platform.python_version()}
+
+
+def make_population(members, a, native: bool, compile_: bool, dtype: str = "float32") -> TD3Population:
+    s = TD3Settings(env=a.env, steps=10 * (a.warmup + a.steps), warmup_steps=a.warmup, eval_every=0,
+                    replay_size=a.warmup + 4 * a.steps, matmul_dtype=dtype, compile=compile_, native_actor=native)
+    return TD3Population(s, members, device=a.device)
+
+
+class PhaseClock:
+    """Wall time per phase of a population's steps: wraps the population's methods (benchmark only)."""
+
+    PHASES = {"environment": ("env", "step"), "act": (None, "act"), "replay write": ("replay", "add"),
+              "replay sample": ("replay", "sample"), "critic loss": (None, "critic_loss"),
+              "Adam (critics)": ("critic_opt", "step"), "actor loss and backward": (None, "native_actor_step"),
+              "Adam (actor)": ("actor_opt", "step"), "target update": (None, "update_targets")}
+
+    def __init__(self, pop: TD3Population) -> None:
+        self.seconds = dict.fromkeys(self.PHASES, 0.0)
+        for phase, (owner, name) in self.PHASES.items():
+            obj = pop if owner is None else getattr(pop, owner)
+            setattr(obj, name, self._timed(phase, getattr(obj, name)))
+
+    def _timed(self, phase, fn):
+        def timed(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[phase] += time.perf_counter() - start
+        return timed
+
+
+def time_steps(pop: TD3Population, a, clock: PhaseClock | None = None) -> float:
+    """Seconds per population step over `a.steps` learning steps (after warm-up and two untimed updates)."""
+    while pop.env_steps < a.warmup + 2:
         pop.step()
+    if clock is not None:
+        clock.seconds = dict.fromkeys(clock.seconds, 0.0)
     start = time.perf_counter()
-    for _ in range(steps):
+    for _ in range(a.steps):
         pop.step()
-    elapsed = time.perf_counter() - start
-    if timings is not None:
-        timings["compile_s"] = pop.compile_s
-    pop.close()
-    return steps / elapsed
+    return (time.perf_counter() - start) / a.steps
 
 
-def pendulum_learning(steps: int, seeds: int, device: str) -> dict:
-    """bf16 against fp32 matmuls, paired by seed: final evaluation return (10 episodes) of spiking actors
-    (snn-uniform, 400/300) on Pendulum, `seeds` members per precision trained as one compiled population."""
-    out: dict = {"steps": steps, "seeds": seeds}
-    members = [TD3Member("snn-uniform", None, k) for k in range(seeds)]
-    for dtype in ("float32", "bfloat16"):
-        s = TD3Settings(env="pendulum", steps=steps, eval_every=0, final_eval_episodes=10, matmul_dtype=dtype,
-                        compile=True)
-        start = time.perf_counter()
-        res = train_population(s, members, device=device)
-        out[dtype] = {"metrics": [r.metric for r in res], "wall_s": time.perf_counter() - start}
-    fp32, bf16 = (np.array([np.nan if m is None else m for m in out[d]["metrics"]], dtype=float)
-                  for d in ("float32", "bfloat16"))
-    out["paired"] = paired(fp32, bf16)  # bf16 - fp32 over the seeds where both members completed
+def throughput(a) -> dict:
+    """Aggregate env-steps/s of each variant, best of `a.rounds` alternating rounds."""
+    variants = {
+        "spiking10_native_eager": (SPIKING_10, True, False),
+        "spiking10_native_compiled": (SPIKING_10, True, True),
+        "spiking10_torch_eager": (SPIKING_10, False, False),
+        "spiking10_torch_compiled": (SPIKING_10, False, True),
+        "ann10_eager": (ANN_10, True, False),
+        "ann10_compiled": (ANN_10, True, True),
+        "spiking1_native_eager": (SPIKING_10[:1], True, False),
+    }
+    if a.no_compile:
+        variants = {k: v for k, v in variants.items() if not v[2]}
+    if hardware.bf16_matmul_units(torch.device(a.device).type):
+        variants["spiking10_torch_bf16_compiled"] = (SPIKING_10, False, True)
+    pops = {}
+    for name, (members, native, compile_) in variants.items():
+        pops[name] = make_population(members, a, native, compile_, "bfloat16" if "bf16" in name else "float32")
+        while pops[name].env_steps < a.warmup + 2:  # compile (or load the cache) before any clock runs
+            pops[name].step()
+    best: dict[str, float] = {}
+    for _ in range(a.rounds):
+        for name, pop in pops.items():
+            per_step = time_steps(pop, a)
+            best[name] = min(best.get(name, per_step), per_step)
+    out = {name: len(variants[name][0]) / s for name, s in best.items()}  # aggregate env-steps/s
+    out["compile_s"] = {name: pop.compile_s for name, pop in pops.items() if pop.compiled}
+    for pop in pops.values():
+        pop.close()
     return out
 
 
-def throughput(a: argparse.Namespace) -> dict:
-    """The env-steps/s measurements (module docstring)."""
-    seeds = range(5)
-    population = [TD3Member(v, None, s) for v in ("snn-uniform", "snn-random") for s in seeds]
-    r = {"machine": f"{platform.node()} {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-                    f"{torch.get_num_threads()} threads",
-         "steps_timed": a.steps}
-    one = steps_per_second([population[0]], a.steps, a.warmup, "float32", a.device)
-    r["one_member_fp32"] = one
-    one_by_one_times = [1.0 / steps_per_second([m], a.steps, a.warmup, "float32", a.device) for m in population]
-    r["ten_one_by_one_aggregate_fp32"] = len(population) / sum(one_by_one_times)
-    for dtype in ("float32", "bfloat16"):
-        pop = steps_per_second(population, a.steps, a.warmup, dtype, a.device)
-        r[f"population10_per_member_{dtype}"] = pop
-        r[f"population10_aggregate_{dtype}"] = pop * len(population)
-    if not a.no_compile:
-        for dtype in ("float32", "bfloat16"):
-            timings: dict = {}
-            pop = steps_per_second(population, a.steps, a.warmup, dtype, a.device, compile_=True, timings=timings)
-            r[f"population10_aggregate_{dtype}_compiled"] = pop * len(population)
-            r[f"compile_s_{dtype}"] = timings["compile_s"]
-            r[f"speedup_{dtype}_compiled_vs_fp32_eager_population"] = pop * len(population) / r["population10_aggregate_float32"]
-    r["speedup_population_vs_one_by_one_fp32"] = r["population10_aggregate_float32"] / r["ten_one_by_one_aggregate_fp32"]
-    r["speedup_bf16_vs_fp32_population"] = r["population10_aggregate_bfloat16"] / r["population10_aggregate_float32"]
-    r["aggregate_vs_published_77"] = r["population10_aggregate_float32"] / PUBLISHED_SNN_STEPS_PER_S
-    r["loadavg_end"] = os.getloadavg()
-    return r
+def phases(a, native: bool = True, compile_: bool = True) -> dict:
+    """Shares of a spiking population step per phase (the rest: the critics' and the torch actor's backward)."""
+    pop = make_population(SPIKING_10, a, native, compile_)
+    clock = PhaseClock(pop)
+    per_step = time_steps(pop, a, clock)
+    pop.close()
+    total = per_step * a.steps
+    shares = {k: v / total for k, v in clock.seconds.items() if v > 0}
+    shares["critic backward and the rest"] = max(0.0, 1.0 - sum(shares.values()))
+    return {"ms_per_population_step": per_step * 1e3, "shares": {k: round(v, 4) for k, v in shares.items()}}
+
+
+def bmm_rate(shapes, repeats: int) -> float:
+    """Measured batched-matmul FLOP/s (median of `repeats`) over the critics' three product shapes."""
+    rates = []
+    for m, k, n, batch in shapes:
+        x, w = torch.randn(batch, m, k), torch.randn(batch, k, n)
+        for _ in range(3):
+            torch.bmm(x, w)
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            torch.bmm(x, w)
+            times.append(time.perf_counter() - start)
+        rates.append(2 * m * k * n * batch / float(np.median(times)))
+    return float(np.median(rates))
+
+
+def floor(a, obs_dim: int = 11, act_dim: int = 3, hidden=(400, 300), batch: int = 100, updates: int = 4,
+          encoded: int = 22, members: int = 10) -> dict:
+    """The dense FLOPs of one member-step at the measured batched-matmul rate (critics: target, online
+    forward and backward, the actor loss's Q1 pass and input gradients; actor: its input products and the
+    backward's dL/d spikes product through the second layer), as ms per member-step and env-steps/s."""
+    sizes = [obs_dim + act_dim, *hidden, 1]
+    layers = list(zip(sizes[:-1], sizes[1:]))
+    macs = sum(i * o for i, o in layers)
+    first = layers[0][0] * layers[0][1]
+    critic = batch * (2 * macs + 2 * (macs + macs + macs - first) + 0.5 * (macs + macs))
+    actor_in = batch * encoded * hidden[0] * (1 + 0.5 * 3)  # target actor, then per actor update: forward, recompute, grad W0
+    actor_back = 0.5 * batch * updates * hidden[0] * hidden[1]
+    flops = 2 * (critic + actor_in + actor_back)
+    shapes = [(batch, hidden[0], hidden[1], 2 * members), (hidden[0], batch, hidden[1], 2 * members),
+              (batch, hidden[1], hidden[0], 2 * members)]
+    rate = bmm_rate(shapes, repeats=20 if not a.quick else 3)
+    ms = flops / rate * 1e3
+    return {"dense_gflop_per_member_step": flops / 1e9, "bmm_gflops_measured": rate / 1e9,
+            "floor_ms_per_member_step": ms, "floor_env_steps_per_s": 1e3 / ms}
+
+
+# -- the paper presets, projected through the real `snnsweep td3` path ------------------------------
+
+def study(env: str, a) -> dict:
+    """Run td3-<env>.toml's paper grid at a short budget through `snnsweep td3` and project the paper preset."""
+    spec = ROOT / "snnsweep" / "sweeps" / f"td3-{env}.toml"
+    work = Path(tempfile.mkdtemp(prefix=f"bench-td3-{env}-"))
+    bench = work / f"td3-{env}-bench.toml"
+    steps = a.study_steps
+    bench.write_text(spec.read_text() + f"\n[presets.bench]\nagent = {{ steps = {steps}, eval_every = {steps // 2}, "
+                     "final_eval_episodes = 10 }\nexecution = { emulator_episodes = 0 }\n")
+    cmd = [sys.executable, "-m", "snnsweep.cli", "td3", str(bench), "--preset", "bench", "--db", str(work / "bench.db"),
+           "--storage", str(work / "storage"), "--dashboards", str(work / "dashboards"), "--workers", str(a.workers)]
+    start = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+    wall = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"snnsweep td3 {env} failed: {done.stderr.strip().splitlines()[-1:]}")
+    from snnsweep.results import load_trials
+    from snnsweep.spec import load_spec
+    from snnsweep.sweep.grid import expand
+    from snnsweep.sweep.populations import split_populations
+
+    df = load_trials(str(work / "bench.db"), f"td3-{env}-bench")
+    paper = load_spec(spec, "paper")
+    s = paper.agent
+    warmup = 1_000
+    evals = PAPER_STEPS // 5_000 - 1
+    max_len = 200 if env == "pendulum" else 1_000
+    # per population (its members share one timing record): the costs a longer budget scales
+    pops = {}
+    for extra in df["extra"]:
+        t = extra["timings"]
+        key = (t["setup_s"], t["learn_s"])
+        pops[key] = {"members": pops.get(key, {}).get("members", 0) + 1, "variant": extra["variant"], **t}
+    by_variant: dict[str, list[float]] = {}
+    for p in pops.values():
+        learn = p["learn_s"] / (steps - warmup)
+        eval_step = p["eval_s"] / max(p["eval_env_steps"], 1)
+        final_step = p["final_eval_s"] / max(p["final_eval_env_steps"], 1)
+        paper_s = (p["setup_s"] + p["warmup_s"] + learn * (PAPER_STEPS - warmup)
+                   + eval_step * evals * 10 * max_len * p["members"] + final_step * 100 * max_len * p["members"])
+        by_variant.setdefault(p["variant"], []).append(paper_s / p["members"])  # seconds per member
+    per_member = {v: float(np.mean(x)) for v, x in by_variant.items()}
+    # the paper preset's own populations, longest first over the workers
+    plans = expand(paper)
+    populations = split_populations(paper, plans, list(range(len(plans))), workers=a.workers)
+    durations = []
+    for pop in populations:
+        variants = [pl.variant for pl in pop.plans]
+        durations.append(sum(per_member.get(v, per_member.get("snn-uniform", 0.0)) for v in variants))
+    return {"env": env, "short_steps": steps, "short_wall_s": wall, "per_member_paper_h": {v: x / 3600 for v, x in per_member.items()},
+            "populations": [len(p.plans) for p in populations], "projected_paper_h": longest_first(durations, a.workers) / 3600,
+            "paper_steps": PAPER_STEPS, "eval_assumes_full_episodes": max_len, "agent": {k: s[k] for k in s if k == "steps"}}
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=200, help="timed learning steps per measurement")
+    p.add_argument("--steps", type=int, default=100, help="timed learning steps per measurement and round")
     p.add_argument("--warmup", type=int, default=200, help="untimed random-action steps before (>= batch size)")
-    p.add_argument("--quick", action="store_true", help="smoke run: 20 timed steps")
+    p.add_argument("--rounds", type=int, default=3, help="alternating rounds (the best of each variant is kept)")
+    p.add_argument("--env", default="hopper")
+    p.add_argument("--quick", action="store_true", help="smoke run: 10 timed steps, one round")
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--pendulum-learning", type=int, nargs="?", const=6000, default=0,
-                   help="also compare fp32/bf16 learning on Pendulum for N env steps (default 6000)")
-    p.add_argument("--pendulum-seeds", type=int, default=10, help="paired seeds of the Pendulum comparison")
-    p.add_argument("--pendulum-only", action="store_true", help="run only the Pendulum comparison")
-    p.add_argument("--cold-cache", action="store_true",
-                   help="compile against an empty inductor cache (a fresh temp folder): the first-call times are cold")
-    p.add_argument("--no-compile", action="store_true", help="skip the compiled population measurements")
+    p.add_argument("--no-compile", action="store_true", help="skip the compiled measurements")
+    p.add_argument("--no-throughput", action="store_true", help="only the --study projections")
+    p.add_argument("--study", nargs="*", default=None, help="project the paper presets of these envs ('all': the four)")
+    p.add_argument("--study-steps", type=int, default=3_000, help="env steps per member of the short study runs")
+    p.add_argument("--workers", type=int, default=2, help="Ray workers of the study runs")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.quick:
-        a.steps, a.warmup = 20, 120
+        a.steps, a.warmup, a.rounds, a.study_steps = 10, 120, 1, 1_500
     if a.threads:
         torch.set_num_threads(a.threads)
-    if a.cold_cache:
-        os.environ["TORCHINDUCTOR_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench-td3-inductor-")
-    r = {"command": "python benchmarks/bench_td3.py " + " ".join(sys.argv[1:] if argv is None else argv)}
-    if not a.pendulum_only:
-        r.update(throughput(a))
-    if a.pendulum_learning or a.pendulum_only:
-        r["pendulum_learning"] = pendulum_learning(a.pendulum_learning or 6000, a.pendulum_seeds, a.device)
-    text = json.dumps(r, indent=2)
-    print(text)
-    if a.json:
-        with open(a.json, "w") as f:
-            f.write(text + "\n")
-    return r
+    r: dict = {"command": "python benchmarks/bench_td3.py " + " ".join(sys.argv[1:] if argv is None else argv),
+               "date": time.strftime("%Y-%m-%d"), "machine": machine(), "loadavg_start": os.getloadavg()}
+    if not a.no_throughput:
+        r["aggregate_env_steps_per_s"] = throughput(a)
+        r["phases_native_compiled"] = phases(a)
+        r["floor"] = floor(a)
+        best = max(v for k, v in r["aggregate_env_steps_per_s"].items() if k.startswith("spiking10_"))
+        r["spiking10_best_vs_floor"] = best / r["floor"]["floor_env_steps_per_s"]
+    if a.study is not None:
+        envs = STUDY_ENVS if a.study in ([], ["all"]) else a.study
+        r["study"] = {env: study(env, a) for env in envs}
+    r["loadavg_end"] = os.getloadavg()
+    return emit(r, a.json)
 
 
 if __name__ == "__main__":

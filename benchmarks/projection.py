@@ -176,3 +176,14 @@ def cpu_model() -> str:
     flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
     vector = next((f for f in ("amx_tile", "avx512f", "avx2") if f in flags), "no avx2")
     return f"{name} ({vector})"
+
+
+def emit(result: dict, json_path: str | None) -> dict:
+    """Print a benchmark's JSON summary, and write it to `json_path` if given."""
+    import json
+
+    text = json.dumps(result, indent=2)
+    print(text)
+    if json_path:
+        Path(json_path).write_text(text + "\n")
+    return result

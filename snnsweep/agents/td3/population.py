@@ -7,6 +7,7 @@ actor and target update every `policy_delay`, evaluation, and each member's resu
 from __future__ import annotations
 
 import copy
+import functools
 import time
 from collections.abc import Callable, Sequence
 
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 from torch.func import functional_call
 
-from snnsweep.agents import compiling
+from snnsweep.agents import compiling, hardware
 from snnsweep.agents.common import MemberResult, member_state, paper_metrics, state_dict_bytes
 from snnsweep.agents.matmul_copies import MatmulCopies
 from snnsweep.agents.memory import check_replay_memory  # /proc/meminfo: plumbing beside the algorithm
@@ -46,9 +47,12 @@ class TD3Population:
     def __init__(self, settings: TD3Settings, members: Sequence[TD3Member], device: torch.device | str | None = None):
         if not members:
             raise UserError("a population needs at least one member")
-        self.settings = s = settings
         self.members = list(members)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        slow = hardware.slow_matmul_dtype_notice(settings.matmul_dtype, self.device.type)
+        if slow:
+            _notice_once(slow)
+        self.settings = s = settings
         self.membranes = [m.membrane if m.membrane is not None else default_membrane(s.env, m.variant) for m in members]
         seeds = [m.seed for m in members]
         self.env = GymPopulation(s.env, seeds)
@@ -84,12 +88,9 @@ class TD3Population:
         # the two losses hold nearly all of a step's arithmetic; compiled, inductor fuses the actor's LIF
         # chain (torch path) or the critics' products, biases and ReLUs (native actor: the kernel computes
         # the actions outside the compiled part)
-        if self.native is None:
-            self._critic_loss = compiling.CompiledOrEager(self.critic_loss_with, compile_)
-            self._actor_loss = compiling.CompiledOrEager(self.actor_loss_with, compile_)
-        else:
-            self._critic_loss = compiling.CompiledOrEager(self.critic_loss_given, compile_)
-            self._actor_loss = compiling.CompiledOrEager(self.actor_q_loss, compile_)
+        native = self.native is not None
+        self._critic_loss = compiling.CompiledOrEager(self.critic_loss_given if native else self.critic_loss_with, compile_)
+        self._actor_loss = compiling.CompiledOrEager(self.actor_q_loss if native else self.actor_loss_with, compile_)
         self.replay = PopulationReplay([stream_seed(x, STREAM_REPLAY) for x in seeds], capacity, obs_dim, act_dim, device=dev)
         self.normaliser = ObsNormaliser(P, self.env.obs_high, device=dev)
         self.explore_rngs = [np.random.default_rng(stream_seed(x, STREAM_EXPLORE)) for x in seeds]
@@ -100,6 +101,7 @@ class TD3Population:
         self.eval_curve: list[list[list[float]]] = [[] for _ in range(P)]
         self.critic_updates = 0
         self.env_steps = 0
+        self.eval_env_steps = 0  # environment steps of every evaluation so far, all members together
         self.last_critic_loss = torch.full((P,), float("nan"))
         self.last_actor_loss = torch.full((P,), float("nan"))
         obs = torch.as_tensor(self.env.reset(), device=dev)
@@ -220,7 +222,9 @@ class TD3Population:
         """Per-member actor loss [P]: -mean Q1(s, mu(s)). The critics' weights enter as constants: the
         actor step needs no gradient for them (a compiled backward would otherwise compute it)."""
         fixed = {**{n: p.detach() for n, p in self.critics.named_parameters()}, **self.critics_w.detached()}
-        return self._actor_loss(obs, self.actor_w.tensors, fixed)
+        # with the native actor, the compiled loss is `actor_q_loss`; this one then runs the torch actor
+        loss = self._actor_loss if self.native is None else self.actor_loss_with
+        return loss(obs, self.actor_w.tensors, fixed)
 
     def actor_loss_with(self, obs: torch.Tensor, actor_w: dict[str, torch.Tensor],
                         critics_fixed: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -333,6 +337,7 @@ class TD3Population:
             alive[self.active] = True
             record_raster = raster and start == 0
             while alive.any():
+                self.eval_env_steps += int(alive.sum())
                 with torch.no_grad():
                     a, rec = self.actor(torch.as_tensor(obs, device=self.device), obs_max,
                                         record=("raster" if record_raster else "counts") if snn_rows else None)
@@ -407,26 +412,38 @@ def train_population(
     start = time.perf_counter()
     pop = TD3Population(settings, members, device)
     s = settings
+    # where the wall time goes, per phase (extra["timings"]): what a projection to a longer budget scales
+    timings = {"setup_s": time.perf_counter() - start, "warmup_s": 0.0, "learn_s": 0.0, "eval_s": 0.0,
+               "eval_env_steps": 0, "final_eval_s": 0.0, "final_eval_env_steps": 0}
     try:
         for _ in range(s.steps):
+            tick = time.perf_counter()
             pop.step()
+            timings["learn_s" if pop.env_steps > s.warmup_steps else "warmup_s"] += time.perf_counter() - tick
             if s.eval_every and pop.env_steps % s.eval_every == 0 and pop.env_steps < s.steps:
+                tick = time.perf_counter()
                 pop.periodic_eval()
+                timings["eval_s"] += time.perf_counter() - tick
                 if on_eval is not None:
                     on_eval(pop.env_steps, [c[-1][1] if pop.active[p] and c else float("nan") for p, c in enumerate(pop.eval_curve)])
             if progress is not None and (pop.env_steps % s.progress_every == 0 or pop.env_steps == s.steps):
                 progress(pop.env_steps, s.steps)
             if not pop.active.any():
                 break
+        tick, timings["eval_env_steps"] = time.perf_counter(), pop.eval_env_steps
         final = pop.evaluate(s.final_eval_episodes, raster=True)
+        timings["final_eval_s"] = time.perf_counter() - tick
+        timings["final_eval_env_steps"] = pop.eval_env_steps - timings["eval_env_steps"]
         wall = time.perf_counter() - start
         threshold = pop.env.envs[0].spec.reward_threshold if pop.env.envs[0].spec else None
-        return [_result(pop, p, final, reward_threshold=threshold, wall_time=wall) for p in range(len(members))]
+        return [_result(pop, p, final, reward_threshold=threshold, wall_time=wall, timings=timings)
+                for p in range(len(members))]
     finally:
         pop.close()
 
 
-def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float | None, wall_time: float) -> MemberResult:
+def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float | None, wall_time: float,
+            timings: dict[str, float]) -> MemberResult:
     """Member p's MemberResult after training; `final` is the final evaluation (`TD3Population.evaluate`, rasters on)."""
     s, m = pop.settings, pop.members[p]
     returns = pop.episode_returns[p]
@@ -462,7 +479,13 @@ def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float 
             "critic_updates": pop.critic_updates,
             "matmul_dtype": s.matmul_dtype, "compile": s.compile, "compiled": pop.compiled, "compile_s": pop.compile_s,
             "backends": pop.backends,
+            "timings": {k: round(v, 3) for k, v in timings.items()},  # the population's, shared by its members
         },
         checkpoint=state_dict_bytes(pop.actor_checkpoint(p)),
         artifacts=artifacts,
     )
+
+
+@functools.cache
+def _notice_once(message: str) -> None:
+    compiling.notice(message)

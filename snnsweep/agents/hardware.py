@@ -1,0 +1,45 @@
+"""What the processor can do fast, for choices a user would otherwise have to measure.
+
+bf16 matmuls are fast only on hardware with bf16 matrix units (AMX or AVX512-BF16 on a CPU, tensor
+cores on a GPU); elsewhere torch emulates them about ten times slower than float32 (measured on an
+AVX2 Zen 3 core: docs/BENCHMARKS.md). So float32 is every agent's default, and an explicit bf16
+request on such hardware trains as asked after one notice saying what it costs.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The processor's feature flags (Linux /proc/cpuinfo; empty where there is none)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
+def bf16_matmul_units(device_type: str) -> bool:
+    """Whether `device_type` ("cpu", "cuda", ...) multiplies bf16 matrices in hardware."""
+    if device_type == "cpu":
+        return any(flag in cpu_flags() for flag in BF16_CPU_FLAGS)
+    if device_type == "cuda":
+        import torch
+
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    return True  # other accelerators: trust the request
+
+
+def slow_matmul_dtype_notice(requested: str, device_type: str) -> str | None:
+    """The notice for a matmul dtype that this device runs slower than float32, or None."""
+    if requested == "bfloat16" and not bf16_matmul_units(device_type):
+        units = " or ".join(BF16_CPU_FLAGS) if device_type == "cpu" else "bf16 support"
+        return (f"bf16 matmuls have no hardware units on this {device_type} (no {units}) and run about ten "
+                "times slower than float32 here; float32 (the default) is the fast choice")
+    return None
