@@ -53,14 +53,27 @@ def test_td3_ann_collapses_and_members_carry_the_variant():
     plans = expand(spec)
     assert [p.variant for p in plans] == ["ann", "snn-uniform", "snn-random"]
     pops = split_populations(spec, plans, [1, 2, 3], workers=1)
-    assert [len(p.plans) for p in pops] == [2, 1]  # both spiking variants share a shape (costlier: first); ann alone
-    pops = pops[::-1]
-    members = pops[1].members()
-    assert [m.variant for m in members] == ["snn-uniform", "snn-random"]
-    assert [m.membrane.sigma for m in members] == [0.0, 0.1] and members[0].membrane.threshold == 2.0
-    assert pops[1].settings.steps == 300 and pops[1].settings.env == "Hopper-v5"
-    cfg = emulator_config(pops[1], 1)
+    assert [len(p.plans) for p in pops] == [3]  # TD3 mixes networks: the ANN member joins the spiking ones
+    members = pops[0].members()
+    assert [m.variant for m in members] == ["ann", "snn-uniform", "snn-random"]
+    assert members[0].membrane is None
+    assert [m.membrane.sigma for m in members[1:]] == [0.0, 0.1] and members[1].membrane.threshold == 2.0
+    assert pops[0].settings.steps == 300 and pops[0].settings.env == "Hopper-v5"
+    assert (pops[0].settings.sim_time, pops[0].settings.encoding) == (5, "two-neuron")  # the spiking members' shape
+    cfg = emulator_config(pops[0], 2)
     assert (cfg.env_id, cfg.sim_time, cfg.encoding, cfg.readout) == ("Hopper-v5", 5, "two-neuron", "integrate")
+
+
+def test_the_td3_paper_preset_trains_as_two_even_populations():
+    """15 members (3 variants x 5 seeds) on two workers: 8 + 7, one per core, instead of three variant
+    populations of 5 (two at once, then one alone: the cost of 10 members on one core)."""
+    spec = load_spec(find_spec("hopper", "td3"), "paper")
+    plans = expand(spec)
+    pops = split_populations(spec, plans, list(range(len(plans))), workers=2)
+    assert sorted(len(p.plans) for p in pops) == [7, 8]
+    assert sorted(pl.variant for p in pops for pl in p.plans) == sorted(pl.variant for pl in plans)
+    assert any({pl.network for pl in p.plans} == {"ann", "snn"} for p in pops)
+    assert all(p.emulator_episodes == 10 for p in pops)
 
 
 def test_failures_become_failed_records_with_their_reason():

@@ -25,6 +25,9 @@ class Algorithm:
     budget_field: str  # the settings field that holds a member's training budget
     budget_unit: str
     env_field: str  # the settings field naming the environment
+    # whether ANN and spiking members train in one population (TD3: every member's critics are ANNs of
+    # one shape, most of a step, and the population's actor holds both kinds); else one per network
+    mixes_networks: bool = False
 
     def load(self) -> ModuleType:
         try:
@@ -59,7 +62,7 @@ class Algorithm:
 
 ALGORITHMS = {
     "dqn": Algorithm("dqn", "snnsweep.agents.dqn", "DQNMember", "episodes", "episodes", "env_id"),
-    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Member", "steps", "steps", "env"),
+    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Member", "steps", "steps", "env", mixes_networks=True),
 }
 
 

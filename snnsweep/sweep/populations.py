@@ -75,9 +75,13 @@ def split_populations(
     """Group `plans` by shape, cap each chunk at the spec's population_size, spread over `workers`;
     costliest first (longest processing time first: a long population submitted last finishes alone)."""
     cap = spec.execution.population_size
+    # ANN members join the spiking members where the algorithm mixes networks and there is one spiking
+    # shape: fewer, evenly sized populations (15 TD3 members on two workers: 8 + 7, not 5 + 5 then 5)
+    snn_shapes = {plan.shape for plan in plans if plan.network == "snn"}
+    joined = next(iter(snn_shapes)) if get_algorithm(spec.algorithm).mixes_networks and len(snn_shapes) == 1 else None
     groups: dict[tuple[Any, ...], list[tuple[TrialPlan, int]]] = {}
     for plan, tid in zip(plans, trial_ids, strict=True):
-        groups.setdefault(plan.shape, []).append((plan, tid))
+        groups.setdefault(joined if joined and plan.network == "ann" else plan.shape, []).append((plan, tid))
     chunks: list[list[tuple[TrialPlan, int]]] = []
     for members in groups.values():
         chunks.extend(members[i : i + cap] for i in range(0, len(members), cap))
@@ -90,7 +94,8 @@ def split_populations(
         chunks[largest:largest] = [big[:half], big[half:]]
     pops = []
     for n, chunk in enumerate(chunks):
-        first = chunk[0][0]
+        # the population's shape (simulation time, encoding, timing) is its spiking members'
+        first = next((p for p, _ in chunk if p.network == "snn"), chunk[0][0])
         pops.append(
             Population(
                 label=f"{first.shape_label}#{n}", algorithm=spec.algorithm,
@@ -111,8 +116,7 @@ def with_compile(settings: Any, mode: Any) -> Any:
 
 
 def estimated_cost(pop: Population) -> float:
-    """Relative training cost of a population, for ordering only: members x simulation steps per
-    inference (a spiking network runs T - 1 layer updates per action; an ANN one pass). The budget
+    """Relative training cost of a population, for ordering only: the sum over members of simulation steps
+    per inference (a spiking network runs T - 1 layer updates per action; an ANN one pass). The budget
     (episodes or steps) is sweep-wide, so it does not change the order."""
-    first = pop.plans[0]
-    return len(pop.plans) * (first.sim_time if first.network == "snn" and first.sim_time else 1)
+    return sum(p.sim_time if p.network == "snn" and p.sim_time else 1 for p in pop.plans)
