@@ -43,7 +43,7 @@ def untouched(kwargs: dict[str, object]) -> bool:
 
 def test_every_entry_point_is_declared_and_bound():
     lib = native_update.library()
-    assert set(boundary.ENTRY_POINTS) == {"snn_td_update", "snn_greedy", "cartpole_dqn_step"}
+    assert set(boundary.ENTRY_POINTS) == {"snn_td_update", "snn_greedy", "snn_forward", "snn_backward", "cartpole_dqn_step"}
     for name in boundary.ENTRY_POINTS:
         assert callable(getattr(lib, name))
     with pytest.raises(ValueError, match="declared twice"):

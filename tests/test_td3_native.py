@@ -78,7 +78,7 @@ def test_the_target_weights_are_read_in_place():
     with torch.no_grad():
         torch._foreach_lerp_(list(target.parameters()), [p * 3.0 for p in net.parameters()], 0.5)
     torch.testing.assert_close(native.forward(x, target=True)[0], target(x)[0], rtol=1e-5, atol=1e-5)
-    with pytest.raises(ValueError, match=r"expected \[3, B, 22\]"):
+    with pytest.raises(ValueError, match=r"x has shape \(3, 5, 10\), expected \(3, 5, 22\)"):
         native.forward(x[:, :, :10])
 
 

@@ -327,6 +327,24 @@ SNN_GREEDY = declare(
     spikes=Array("float32", ("P", "hidden"), writes=True),
 )
 
+def _outputs(d: Mapping[str, Any]) -> int:
+    return d["width"][d["hidden"] + 1]
+
+
+SNN_FORWARD = declare(  # a spiking actor's readout membranes for B rows per member (TD3)
+    "snn_forward", None,
+    P=INT, B=INT, hidden=INT, **_NETWORK, weights=Arrays("float32", _layers, _layer), **_MEMBRANES,
+    x=Array("float32", ("P", "B", _inputs)), out=Array("float32", ("P", "B", _outputs), writes=True),
+    spikes=Array("float32", ("P", "B", "hidden"), writes=True, optional=True),
+)
+
+SNN_BACKWARD = declare(  # its weight gradients from dL/d readout (TD3's actor loss)
+    "snn_backward", None,
+    P=INT, B=INT, hidden=INT, **_NETWORK, weights=Arrays("float32", _layers, _layer), **_MEMBRANES,
+    x=Array("float32", ("P", "B", _inputs)), g_out=Array("float32", ("P", "B", _outputs)), surrogate=FLOAT,
+    grad=Arrays("float32", _layers, _layer, writes=True),
+)
+
 CARTPOLE_DQN_STEP = declare(
     "cartpole_dqn_step", INT,  # how many episodes ended; -1: a member row outside the population
     M=INT, P=INT, rows=Array("int64", ("M",)),
