@@ -170,7 +170,8 @@ AGENT = {
             "exploration_noise": NON_NEGATIVE, "actor_lr": POSITIVE, "critic_lr": POSITIVE, "hidden": _int(1, 65_536),
             "replay_size": COUNT, "eval_every": COUNT0, "eval_episodes": COUNT, "final_eval_episodes": COUNT,
             "eval_seed": SEED, "eval_parallel": COUNT, "sim_time": _SIM_TIME, "weight_scale": POSITIVE,
-            "memory_fraction": Bound(0.0, 1.0, low_open=True), "progress_every": COUNT},
+            "memory_fraction": Bound(0.0, 1.0, low_open=True), "progress_every": COUNT,
+            "snapshot_every": COUNT0},
 }
 # command-line options (and arguments) that take a number
 OPTIONS = {"--workers": _int(1, MAX_PARALLEL), "--concurrency": _int(1, MAX_PARALLEL), "--trials": OPTUNA["trials"],

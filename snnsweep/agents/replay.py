@@ -137,6 +137,29 @@ class PopulationReplay:
         self._drawn[members] += batch_size
         return np.minimum((u * self.size[members, None]).astype(np.int64), self.size[members, None] - 1)
 
+    def state_dict(self) -> dict:
+        """Everything but the stored rows (`filled_rows`): write positions, fill levels, the sampling streams
+        and the block of draws not yet used, so that a restored buffer samples what this one would."""
+        return {"position": self.position.copy(), "size": self.size.copy(),
+                "rngs": [rng.bit_generator.state for rng in self.rngs],
+                "draws": None if self._draws is None else self._draws.copy(), "drawn": self._drawn.copy()}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Put back `state_dict()`; the rows go in through `filled_rows` (of the restored sizes)."""
+        if len(state["rngs"]) != self.num_members or int(np.max(state["size"], initial=0)) > self.capacity:
+            raise ValueError("the replay state is of another population or capacity")
+        self.position[:] = state["position"]
+        self.size[:] = state["size"]
+        for rng, saved in zip(self.rngs, state["rngs"], strict=True):
+            rng.bit_generator.state = saved
+        self._draws = None if state["draws"] is None else np.array(state["draws"])
+        self._drawn[:] = state["drawn"]
+
+    def filled_rows(self, member: int, rows: int | None = None) -> torch.Tensor:
+        """Member's first `rows` stored rows (default: the filled ones) [rows, columns], the buffer's own
+        memory: what a snapshot writes, and where a restored one's rows go."""
+        return self.data[member, : int(self.size[member]) if rows is None else rows]
+
     def sample(self, batch_size: int, members: np.ndarray | None = None) -> dict[str, torch.Tensor]:
         """One minibatch per member, stacked: obs [M, B, obs_dim], action, reward [M, B], next_obs, terminated."""
         rows = np.arange(self.num_members) if members is None else np.asarray(members)

@@ -101,6 +101,9 @@ class TD3Settings:
     compile: bool | str = "auto"  # torch.compile the losses: true, false, or "auto" (where training outlasts compiling)
     memory_fraction: float = 0.8  # refuse a replay that needs more than this share of MemAvailable
     progress_every: int = 100  # env steps between progress callbacks
+    # env steps between resumable snapshots of a trial (0: none); one file per population, replaced each
+    # time, holding the replay's filled rows (docs/TD3.md, "Snapshots"); needs a place to write them
+    snapshot_every: int = 10_000
 
     def __post_init__(self) -> None:
         """Every number against snnsweep.params.AGENT["td3"], named as the command line spells it (`sim-time`)."""

@@ -7,6 +7,10 @@ come back as one [P, obs_dim] array, and a member whose episode ends is reset au
 bootstrapped through, so the final observation is needed) and, separately, the observation to
 act on next (the reset one where an episode ended).
 
+`GymPopulation.state` / `load_state` capture and restore every member's environment mid-episode
+(for snapshots): the simulator's integration state, every wrapper's counters (TimeLimit's elapsed
+steps), the environment's random generator, and the episode returns so far.
+
 `ObsNormaliser` is the paper's actor input: observations divided by the running maximum of
 |obs| per dimension, one running maximum per member.
 
@@ -104,9 +108,101 @@ class GymPopulation:
             finished_returns=finished,
         )
 
+    def state(self) -> dict:
+        """Everything `load_state` needs to continue every member's episode exactly where it is."""
+        return {"envs": [env_state(env) for env in self.envs], "returns": self.returns.copy(),
+                "lengths": self.lengths.copy(), "obs": None if self.obs is None else self.obs.copy()}
+
+    def load_state(self, state: dict) -> None:
+        """Put back what `state` captured; the environments must be of the same id, reset once."""
+        if len(state["envs"]) != self.num_members:
+            raise ValueError(f"{len(state['envs'])} environments in the state, {self.num_members} here")
+        for env, saved in zip(self.envs, state["envs"], strict=True):
+            load_env_state(env, saved)
+        self.returns[:] = state["returns"]
+        self.lengths[:] = state["lengths"]
+        self.obs = None if state["obs"] is None else np.array(state["obs"], dtype=np.float32)
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+_PLAIN = (bool, int, float, str, type(None), np.generic)
+
+
+def _layers(env: gym.Env) -> list:
+    """The wrappers from the outside in, then the environment itself."""
+    layers = [env]
+    while isinstance(layers[-1], gym.Wrapper):
+        layers.append(layers[-1].env)
+    return layers
+
+
+def env_state(env: gym.Env) -> dict:
+    """One environment's state mid-episode: per layer (wrappers, then the environment) its plain attributes
+    (numbers, arrays: TimeLimit's elapsed steps, Pendulum's state, ...) and random generators; for MuJoCo
+    the integration state (mj_getState with mjSTATE_INTEGRATION: positions, velocities, actuator state,
+    controls and the solver's warm start), so that stepping on gives the same floats as never stopping."""
+    layers = []
+    for layer in _layers(env):
+        attrs: dict = {}
+        for name, value in vars(layer).items():
+            if isinstance(value, _PLAIN) or (isinstance(value, np.ndarray) and value.dtype != object):
+                attrs[name] = value.copy() if isinstance(value, np.ndarray) else value
+            elif isinstance(value, np.random.Generator):
+                attrs[name] = {"generator": value.bit_generator.state}
+        layers.append(attrs)
+    out: dict = {"layers": layers}
+    physics = _mujoco_of(env)
+    if physics is not None:
+        mujoco, model, data = physics
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        buf = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, buf, spec)
+        out["mujoco"] = buf
+    return out
+
+
+def load_env_state(env: gym.Env, state: dict) -> None:
+    """Put back what `env_state` captured (into an environment of the same id)."""
+    layers = _layers(env)
+    if len(layers) != len(state["layers"]):
+        raise ValueError(f"the state has {len(state['layers'])} wrapper layers, the environment {len(layers)}")
+    for layer, attrs in zip(layers, state["layers"], strict=True):
+        for name, value in attrs.items():
+            current = getattr(layer, name, None)
+            if isinstance(value, dict):  # a random generator
+                gen = current if isinstance(current, np.random.Generator) else np.random.Generator(
+                    getattr(np.random, value["generator"]["bit_generator"])())
+                gen.bit_generator.state = value["generator"]
+                setattr(layer, name, gen)
+            elif isinstance(value, np.ndarray) and isinstance(current, np.ndarray) and current.shape == value.shape \
+                    and current.dtype == value.dtype:
+                current[...] = value  # in place: other objects may hold views of it
+            else:
+                setattr(layer, name, value.copy() if isinstance(value, np.ndarray) else value)
+    physics = _mujoco_of(env)
+    if ("mujoco" in state) != (physics is not None):
+        raise ValueError("the state and the environment disagree on whether it is a MuJoCo environment")
+    if physics is not None:
+        mujoco, model, data = physics
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        buf = np.ascontiguousarray(state["mujoco"], dtype=np.float64)
+        if buf.size != mujoco.mj_stateSize(model, spec):
+            raise ValueError("the saved MuJoCo state has another size than this model's")
+        mujoco.mj_setState(model, data, buf, spec)
+
+
+def _mujoco_of(env: gym.Env) -> tuple | None:
+    """(mujoco, model, data) of a MuJoCo environment, else None (mujoco is imported only where one is used)."""
+    base = env.unwrapped
+    data = getattr(base, "data", None)
+    if data is None or type(data).__module__.split(".")[0] != "mujoco":
+        return None
+    import mujoco
+
+    return mujoco, base.model, data
 
 
 def make_gym_population(env: str, seeds: Sequence[int]) -> GymPopulation:

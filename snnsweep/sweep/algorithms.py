@@ -25,6 +25,8 @@ class Algorithm:
     budget_field: str  # the settings field that holds a member's training budget
     budget_unit: str
     env_field: str  # the settings field naming the environment
+    # train_population takes snapshot_path= and continues a killed population from its last snapshot
+    resumable: bool = False
 
     def load(self) -> ModuleType:
         try:
@@ -59,7 +61,7 @@ class Algorithm:
 
 ALGORITHMS = {
     "dqn": Algorithm("dqn", "snnsweep.agents.dqn", "DQNMember", "episodes", "episodes", "env_id"),
-    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Member", "steps", "steps", "env"),
+    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Member", "steps", "steps", "env", resumable=True),
 }
 
 

@@ -20,6 +20,8 @@ from sqlalchemy.exc import OperationalError
 from snnsweep.errors import UserError
 from snnsweep.results import store
 from snnsweep.spec import SweepSpec, check_sweep_name
+from snnsweep.sweep import snapshots
+from snnsweep.sweep.algorithms import get_algorithm
 from snnsweep.sweep.core import Interrupted, claimed, default_sweep_name, trial_records, trial_row
 from snnsweep.sweep.executors import Executor, InlineExecutor, make_executor
 from snnsweep.sweep.grid import TrialPlan, expand
@@ -134,12 +136,19 @@ def _drive(
         raise UserError(f"sweep {name!r}: the database has trials the spec does not produce ({missing[0]})")
     total, completed, failed = _counts(engine, sweep_id)
     checkpoint_dir = storage.resolve() / "checkpoints" / name
+    snapshot_dir = storage.resolve() / "snapshots" / name
     outcome = SweepOutcome(name, sweep_id, total, completed, 0 if retry_failed else failed, 0, checkpoint_dir)
     if not todo:
+        snapshots.assign(snapshot_dir, [])
         return outcome
     todo_plans = [by_key[k] for k in todo]
     ex: Executor = make_executor(executor_kind, address, workers, device)
-    queue = split_populations(spec, todo_plans, list(todo.values()), ex.slots)
+    # populations that left a snapshot train again as they were, to continue from it; a cluster's workers
+    # may not see this folder, so there every trial restarts from zero
+    resumable = get_algorithm(spec.algorithm).resumable and ex.local
+    keep = snapshots.continuable(snapshot_dir, set(todo.values())) if resumable else []
+    queue = split_populations(spec, todo_plans, list(todo.values()), ex.slots, keep=keep)
+    snapshots.assign(snapshot_dir, queue if resumable else [])
     in_flight: dict[str, Population] = {}
     done_now = 0
 
@@ -167,6 +176,8 @@ def _drive(
                     raise KeyboardInterrupt
                 records = trial_records(pop, out)
                 _write(name, engine, store.record_results, engine, sweep_id, records, checkpoint_dir)
+                if pop.snapshot is not None:  # its results are safe: the snapshot is no longer needed
+                    snapshots.remove(Path(pop.snapshot))
                 done_now += len(records)
                 for rec in records:
                     if rec.status == "completed":

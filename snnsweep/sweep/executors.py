@@ -43,6 +43,7 @@ Finished = tuple[Population, "list[WorkerOutcome] | BaseException"]
 
 class Executor(Protocol):
     slots: int  # populations in flight at once (may change between reads: a cluster grows)
+    local: bool  # training runs on this machine (it can read and write the driver's storage folder)
 
     def submit(self, pop: Population) -> None: ...
     def wait(self, timeout: float) -> list[Finished]: ...
@@ -56,6 +57,7 @@ class InlineExecutor:
 
     def __init__(self, device: str | None = None) -> None:
         self.slots = 1
+        self.local = True
         self.device = device
         self.queue: list[Population] = []
         self.current: dict[str, float] = {}
@@ -226,6 +228,7 @@ class RayExecutor:
         import ray
 
         self.ray = ray
+        self.local = address is None  # the embedded instance; a cluster's workers may be on other machines
         self.temp_dir: str | None = None
         self.watchdog = None
         if ray.is_initialized():

@@ -27,6 +27,7 @@ class Population:
     plans: list[TrialPlan]
     trial_ids: list[int]
     emulator_episodes: int = 0
+    snapshot: str | None = None  # where training keeps its resumable snapshot (snnsweep.sweep.snapshots)
 
     def members(self) -> list[Any]:
         algo = get_algorithm(self.algorithm)
@@ -70,24 +71,34 @@ def make_member(algo: Algorithm, plan: TrialPlan) -> Any:
 
 
 def split_populations(
-    spec: SweepSpec, plans: Sequence[TrialPlan], trial_ids: Sequence[int], workers: int
+    spec: SweepSpec, plans: Sequence[TrialPlan], trial_ids: Sequence[int], workers: int,
+    keep: Sequence[Sequence[int]] = (),
 ) -> list[Population]:
     """Group `plans` by shape, cap each chunk at the spec's population_size, spread over `workers`;
-    costliest first (longest processing time first: a long population submitted last finishes alone)."""
+    costliest first (longest processing time first: a long population submitted last finishes alone).
+
+    `keep`: groups of trial ids (of one shape) that stay one population each, as they are (populations
+    that left a snapshot to continue from); a group with a trial not in `trial_ids` is not kept.
+    """
     cap = spec.execution.population_size
+    by_id = dict(zip(trial_ids, plans, strict=True))
+    kept = [[(by_id[t], t) for t in group] for group in keep if group and all(t in by_id for t in group)]
+    taken = {t for group in kept for _, t in group}
     groups: dict[tuple[Any, ...], list[tuple[TrialPlan, int]]] = {}
     for plan, tid in zip(plans, trial_ids, strict=True):
-        groups.setdefault(plan.shape, []).append((plan, tid))
+        if tid not in taken:
+            groups.setdefault(plan.shape, []).append((plan, tid))
     chunks: list[list[tuple[TrialPlan, int]]] = []
     for members in groups.values():
         chunks.extend(members[i : i + cap] for i in range(0, len(members), cap))
-    while len(chunks) < workers:
+    while len(chunks) + len(kept) < workers:
         largest = max(range(len(chunks)), key=lambda i: len(chunks[i]), default=None)
         if largest is None or len(chunks[largest]) < 2:
             break
         big = chunks.pop(largest)
         half = (len(big) + 1) // 2
         chunks[largest:largest] = [big[:half], big[half:]]
+    chunks = kept + chunks
     pops = []
     for n, chunk in enumerate(chunks):
         first = chunk[0][0]

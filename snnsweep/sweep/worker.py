@@ -36,7 +36,8 @@ def run_population(
 
     torch.set_num_threads(max(1, threads))  # one thread per task: tasks, not threads, fill the CPUs
     algo = get_algorithm(pop.algorithm)
-    results = algo.load().train_population(pop.settings, pop.members(), progress=progress, device=device)
+    resume = {"snapshot_path": pop.snapshot} if pop.snapshot is not None else {}
+    results = algo.load().train_population(pop.settings, pop.members(), progress=progress, device=device, **resume)
     host = worker_host()
     scores = emulator_scores(pop, results, device)
     return [WorkerOutcome(r, host, s) for r, s in zip(results, scores, strict=True)]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,6 +22,8 @@ from snnsweep.agents.memory import check_replay_memory  # /proc/meminfo: plumbin
 from snnsweep.agents.raster import encode as raster_npz  # the raster.npz format lives in agents/raster.py
 from snnsweep.agents.replay import PopulationReplay
 from snnsweep.agents.settings import TD3Settings
+from snnsweep.agents.snapshot_file import SnapshotError
+from snnsweep.agents.td3 import snapshot as td3_snapshot
 from snnsweep.agents.td3.algorithm import (
     AUTO_COMPILE_MEMBER_STEPS,
     MATMUL_DTYPES,
@@ -37,6 +40,7 @@ from snnsweep.agents.td3.algorithm import (
 )
 from snnsweep.envs.gym_population import GymPopulation, ObsNormaliser
 from snnsweep.errors import UserError
+from snnsweep.files import remove_partial_writes
 
 
 class TD3Population:
@@ -318,6 +322,17 @@ class TD3Population:
         state["obs_max"] = self.normaliser.max_abs[member : member + 1].clone()
         return state
 
+    # -- snapshots (the format: snnsweep.agents.td3.snapshot) -----------------------------------
+
+    def snapshot(self, path: Path, elapsed_s: float = 0.0) -> int:
+        """Write everything the next step depends on to `path`, atomically; the file's size in bytes."""
+        return td3_snapshot.save(self, path, elapsed_s)
+
+    def restore(self, path: Path) -> float:
+        """Continue from the snapshot at `path` (written by a population of the same settings and members);
+        the wall time its run had spent. Raises SnapshotError, leaving this population unusable."""
+        return td3_snapshot.load(self, path)
+
     def close(self) -> None:
         self.env.close()
         for row in self._eval_envs or []:
@@ -332,11 +347,17 @@ def train_population(
     progress: Callable[[int, int], None] | None = None,
     device: torch.device | str | None = None,
     on_eval: Callable[[int, list[float]], None] | None = None,
+    snapshot_path: Path | str | None = None,
 ) -> list[MemberResult]:
     """Train every member for `settings.steps` env steps, evaluate, and return one MemberResult each.
 
     `on_eval(env_steps, returns)`, if given, is called after every periodic evaluation with each
     member's mean evaluation return (NaN for failed members); Optuna searches report and prune on it.
+
+    With `snapshot_path`: a snapshot already there is continued from (one that cannot be used costs
+    one notice line and training starts from zero), and every `settings.snapshot_every` env steps
+    the population's whole state replaces it; the caller deletes it once the results are safe.
+    extra["resumed_from_step"] says where a resumed run took over (None: from zero).
 
     metric = mean return of the final deterministic evaluation (final_eval_episodes episodes,
     fixed seeds); solved = metric >= the env's reward threshold (gymnasium's spec; none for
@@ -344,10 +365,13 @@ def train_population(
     (the paper's 100-episode moving average).
     """
     start = time.perf_counter()
-    pop = TD3Population(settings, members, device)
     s = settings
+    path = Path(snapshot_path) if snapshot_path is not None else None
+    pop, earlier_s, not_used = _start_or_resume(settings, members, device, path)
+    resumed_from = pop.env_steps if earlier_s is not None else None
+    snapshot_noticed = False
     try:
-        for _ in range(s.steps):
+        for _ in range(pop.env_steps, s.steps):
             pop.step()
             if s.eval_every and pop.env_steps % s.eval_every == 0 and pop.env_steps < s.steps:
                 pop.periodic_eval()
@@ -355,14 +379,53 @@ def train_population(
                     on_eval(pop.env_steps, [c[-1][1] if pop.active[p] and c else float("nan") for p, c in enumerate(pop.eval_curve)])
             if progress is not None and (pop.env_steps % s.progress_every == 0 or pop.env_steps == s.steps):
                 progress(pop.env_steps, s.steps)
+            if path is not None and s.snapshot_every and pop.env_steps % s.snapshot_every == 0 and pop.env_steps < s.steps:
+                snapshot_noticed = _write_snapshot(pop, path, (earlier_s or 0.0) + time.perf_counter() - start,
+                                                   snapshot_noticed)
             if not pop.active.any():
                 break
         final = pop.evaluate(s.final_eval_episodes, raster=True)
-        wall = time.perf_counter() - start
+        wall = (earlier_s or 0.0) + time.perf_counter() - start
         threshold = pop.env.envs[0].spec.reward_threshold if pop.env.envs[0].spec else None
-        return [_result(pop, p, final, reward_threshold=threshold, wall_time=wall) for p in range(len(members))]
+        results = [_result(pop, p, final, reward_threshold=threshold, wall_time=wall) for p in range(len(members))]
+        for r in results:
+            r.extra["resumed_from_step"] = resumed_from
+            if not_used is not None:
+                r.extra["snapshot_not_used"] = not_used
+        return results
     finally:
         pop.close()
+
+
+def _start_or_resume(
+    settings: TD3Settings, members: Sequence[TD3Member], device: torch.device | str | None, path: Path | None,
+) -> tuple[TD3Population, float | None, str | None]:
+    """A population restored from the snapshot at `path`, with the wall time its run had spent, or a new one
+    (None) where there is none; and why a snapshot there was not used (None: it was, or there was none)."""
+    pop = TD3Population(settings, members, device)
+    if path is None:
+        return pop, None, None
+    remove_partial_writes(path)  # a run killed while writing a snapshot leaves its temporary file
+    if not path.exists():
+        return pop, None, None
+    try:
+        return pop, pop.restore(path), None
+    except SnapshotError as exc:
+        compiling.notice(f"snapshot {path} not used ({exc}); training from step 0")
+        pop.close()
+        return TD3Population(settings, members, device), None, str(exc)
+
+
+def _write_snapshot(pop: TD3Population, path: Path, elapsed_s: float, noticed: bool) -> bool:
+    """Write the population's snapshot; one that cannot be written (a full disk) costs the training nothing
+    but one notice line, the first time. Whether a notice has been printed."""
+    try:
+        pop.snapshot(path, elapsed_s)
+    except OSError as exc:
+        if not noticed:
+            compiling.notice(f"cannot write the snapshot {path} ({exc.strerror or exc}); training on without it")
+        return True
+    return noticed
 
 
 def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float | None, wall_time: float) -> MemberResult:
