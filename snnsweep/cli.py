@@ -82,7 +82,10 @@ def _train_td3_command(env: str):
         eval_every: int = typer.Option(5000, "--eval-every", help="Env steps between deterministic evaluations (0: none)."),
         final_eval_episodes: int = typer.Option(100, "--final-eval-episodes", help="Final evaluation episodes (paper: 100)."),
         bf16: bool = typer.Option(False, "--bf16", help="bfloat16 matmuls (fp32 state and master weights)."),
-        out: str = typer.Option(None, "--out", help="Run folder (default runs/<timestamp>)."),
+        snapshot_every: int = typer.Option(10_000, "--snapshot-every",
+                                           help="Env steps between resumable snapshots, kept beside --out (0: none)."),
+        out: str = typer.Option(None, "--out", help="Run folder (default runs/<timestamp>); the same --out again "
+                                                    "continues an interrupted run from its snapshot."),
     ) -> None:
         from pathlib import Path
 
@@ -90,7 +93,7 @@ def _train_td3_command(env: str):
 
         run_training(env, variants, seeds, steps, timing, sim_time, alpha, beta, threshold, replay_size,
                      eval_every, bf16, Path(out) if out else None, command=f"train {env}",
-                     final_eval_episodes=final_eval_episodes)
+                     final_eval_episodes=final_eval_episodes, snapshot_every=snapshot_every)
 
     command.__doc__ = f"TD3 on {env}: ANN and spiking actors (Table 2 membranes), variants x seeds as one population."
     return command

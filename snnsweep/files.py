@@ -1,6 +1,7 @@
 """Writing files so that nothing is ever half-written: checkpoints, artifacts, dashboard pages, snapshots."""
 from __future__ import annotations
 
+import contextlib
 import glob
 import os
 import tempfile
@@ -40,3 +41,11 @@ def remove_partial_writes(path: Path) -> None:
     """Remove the temporary files a writer of `path` killed mid-write (SIGKILL runs no clean-up) left behind."""
     for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
         tmp.unlink(missing_ok=True)
+
+
+def remove_snapshot(path: Path) -> None:
+    """A snapshot whose results are safe, with what killed writers of it left; one left behind costs disk,
+    never a result."""
+    with contextlib.suppress(OSError):
+        path.unlink(missing_ok=True)
+        remove_partial_writes(path)

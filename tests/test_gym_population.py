@@ -83,3 +83,31 @@ def test_normaliser_running_max_per_member():
 def test_unknown_env_is_a_user_error():
     with pytest.raises(UserError, match="unknown environment"):
         resolve_env_id("walker")
+
+
+@pytest.mark.parametrize("env_id, before, after", [("Hopper-v5", 120, 300), ("Pendulum-v1", 150, 120)])
+def test_environments_restored_mid_episode_step_on_to_the_same_floats(env_id, before, after):
+    """Under random actions Hopper falls every few tens of steps, before the snapshot too (its resets draw
+    from np_random: without it, or without the MuJoCo state, this fails); Pendulum's 200-step TimeLimit
+    ends its episode after the snapshot at 150 (without the elapsed-steps count, this fails)."""
+    import io
+
+    from snnsweep.agents.snapshot_file import from_storable, to_storable
+
+    envs = GymPopulation(env_id, [1, 2])
+    actions = np.random.default_rng(0).uniform(-1, 1, (before + after, 2, envs.act_dim)).astype(np.float32)
+    envs.reset()
+    for a in actions[:before]:
+        envs.step(a)
+    buf = io.BytesIO()
+    torch.save(to_storable(envs.state()), buf)
+    through = [envs.step(a) for a in actions[before:]]
+    restored = GymPopulation(env_id, [1, 2])
+    restored.reset()
+    restored.load_state(from_storable(torch.load(io.BytesIO(buf.getvalue()), weights_only=True)))
+    again = [restored.step(a) for a in actions[before:]]
+    assert sum(len(s.finished_returns) for s in through) >= 2  # episodes end (and reset) after the snapshot
+    for x, y in zip(through, again, strict=True):
+        assert np.array_equal(x.next_obs, y.next_obs) and np.array_equal(x.obs, y.obs)
+        assert np.array_equal(x.reward, y.reward) and np.array_equal(x.truncated, y.truncated)
+        assert x.finished_returns == y.finished_returns

@@ -18,6 +18,7 @@ from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
 
 from snnsweep.errors import UserError
+from snnsweep.files import remove_snapshot
 from snnsweep.results import store
 from snnsweep.spec import SweepSpec, check_sweep_name
 from snnsweep.sweep import snapshots
@@ -177,7 +178,7 @@ def _drive(
                 records = trial_records(pop, out)
                 _write(name, engine, store.record_results, engine, sweep_id, records, checkpoint_dir)
                 if pop.snapshot is not None:  # its results are safe: the snapshot is no longer needed
-                    snapshots.remove(Path(pop.snapshot))
+                    remove_snapshot(Path(pop.snapshot))
                 done_now += len(records)
                 for rec in records:
                     if rec.status == "completed":
@@ -186,6 +187,7 @@ def _drive(
                         outcome.failed += 1
                         outcome.failures.append(f"trial {rec.trial_id}: {rec.error}")
             report()
+        snapshots.assign(snapshot_dir, [])  # every population is recorded: the folder goes
     except KeyboardInterrupt:
         ex.cancel()
         raise SweepInterrupted(name, outcome.completed + outcome.failed, total) from None

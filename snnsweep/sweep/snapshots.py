@@ -16,7 +16,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from snnsweep.files import remove_partial_writes, write_atomic
+from snnsweep.files import write_atomic
 from snnsweep.sweep.populations import Population
 
 MANIFEST = "populations.json"
@@ -63,10 +63,3 @@ def assign(folder: Path, pops: Sequence[Population]) -> None:
             if not names:
                 (folder / MANIFEST).unlink(missing_ok=True)
                 folder.rmdir()  # only if empty
-
-
-def remove(path: Path) -> None:
-    """A population's snapshot, once its results are recorded; a file left behind costs disk, never a result."""
-    with contextlib.suppress(OSError):
-        path.unlink(missing_ok=True)
-        remove_partial_writes(path)

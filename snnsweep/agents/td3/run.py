@@ -2,7 +2,9 @@
 
 Builds the members (variants x seeds), checks the options before anything is trained, runs
 `train_population` with a progress bar and writes the run folder (checkpoints, rasters,
-results.json) through `snnsweep.agents.run_folder`.
+results.json) through `snnsweep.agents.run_folder`. While it trains, a resumable snapshot sits
+beside the run folder (`<out>.snapshot`): the same command with the same --out continues a killed
+run from it, and it is removed once the run folder is written.
 """
 from __future__ import annotations
 
@@ -30,6 +32,7 @@ from snnsweep.agents.td3 import (
     train_population,
 )
 from snnsweep.errors import UserError
+from snnsweep.files import remove_snapshot
 from snnsweep.params import AGENT, PARAMETERS, require
 from snnsweep.snn import Membrane
 
@@ -85,6 +88,7 @@ def run_training(
     final_eval_episodes: int = 100,
     device: str | None = None,
     console: Console | None = None,
+    snapshot_every: int = TD3Settings.snapshot_every,
 ) -> Path:
     """Validate, train the population, print the summary table, write and return the run folder."""
     console = console or Console()
@@ -92,7 +96,7 @@ def run_training(
     require("--eval-every", eval_every, AGENT["td3"]["eval_every"], error=UserError)  # >= 0 (0: none)
     settings = TD3Settings(env=env, steps=steps, timing=timing, sim_time=sim_time, replay_size=replay_size,
                            eval_every=eval_every, final_eval_episodes=final_eval_episodes,
-                           matmul_dtype=matmul_dtype(bf16))
+                           matmul_dtype=matmul_dtype(bf16), snapshot_every=snapshot_every)
     members = build_members(settings.env, parse_variants(variants), seeds, alpha, beta, threshold)
     check_replay_memory(settings, len(members))
     out = check_run_dir(out or default_run_dir())
@@ -100,12 +104,19 @@ def run_training(
         dev = torch.device(device) if device else torch.device("cpu")
     except RuntimeError as exc:
         raise UserError(f"bad --device: {exc}") from None
+    snapshot = out.with_name(f"{out.name}.snapshot")
+    if snapshot.exists():
+        console.print(f"continuing from the snapshot {snapshot}")
+    elif settings.snapshot_every and settings.snapshot_every < settings.steps:
+        console.print(f"a snapshot every {settings.snapshot_every:,} steps goes to {snapshot}: if this run is "
+                      f"interrupted, the same command with --out {out} continues from it")
     with training_progress(f"TD3 {settings.env}: {len(members)} members", console) as progress:
-        results = train_population(settings, members, progress=progress, device=dev)
+        results = train_population(settings, members, progress=progress, device=dev, snapshot_path=snapshot)
     labels = [f"{m.variant} seed {m.seed}" for m in members]
     console.print(summary_table(f"TD3 {settings.env} (metric: mean return over {settings.final_eval_episodes} "
                                 f"evaluation episodes)", labels, results))
     info = [{"variant": m.variant, "seed": m.seed, "membrane": membrane_info(m.membrane)} for m in members]
     write_run(out, command, settings, info, results)
+    remove_snapshot(snapshot)  # the run folder holds the results now
     console.print(f"run written to {out}")
     return out
