@@ -73,7 +73,6 @@ def stopped_at(settings: TD3Settings, step: int, path: Path) -> None:
 KILLED_RUN = """
 import json, sys, torch
 from snnsweep.agents.td3 import TD3Member, TD3Settings, train_population
-from test_reliability import _kill, _wait_for
 torch.set_num_threads(1)
 cfg, members, path = json.loads(sys.argv[1])
 cfg["hidden"] = tuple(cfg["hidden"])
