@@ -28,6 +28,8 @@ class Algorithm:
     # whether ANN and spiking members train in one population (TD3: every member's critics are ANNs of
     # one shape, most of a step, and the population's actor holds both kinds); else one per network
     mixes_networks: bool = False
+    # train_population takes snapshot_path= and continues a killed population from its last snapshot
+    resumable: bool = False
 
     def load(self) -> ModuleType:
         try:
@@ -62,7 +64,8 @@ class Algorithm:
 
 ALGORITHMS = {
     "dqn": Algorithm("dqn", "snnsweep.agents.dqn", "DQNMember", "episodes", "episodes", "env_id"),
-    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Member", "steps", "steps", "env", mixes_networks=True),
+    "td3": Algorithm("td3", "snnsweep.agents.td3", "TD3Member", "steps", "steps", "env", mixes_networks=True,
+                     resumable=True),
 }
 
 
