@@ -28,7 +28,7 @@ train_app = typer.Typer(
 app.add_typer(train_app, name="train")  # one command per environment: cartpole (DQN), pendulum/hopper/... (TD3)
 
 
-# --- train cartpole (DQN; snnsweep.agents.dqn, snnsweep.agents.dqn_run) ---
+# --- train cartpole (DQN; snnsweep.agents.dqn, snnsweep.agents.dqn.run) ---
 @train_app.command("cartpole")
 def train_cartpole(
     alpha: float = typer.Option(0.5, help=option_help("alpha", "published notebook: 0.5")),
@@ -54,7 +54,7 @@ def train_cartpole(
     """DQN on CartPole: one membrane configuration, its seeds trained together as one population."""
     from pathlib import Path
 
-    from snnsweep.agents.dqn_run import run_training
+    from snnsweep.agents.dqn.run import run_training
 
     run_training(alpha=alpha, beta=beta, threshold=threshold, sim_time=sim_time, encoding=encoding, sigma=sigma,
                  randomised=randomised, timing=timing, seeds=seeds, seed_list=seed_list, episodes=episodes,

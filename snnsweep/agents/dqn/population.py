@@ -1,170 +1,46 @@
-"""DQN on CartPole for a population of Q-networks (spiking or ReLU), trained together.
+"""A population of DQN members trained in lockstep (`DQNPopulation`) and `train_population`.
 
-Read it top to bottom, CleanRL style: settings, members, the Q-network, the TD loss, the
-working set of still-training members, and the training loop.
+The algorithm, the reference arithmetic, is in `algorithm.py`; here is what runs it: the working set
+of still-training members (their rows of the online parameters, target copies and Adam moments),
+one environment step for every working member, an update when due, and each member's result.
 
-Population-native: every member has its own CartPole, replay buffer, epsilon, counters,
-episode budget and random streams, but all members act through one batched forward per
-environment step, step one vectorised CartPole, and learn through one batched update whose
-loss is the sum of the members' losses (so member k's gradient depends on member k alone).
 All members start together and take one environment step per loop iteration, so their step
-counters agree and they learn and copy their target networks at the same steps; a member's
-numbers are nevertheless exactly those it would get training alone.
-
-Members that finish their episode budget (or diverge) leave the working set: their rows are
-sliced out of the parameters, target copies and Adam moments, so they stop costing compute
-and, unlike a zero-gradient mask, Adam's momentum can no longer move their weights.
-The deviations from the published code (github mahmoudakl/dsrl, src/dqn_agent.py) are listed
-in docs/DQN.md.
+counters agree and they learn and copy their target networks at the same steps. Members that
+finish their episode budget (or diverge) leave the working set: their rows are sliced out of the
+parameters, target copies and Adam moments, so they stop costing compute and, unlike a
+zero-gradient mask, Adam's momentum can no longer move their weights.
 """
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
 import numpy as np
 import torch
 from torch import nn
-from torch.func import functional_call
 
 from snnsweep.agents import compiling, native_update
-from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.common import METRIC_WINDOW, MemberResult, paper_metrics, state_dict_bytes
+from snnsweep.agents.dqn.algorithm import (
+    REPLAY_STREAM,
+    DQNMember,
+    ExplorationStreams,
+    adam,
+    build_q_network,
+    env_step,
+    greedy_actions,
+    member_seeds,
+    td_losses,
+)
 from snnsweep.agents.native_step import NativeStep
 from snnsweep.agents.replay import PopulationReplay
-from snnsweep.agents.settings import MEMBER_CHUNK, NETWORKS, DQNSettings  # noqa: F401  (re-exported)
-from snnsweep.envs import BatchedCartPole, make_cartpole
-from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
+from snnsweep.agents.settings import DQNSettings
+from snnsweep.envs import make_cartpole
+from snnsweep.snn import encode
 
-MATMUL_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}  # keys: settings.MATMUL_DTYPE_NAMES
-EXPLORE_STREAM, REPLAY_STREAM = 1, 2  # sub-streams of a member's seed (its env uses the seed itself)
 # "auto" compiles when members x episodes reaches this: the training then outlasts the 15-50 s compile
 AUTO_COMPILE_MEMBER_EPISODES = 2000
-
-
-@dataclass(frozen=True)
-class DQNMember:
-    """One grid point and seed: its membrane parameters (None for the ANN) and its seed."""
-
-    membrane: Membrane | None
-    seed: int
-
-
-def build_q_network(settings: DQNSettings, members: Sequence[DQNMember]) -> nn.Module:
-    """The population's Q-networks, [P, B, obs'] -> [P, B, 2]; each member initialised from its seed.
-
-    With one member this is also the network a member's checkpoint loads into.
-    """
-    sizes = [encoded_size(BatchedCartPole.observation_size, settings.encoding), *settings.hidden,
-             BatchedCartPole.num_actions]
-    seeds = [m.seed for m in members]
-    dtype = MATMUL_DTYPES[settings.matmul_dtype]
-    if settings.network == "ann":
-        return PopulationMLP(sizes, seeds, matmul_dtype=dtype)
-    if any(m.membrane is None for m in members):
-        raise ValueError("every member of a spiking population needs a membrane")
-    return SpikingNetwork(sizes, [m.membrane for m in members], seeds, settings.sim_time, settings.timing,
-                          readout=settings.readout, weight_scale=settings.weight_scale, matmul_dtype=dtype)
-
-
-def q_forward(net: nn.Module, tensors: dict[str, torch.Tensor], x: torch.Tensor, record: str | None = None):
-    """Q-values of the rows held in `tensors` (parameters and buffers by state-dict name) -> (q, spikes or None)."""
-    if isinstance(net, SpikingNetwork):
-        return functional_call(net, tensors, (x,), {"record": record})
-    return functional_call(net, tensors, (x,)), None
-
-
-def td_losses(
-    net: nn.Module,
-    online: dict[str, torch.Tensor],
-    target: dict[str, torch.Tensor],
-    batch: dict[str, torch.Tensor],
-    gamma: float,
-    encoding: str,
-) -> torch.Tensor:
-    """Per-member mean squared TD error [M] (the published code's F.mse_loss, no Huber)."""
-    q, _ = q_forward(net, online, encode(batch["obs"], encoding))
-    q_taken = q.gather(-1, batch["action"].unsqueeze(-1)).squeeze(-1)
-    with torch.no_grad():
-        q_next, _ = q_forward(net, target, encode(batch["next_obs"], encoding))
-        y = batch["reward"] + gamma * q_next.max(dim=-1).values * (1.0 - batch["terminated"])
-    return (q_taken - y).pow(2).mean(dim=1)
-
-
-@torch.no_grad()
-def greedy_actions(
-    net: nn.Module, tensors: dict[str, torch.Tensor], x: torch.Tensor, record: str | None
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """argmax_a Q [M] for one encoded observation per member [M, 1, obs'], and spike counts per layer [M, L]."""
-    q, rec = q_forward(net, tensors, x, record)
-    counts = torch.stack([c.sum(dim=1) for c in rec.counts], dim=1) if rec is not None else None
-    return q[:, 0].argmax(dim=-1), counts
-
-
-class ExplorationStreams:
-    """Epsilon-greedy randomness from each member's own Generator, drawn in blocks to keep Python loops rare.
-
-    Every environment step consumes exactly one (u, a) pair per member, so a member's draws do not
-    depend on the population it trains in.
-    """
-
-    BLOCK = 1024
-
-    def __init__(self, seeds: Sequence[int]) -> None:
-        self.rngs = [np.random.default_rng(np.random.SeedSequence([int(s), EXPLORE_STREAM])) for s in seeds]
-        self.block = np.empty((len(seeds), self.BLOCK, 2))
-        self.pos = np.full(len(seeds), self.BLOCK)
-
-    def refill(self, rows: np.ndarray) -> None:
-        """A new block for each member in `rows` that has read all of its own."""
-        for r in rows[self.pos[rows] == self.BLOCK]:
-            self.block[r] = self.rngs[r].random((self.BLOCK, 2))
-            self.pos[r] = 0
-
-    def draw(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(u, v) per member in `rows`: act greedily where u > epsilon, else take action floor(v * actions)."""
-        self.refill(rows)
-        uv = self.block[rows, self.pos[rows]]
-        self.pos[rows] += 1
-        return uv[:, 0], uv[:, 1]
-
-
-class FusedAdam(torch.optim.Adam):
-    """torch's fused Adam (one pass, ~4x faster than foreach here), with `fused_step`: the step
-    straight through its kernel once every parameter has its state. torch.optim's per-call
-    bookkeeping around `step` (profiler scope, hooks, grouping by device, checks) costs 100 us an
-    update, more than the kernel's update of a few members. The same kernel call torch.optim makes,
-    so the same steps, bit for bit. Its lists are built at the first such step: replace a
-    parameter's state before it (as `WorkingSet.keep` does), not after."""
-
-    def __init__(self, params, lr: float) -> None:
-        super().__init__(params, lr=lr, fused=True)
-        self._direct: tuple[list[torch.Tensor], ...] | None = None
-
-    @torch.no_grad()
-    def fused_step(self) -> None:
-        params = self.param_groups[0]["params"]
-        grads = [p.grad for p in params]
-        if self._direct is None:
-            if not hasattr(torch, "_fused_adam_") or len(self.param_groups) != 1 or any(p not in self.state for p in params):
-                self.step()  # the first step creates the moments
-                return
-            self._direct = tuple([self.state[p][k] for p in params] for k in ("exp_avg", "exp_avg_sq", "step"))
-        if any(g is None for g in grads):  # torch.optim skips those parameters
-            self.step()
-            return
-        group = self.param_groups[0]
-        exp_avgs, exp_avg_sqs, steps = self._direct
-        torch._foreach_add_(steps, 1)
-        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False,
-                           lr=group["lr"], beta1=group["betas"][0], beta2=group["betas"][1],
-                           weight_decay=group["weight_decay"], eps=group["eps"], maximize=False)
-
-
-def adam(params, lr: float) -> FusedAdam:
-    """Adam with torch's defaults, fused (`FusedAdam`)."""
-    return FusedAdam(params, lr)
 
 
 def member_chunks(count: int, size: int, pad: bool) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -310,10 +186,6 @@ class WorkingSet:
         self._native_arguments = None  # it points into the tensors just replaced
 
 
-def member_seeds(members: Sequence[DQNMember], stream: int) -> list[int]:
-    return [int(np.random.SeedSequence([m.seed, stream]).generate_state(1)[0]) for m in members]
-
-
 class DQNPopulation:
     """The training state of a population: envs, replay, streams, counters, working set; `step()` advances it."""
 
@@ -364,7 +236,7 @@ class DQNPopulation:
         if self.native_step is not None:
             _, terminated, truncated = self.native_step(rows, greedy, counts)
         else:
-            terminated, truncated = self._numpy_step(obs, greedy, counts)
+            terminated, truncated = env_step(self, obs, greedy, counts)
 
         leaving: dict[int, str | None] = {}  # position in the working set -> failure reason (None: finished)
         # learn every `learn_every` steps once a member holds more than a batch (the published condition)
@@ -384,24 +256,6 @@ class DQNPopulation:
                 self._finish(pos, error)
             work.keep(np.array([p for p in range(rows.size) if p not in leaving], dtype=np.int64))
         return bool(ended.size or leaving)
-
-    def _numpy_step(self, obs: np.ndarray, greedy: torch.Tensor, counts: torch.Tensor | None
-                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Everything of a step after action selection, in numpy: epsilon-greedy, the environment, the
-        replay and the counters; (terminated, truncated) [M]. `NativeStep` does the same in one call."""
-        s, rows = self.settings, self.work.rows
-        if counts is not None:
-            self.spike_totals[rows] += counts.cpu().numpy()
-        u, v = self.streams.draw(rows)
-        explore = (v * self.env.num_actions).astype(np.int64)
-        actions = np.where(u > self.epsilon[rows], greedy.cpu().numpy(), explore)
-        out = self.env.step(actions, rows)
-        done_flag = out.terminated | out.truncated if s.truncation_as_terminal else out.terminated
-        self.replay.add(obs, actions, out.reward, out.next_obs, done_flag, members=rows)
-        self.obs[rows] = out.obs
-        self.episode_return[rows] += out.reward
-        self.epsilon[rows] = np.maximum(s.eps_end, self.epsilon[rows] * s.eps_decay)
-        return out.terminated, out.truncated
 
     def _end_episode(self, pos: int, leaving: dict[int, str | None]) -> None:
         m = int(self.work.rows[pos])
