@@ -130,7 +130,7 @@ def measure(variant: str, members: list[DQNMember], sim_time: int, steps: int, u
     settings = DQNSettings(episodes=10**9, sim_time=sim_time, matmul_dtype=dtype, compile=compiled, member_chunk=chunk,
                            native_update=native)
     pop = DQNPopulation(settings, members)
-    assert pop.work.native == native, f"{variant}: the native update did not build here"
+    assert (pop.backends.update.name == "native") == native, f"{variant}: the native update did not build here"
     t = time.perf_counter()
     while pop.updates[0] < 3:  # replay past one batch (the published start condition), first updates compiled
         pop.step()

@@ -47,8 +47,9 @@ class DQNSettings:
     matmul_dtype: str = "float32"  # "bfloat16": bf16 matmuls, fp32 state and master weights
     compile: bool | str = "auto"  # torch.compile the update: true, false, or "auto" (where training outlasts compiling)
     member_chunk: int = MEMBER_CHUNK  # members per update call (0: the whole population at once)
-    # CPU float32 spiking networks: the update in native code (snnsweep.agents.native_update), which
-    # needs no compile; false, or where it cannot build: the torch path (compiled per `compile`)
+    # the native kernels wherever they apply (snnsweep.agents.dqn.backends.choose_backends): the update
+    # and action selection of CPU float32 spiking networks (nothing to compile), CartPole's step of
+    # every CPU population; false, or where they cannot build: the torch backend (compiled per `compile`)
     native_update: bool = True
 
     def validate(self) -> None:

@@ -1,6 +1,7 @@
 """DQN on CartPole with spiking or ReLU Q-networks: `algorithm` (the networks and the arithmetic, in
-torch: the reference), `population` (a population of members trained in lockstep, `train_population`),
-`run` (`snnsweep train cartpole`)."""
+torch: the reference), `backends` (who computes action selection, the update and the environment
+step: torch or the native kernels, and `choose_backends`), `population` (a population of members
+trained in lockstep, `train_population`), `run` (`snnsweep train cartpole`)."""
 from snnsweep.agents.dqn.algorithm import (
     EXPLORE_STREAM,
     MATMUL_DTYPES,
@@ -17,18 +18,19 @@ from snnsweep.agents.dqn.algorithm import (
     td_losses,
     td_target,
 )
-from snnsweep.agents.dqn.population import (
+from snnsweep.agents.dqn.backends import (
     AUTO_COMPILE_MEMBER_EPISODES,
-    DQNPopulation,
-    WorkingSet,
+    BACKENDS,
+    Backends,
+    choose_backends,
     member_chunks,
-    train_population,
 )
+from snnsweep.agents.dqn.population import DQNPopulation, WorkingSet, train_population
 from snnsweep.agents.settings import MEMBER_CHUNK, NETWORKS, DQNSettings
 
 __all__ = [
-    "AUTO_COMPILE_MEMBER_EPISODES", "EXPLORE_STREAM", "MATMUL_DTYPES", "MEMBER_CHUNK", "NETWORKS", "REPLAY_STREAM",
-    "DQNMember", "DQNPopulation", "DQNSettings", "ExplorationStreams", "FusedAdam", "WorkingSet", "adam",
-    "build_q_network", "env_step", "greedy_actions", "losses_and_gradients", "member_chunks", "q_forward",
+    "AUTO_COMPILE_MEMBER_EPISODES", "BACKENDS", "EXPLORE_STREAM", "MATMUL_DTYPES", "MEMBER_CHUNK", "NETWORKS", "REPLAY_STREAM",
+    "Backends", "DQNMember", "DQNPopulation", "DQNSettings", "ExplorationStreams", "FusedAdam", "WorkingSet", "adam",
+    "build_q_network", "choose_backends", "env_step", "greedy_actions", "losses_and_gradients", "member_chunks", "q_forward",
     "td_losses", "td_target", "train_population",
 ]
