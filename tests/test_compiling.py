@@ -1,14 +1,12 @@
-"""Compiled training: the chunked update changes no member's numbers, "auto" decides, a machine
-that cannot compile trains eagerly after one notice, and compiled learning equals eager learning."""
+"""Compiled training: chunks count every member once, "auto" decides, a machine that cannot compile
+trains eagerly after one notice (compiled and chunked numbers against the reference: tests/test_dqn_backends.py)."""
 from __future__ import annotations
 
-import dataclasses
 import os
 import subprocess
 import sys
 import textwrap
 
-import numpy as np
 import pytest
 import torch
 
@@ -17,8 +15,6 @@ from snnsweep.agents.dqn import (
     DQNMember,
     DQNPopulation,
     DQNSettings,
-    WorkingSet,
-    build_q_network,
     member_chunks,
 )
 from snnsweep.agents.td3 import AUTO_COMPILE_MEMBER_STEPS, TD3Member, TD3Population, TD3Settings
@@ -27,7 +23,6 @@ from snnsweep.snn import Membrane
 from snnsweep.spec import find_spec, load_spec, parse_spec
 from snnsweep.sweep.grid import expand
 from snnsweep.sweep.populations import split_populations
-from test_dqn import random_batch
 
 MEMBERS = [DQNMember(Membrane(0.3 + 0.1 * i, 0.5, 0.1 + 0.05 * i), seed=i) for i in range(5)]
 
@@ -45,31 +40,15 @@ def test_member_chunks_count_every_member_once(count, size, pad):
     assert weight_per_row.tolist() == [1.0] * count
 
 
-def test_chunked_update_is_bit_identical_to_one_call():
-    """Chunks of 2 (with the padded last chunk a compiled update uses) against the whole population at once."""
-    base = dataclasses.replace(DQNSettings(batch_size=32, native_update=False), member_chunk=0)
-    whole = WorkingSet(build_q_network(base, MEMBERS), base, torch.device("cpu"))
-    chunked_settings = dataclasses.replace(base, member_chunk=2)
-    chunked = WorkingSet(build_q_network(chunked_settings, MEMBERS), chunked_settings, torch.device("cpu"))
-    chunked._chunks = member_chunks(len(MEMBERS), 2, pad=True)  # the compiled path's padding, run eagerly
-    for k in range(3):
-        batch = random_batch(len(MEMBERS), seed=k, batch=32)
-        assert whole.update(batch).all() and chunked.update(batch).all()
-    for name, p in whole.params.items():
-        assert torch.equal(p, chunked.params[name]), name
-        for key in ("exp_avg", "exp_avg_sq"):
-            assert torch.equal(whole.optimizer.state[p][key], chunked.optimizer.state[chunked.params[name]][key])
-
-
 def test_auto_compiles_only_populations_that_train_long():
     short = DQNPopulation(DQNSettings(episodes=10), MEMBERS[:2])
-    assert short.work.compiled is False and short.compile_notice is None
+    assert short.work.compiled is False
     forced_off = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES, compile=False), MEMBERS[:1])
     assert forced_off.work.compiled is False
     long = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES // 2, native_update=False), MEMBERS[:2])
     assert long.work.compiled is True  # built, not yet run: compiling happens at the first call
     native = DQNPopulation(DQNSettings(episodes=AUTO_COMPILE_MEMBER_EPISODES // 2), MEMBERS[:2])
-    assert native.work.native and native.work.compiled is False  # the native kernels leave nothing to compile
+    assert native.backends.update.name == "native" and native.work.compiled is False  # nothing left to compile
     with pytest.raises(ValueError, match="compile must be"):
         DQNSettings(compile="yes").validate()
     with pytest.raises(ValueError, match="compile must be"):
@@ -109,25 +88,6 @@ def test_execution_compile_is_validated_and_not_part_of_the_sweep_identity():
         parse_spec(text.replace("[execution]\n", "[execution]\ncompile = \"sometimes\"\n", 1), str(path), "smoke")
     with pytest.raises(UserError, match=r"set it in \[execution\]"):
         parse_spec(text.replace("[agent]", "[agent]\ncompile = true\n#", 1), str(path), "smoke")
-
-
-@pytest.mark.slow
-def test_compiled_learning_equals_eager_learning():
-    """Same seeds, compiled against eager: the same episodes (returns) and weights to float tolerance."""
-    settings = DQNSettings(episodes=25, sim_time=3, batch_size=32, member_chunk=2, native_update=False)
-    members = MEMBERS[:3]
-    eager = DQNPopulation(dataclasses.replace(settings, compile=False), members)
-    compiled = DQNPopulation(dataclasses.replace(settings, compile=True), members)
-    while eager.training:
-        eager.step()
-    while compiled.training:
-        compiled.step()
-    assert compiled.work.compiled  # it really ran compiled (no fallback)
-    assert all(r.extra["compiled"] for r in compiled.results)
-    for e, c in zip(eager.results, compiled.results):
-        assert e.extra["updates"] > 50
-        np.testing.assert_allclose(c.episode_returns, e.episode_returns)
-        assert c.env_steps == e.env_steps
 
 
 def test_td3_auto_compiles_only_populations_that_train_long():

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from snnsweep.agents.common import load_state_dict_bytes
-from snnsweep.agents.dqn import DQNMember, DQNSettings, WorkingSet, build_q_network, train_population
+from snnsweep.agents.dqn import DQNMember, DQNSettings, WorkingSet, build_q_network, td_losses, train_population
 from snnsweep.snn import Membrane
 
 SHORT = DQNSettings(episodes=12)
@@ -65,9 +65,9 @@ def test_losses_and_weights_match_alone_and_gradients_stay_in_their_member():
     for k in range(5):
         batch = random_batch(3, seed=k)
         own = {name: t[1:2] for name, t in batch.items()}
-        loss_pop = population.loss_fn(population.net, population.online(), {**population.target, **population.buffers},
+        loss_pop = td_losses(population.net, population.online(), {**population.target, **population.buffers},
                                       batch, settings.gamma, settings.encoding)
-        loss_solo = solo.loss_fn(solo.net, solo.online(), {**solo.target, **solo.buffers}, own, settings.gamma,
+        loss_solo = td_losses(solo.net, solo.online(), {**solo.target, **solo.buffers}, own, settings.gamma,
                                  settings.encoding)
         torch.testing.assert_close(loss_pop[1:2].detach(), loss_solo.detach(), rtol=0, atol=1e-5)
         population.update(batch)
@@ -78,7 +78,7 @@ def test_losses_and_weights_match_alone_and_gradients_stay_in_their_member():
     # perturbing member 0 (its weights and its data) leaves member 2's gradients exactly unchanged
     def gradients(work: WorkingSet, batch: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         work.optimizer.zero_grad(set_to_none=True)
-        work.loss_fn(work.net, work.online(), {**work.target, **work.buffers}, batch, settings.gamma,
+        td_losses(work.net, work.online(), {**work.target, **work.buffers}, batch, settings.gamma,
                      settings.encoding).sum().backward()
         return [p.grad.clone() for p in work.params.values()]
 
