@@ -2,7 +2,7 @@
 first half) and its backward from dL/d readout (the actor loss's weight gradients).
 
 The actor is the DQN's spiking network with an integrating readout, so it runs on the same kernel
-(`snnsweep/agents/native/spiking_td.cpp`: a product with binary spikes adds the weight rows of the
+(`snnsweep/native/spiking_td.cpp`: a product with binary spikes adds the weight rows of the
 neurons that fired, the LIF state stays in registers through a row's updates) through two more
 entry points, `snn_forward` and `snn_backward`. The actor loss -Q1(s, tanh(mem) max_action) keeps
 its critic in torch: the kernel gives mem, autograd gives dL/d mem through the critic and the tanh,
