@@ -97,3 +97,49 @@ def test_report_images_writes_every_figure_of_the_page(db, tmp_path):
     assert run.returncode == 0, run.stderr
     shots = sorted(p.name for p in (out / "studies" / "s" / "images").glob("*.png"))
     assert any("fig-5" in s for s in shots)
+
+
+def surface_pixels(png: Path) -> tuple[int, int]:
+    """Coloured (surface and point) pixels of a two-scene figure's left and right scene."""
+    np = pytest.importorskip("numpy")
+    pil = pytest.importorskip("PIL.Image")
+    with pil.open(png) as im:
+        a = np.asarray(im.convert("RGB")).astype(int)
+    h, w, _ = a.shape
+    saturated = (a.max(axis=2) - a.min(axis=2)) > 60
+    pink = (a[..., 0] > 240) & (a[..., 1] > 180) & (a[..., 2] > 170)  # the translucent solved-level plane
+    s = (saturated & ~pink)[int(0.15 * h):int(0.9 * h)]
+    return int(s[:, :int(0.45 * w)].sum()), int(s[:, int(0.47 * w):int(0.9 * w)].sum())
+
+
+@needs_chromium
+def test_3d_export_has_no_holes(tmp_path):
+    """A scene's surface is the same picture whichever side of Fig. 3 it is drawn on: the exported T = 5 planes
+    of docs/reproduction, once as they are and once with the encodings' planes swapped, under the translucent
+    solved-level plane. Plotly.toImage draws every scene through one shared static WebGL context, and under
+    SwiftShader the second scene lost the pixels where the first scene's surface lay nearer the camera (45% of
+    the two-neuron surface missing in the committed fig3-surfaces-T5.png before it was drawn again)."""
+    export = Path(__file__).resolve().parents[1] / "docs" / "reproduction" / "cartpole-grid-reproduce.csv.gz"
+    t = results.load_export(export)
+    t5 = t[t["sim_time"] == 5]
+    swapped = t5.assign(encoding=t5["encoding"].map({"one-neuron": "two-neuron", "two-neuron": "one-neuron"}))
+    figs = [grid.reward_surfaces(f, solved_level=195.0) for f in (t5, swapped)]
+    counts = []
+    for i, drawn in enumerate(images.render_images(figs, ["png"], scale=1.0)):
+        png = tmp_path / f"fig3-{i}.png"
+        png.write_bytes(drawn["png"])
+        counts.append(surface_pixels(png))
+    (one_left, two_right), (two_left, one_right) = counts
+    assert min(one_left, two_left) > 20_000, counts  # the surfaces were drawn at all
+    assert abs(two_right - two_left) <= 0.05 * two_left, counts
+    assert abs(one_right - one_left) <= 0.05 * one_left, counts
+
+
+@needs_chromium
+def test_3d_svg_holds_each_scene_as_a_picture():
+    t = results.load_export(Path(__file__).resolve().parents[1] / "docs" / "reproduction" /
+                            "cartpole-grid-reproduce.csv.gz")
+    fig = grid.reward_surfaces(t[t["sim_time"] == 3], solved_level=195.0)
+    (drawn,) = images.render_images([fig], ["svg"], scale=1.0)
+    svg = drawn["svg"].decode("utf-8")
+    assert svg.startswith("<svg") and svg.count("<image") == 2 and "Fig. 3" in svg

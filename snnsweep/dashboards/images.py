@@ -91,6 +91,12 @@ def static_views(fig: go.Figure) -> list[tuple[str, go.Figure]]:
     return views
 
 
+def has_scenes(fig: go.Figure) -> bool:
+    """Whether the figure draws 3D scenes (WebGL)."""
+    return any(k.startswith("scene") for k in fig.layout.to_plotly_json()) or any(
+        getattr(t, "scene", None) is not None for t in fig.data)
+
+
 _PAGE = """<!DOCTYPE html><html><head><meta charset="utf-8"><script src="plotly.min.js"></script></head>
 <body><div id="work"></div><pre id="out">pending</pre>
 <script type="application/json" id="jobs">JOBS</script><script>
@@ -102,10 +108,24 @@ _PAGE = """<!DOCTYPE html><html><head><meta charset="utf-8"><script src="plotly.
     div.style.width = j.width + 'px';
     document.getElementById('work').appendChild(div);
     try {
-      await Plotly.newPlot(div, j.fig.data, j.fig.layout, {staticPlot: true});
       const img = {};
-      for (const f of j.formats) {
-        img[f] = await Plotly.toImage(div, {format: f, width: j.width, height: j.height, scale: f === 'png' ? j.scale : 1});
+      if (j.gl) {
+        // 3D scenes: drawn as on a page, each scene in its own WebGL context, then read back by
+        // Plotly's own SVG snapshot. Plotly.toImage draws every scene of a figure through one shared
+        // static context, and under SwiftShader a translucent surface there (the solved-level plane)
+        // punched holes into the other surfaces of the figure's second scene.
+        await Plotly.newPlot(div, j.fig.data, j.fig.layout, {plotGlPixelRatio: j.scale, displayModeBar: false});
+        const svg = Plotly.Snapshot.toSVG(div);
+        for (const f of j.formats) {
+          img[f] = f === 'svg' ? 'data:image/svg+xml,' + encodeURIComponent(svg)
+            : await Plotly.Snapshot.svgToImg({svg: svg, format: f, width: j.width, height: j.height, scale: j.scale,
+                                              canvas: document.createElement('canvas'), promise: true});
+        }
+      } else {
+        await Plotly.newPlot(div, j.fig.data, j.fig.layout, {staticPlot: true});
+        for (const f of j.formats) {
+          img[f] = await Plotly.toImage(div, {format: f, width: j.width, height: j.height, scale: f === 'png' ? j.scale : 1});
+        }
       }
       out.push({images: img});
     } catch (e) {
@@ -146,7 +166,8 @@ def _render_batch(exe: str, figures: Sequence[go.Figure], formats: Sequence[str]
         layout = spec.setdefault("layout", {})
         width = int(layout.get("width") or WIDTH)
         height = int(layout.get("height") or 450)
-        jobs.append({"fig": spec, "width": width, "height": height, "formats": list(formats), "scale": scale})
+        jobs.append({"fig": spec, "width": width, "height": height, "formats": list(formats), "scale": scale,
+                     "gl": has_scenes(fig)})
     payload = json.dumps(jobs).replace("</", "<\\/")  # no "</script>" inside the JSON block
     with tempfile.TemporaryDirectory(prefix="snnsweep-images-") as tmp:
         folder = Path(tmp)
