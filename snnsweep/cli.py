@@ -189,25 +189,29 @@ def resume_command(
 
 
 @app.command("sweeps")
-def sweeps_command(db: str = _RUN_OPTIONS["db"]) -> None:
+def sweeps_command(
+    fmt: str = typer.Option("table", "--format", help="table (plain full-width columns when not a terminal) | csv | json."),
+    db: str = _RUN_OPTIONS["db"],
+) -> None:
     """List the recorded sweeps with their status and trial counts."""
-    from snnsweep.sweep import commands
+    from snnsweep.dashboards.text import show_sweeps
 
-    _run_exit(commands.list_sweeps(db))
+    _run_exit(show_sweeps(db, fmt))
 
 
 @app.command("results")
 def results_command(
     sweep: str = typer.Argument(..., help="Name of a recorded sweep."),
     top: int = typer.Option(10, "--top", help="How many best configurations to show."),
-    fmt: str = typer.Option("table", "--format", help="table (plain full-width columns when not a terminal) | csv | json."),
+    fmt: str = typer.Option("table", "--format", help="table (plain full-width columns when not a terminal) | csv (one table) | json."),
+    table: str = typer.Option(None, "--table", help="Only this table: crossings (Table 1), variants, emulator, best (the csv default); Optuna: best, trials, pareto."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
-    """Best configurations of a sweep and, for grids, the reward-threshold crossings per simulation time and encoding (the paper's Table 1)."""
+    """For grids the reward-threshold crossings per simulation time and encoding (the paper's Table 1), the emulator, then the best configurations of a sweep."""
     from snnsweep.dashboards.text import show_results
 
     check_option("--top", top)  # --top 0 or -5 printed "no completed trials yet"
-    _run_exit(show_results(sweep, db, top, fmt))
+    _run_exit(show_results(sweep, db, top, fmt, table=table))
 
 
 @app.command("export")

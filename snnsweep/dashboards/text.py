@@ -1,11 +1,14 @@
-"""`snnsweep results`: a sweep's results as text, for a person at a terminal or for a script.
+"""`snnsweep results` and `snnsweep sweeps`: a sweep's results (or the list of sweeps) as text, for a
+person at a terminal or for a script.
 
-The tables are the ones the dashboards show first (best configurations; Table 1 for grids; the
-variants of a TD3 study; the emulator; an Optuna study's trials). `--format table` draws them as
-boxed tables at a terminal and as plain aligned columns, every column at full width, when the
-output is a file or a pipe (a terminal-width table cut every column to a few letters there);
-`csv` writes a `# <summary>` line, then each table as CSV under a `# <name>: <title>` line (read one
-with pandas.read_csv(..., comment="#") after splitting on blank lines), `json` one object of them all.
+The tables are the ones the dashboards show first (for grids Table 1, then the emulator, then the best
+configurations; the variants of a TD3 study; an Optuna study's trials), summaries before the long
+table so that `results | head` starts with Table 1. Firing rates are percent (`*_pct` columns), as on
+the pages. `--format table` draws boxed tables at a terminal and plain aligned columns, every column
+at full width, when the output is a file or a pipe, with the same decimals per kind of value
+everywhere (returns and percentages 2, retention 3, parameters as given); `csv` writes ONE table
+(`--table NAME`, default `best`) that a program reads as it is; `json` one object of all tables (or
+the one named).
 """
 from __future__ import annotations
 
@@ -36,17 +39,30 @@ def sweep_tables(trials: pd.DataFrame, top: int) -> list[ResultTable]:
     best = best_configurations(trials, top)
     if best.empty:
         return []
-    out = [ResultTable("best", f"best configurations (top {top})", best)]
+    out = []
     if (trials["network"] == "snn").any() and trials["variant"].nunique() == 1:  # a membrane grid
         out.append(ResultTable("crossings", "reward threshold crossings per simulation time and encoding (Table 1)",
                                crossing_counts(trials)))
     if trials["variant"].nunique() > 1:
-        out.append(ResultTable("variants", "per variant (mean over seeds)", variant_summary(trials)))
+        out.append(ResultTable("variants", "per variant (mean over seeds)", percent_rates(variant_summary(trials))))
     emulated = emulator_summary(trials)
     if not emulated.empty:
         out.append(ResultTable("emulator", "neuromorphic emulator: float vs emulated return, retention, energy per "
                                            "inference (estimates)", emulated))
+    out.append(ResultTable("best", f"best configurations (top {top})", percent_rates(best)))
     return out
+
+
+RATE_COLUMNS = ("firing_rate_l1", "firing_rate_l2")
+
+
+def percent_rates(frame: pd.DataFrame) -> pd.DataFrame:
+    """Firing rates (fractions of neuron-steps in the database) as percent, named so: the pages' unit."""
+    out = frame.copy()
+    for c in RATE_COLUMNS:
+        if c in out:
+            out[c] = (100.0 * pd.to_numeric(out[c], errors="coerce")).round(10)  # 10.8, not 10.800000000000002
+    return out.rename(columns={c: f"{c}_pct" for c in RATE_COLUMNS})
 
 
 def optuna_tables(sweep: str, db: str | None, top: int) -> tuple[str, list[ResultTable]]:
@@ -89,18 +105,24 @@ def collect(sweep: str, db: str | None, top: int) -> tuple[str, list[ResultTable
     return header, sweep_tables(trials, top)
 
 
-def _cell(v: Any) -> str:
+PARAMETERS = ("alpha", "beta", "threshold", "sigma", "lr", "value")  # shown as given: 0.05 stays 0.05
+
+
+def _cell(v: Any, column: str = "") -> str:
+    """One value as text: the same decimals for a kind of value wherever it appears."""
     if v is None or v is pd.NA or v is pd.NaT or (isinstance(v, float) and math.isnan(v)):
         return "-"
     if isinstance(v, float):
-        return f"{v:.4g}"
+        if column in PARAMETERS:
+            return f"{v:g}"
+        return f"{v:.3f}" if column.startswith("retention") else f"{v:.2f}"
     return str(v)
 
 
 def plain_table(frame: pd.DataFrame) -> str:
     """Aligned columns at full width: numbers right, text left, '-' for missing."""
     cols = [str(c) for c in frame.columns]
-    cells = [[_cell(v) for v in row] for row in frame.itertuples(index=False)]
+    cells = [[_cell(v, c) for v, c in zip(row, cols)] for row in frame.itertuples(index=False)]
     numeric = [pd.api.types.is_numeric_dtype(frame[c]) for c in frame.columns]
     widths = [max([len(c)] + [len(r[i]) for r in cells]) for i, c in enumerate(cols)]
 
@@ -121,15 +143,15 @@ def _json_value(v: Any) -> Any:
 
 
 def write(header: str, tables: list[ResultTable], fmt: str, stream: TextIO, terminal: bool) -> None:
+    """`tables` in `fmt`; csv writes exactly one table (the caller picks it) and no summary line."""
     if fmt == "json":
         doc = {"summary": header, "tables": {t.name: {"title": t.title, "rows": [
             {str(k): _json_value(v) for k, v in zip(t.frame.columns, row)} for row in t.frame.itertuples(index=False)]}
             for t in tables}}
         stream.write(json.dumps(doc, indent=1) + "\n")
     elif fmt == "csv":
-        stream.write(f"# {header}\n")
         for t in tables:
-            stream.write(f"\n# {t.name}: {t.title}\n" + t.frame.to_csv(index=False))
+            stream.write(t.frame.to_csv(index=False))
     elif terminal:
         from rich.console import Console
         from rich.table import Table
@@ -140,8 +162,9 @@ def write(header: str, tables: list[ResultTable], fmt: str, stream: TextIO, term
             table = Table(title=t.title, title_justify="left")
             for col in t.frame.columns:
                 table.add_column(str(col), justify="right" if pd.api.types.is_numeric_dtype(t.frame[col]) else "left")
+            cols = [str(c) for c in t.frame.columns]
             for row in t.frame.itertuples(index=False):
-                table.add_row(*(_cell(v) for v in row))
+                table.add_row(*(_cell(v, c) for v, c in zip(row, cols)))
             console.print(table)
         if not tables:
             console.print("no completed trials yet")
@@ -150,11 +173,51 @@ def write(header: str, tables: list[ResultTable], fmt: str, stream: TextIO, term
         stream.write("\n".join(parts) + ("\nno completed trials yet" if not tables else "") + "\n")
 
 
-def show_results(sweep: str, db: str | None, top: int = 10, fmt: str = "table", stream: TextIO | None = None) -> int:
-    """Print a sweep's results in `fmt`; exit code 0."""
+DEFAULT_CSV_TABLE = "best"  # every kind of sweep has it
+
+
+def pick_table(tables: list[ResultTable], name: str | None, fmt: str) -> list[ResultTable]:
+    """The table named by --table (csv: one table per call, `best` unless named); UserError naming the
+    sweep's tables if it has none of that name."""
+    if name is None and fmt != "csv":
+        return tables
+    name = name or DEFAULT_CSV_TABLE
+    hit = [t for t in tables if t.name == name]
+    if not hit:
+        known = ", ".join(t.name for t in tables) or "none (no completed trials yet)"
+        raise UserError(f"no table {name!r} for this sweep; its tables: {known}")
+    return hit
+
+
+def show_results(sweep: str, db: str | None, top: int = 10, fmt: str = "table", stream: TextIO | None = None,
+                 table: str | None = None) -> int:
+    """Print a sweep's results in `fmt` (`table`: only that one); exit code 0."""
     if fmt not in FORMATS:
         raise UserError(f"unknown --format {fmt!r}; expected one of {', '.join(FORMATS)}")
     stream = stream or sys.stdout
     header, tables = collect(sweep, db, top)
-    write(header, tables, fmt, stream, terminal=stream.isatty())
+    write(header, pick_table(tables, table, fmt), fmt, stream, terminal=stream.isatty())
+    return 0
+
+
+SWEEP_COLUMNS = ["sweep", "kind", "preset", "status", "trials", "completed", "failed", "pending", "created_at"]
+
+
+def show_sweeps(db: str | None, fmt: str = "table", stream: TextIO | None = None) -> int:
+    """`snnsweep sweeps`: every recorded sweep with status and counts, in `fmt` (csv: one table)."""
+    from snnsweep.results import load_sweeps
+
+    if fmt not in FORMATS:
+        raise UserError(f"unknown --format {fmt!r}; expected one of {', '.join(FORMATS)}")
+    stream = stream or sys.stdout
+    df = load_sweeps(db)
+    if df.empty and fmt == "table":
+        stream.write("no sweeps yet (start one with `snnsweep grid cartpole --preset quick`)\n")
+        return 0
+    df = df.assign(created_at=df["created_at"].dt.strftime("%Y-%m-%d %H:%M:%S"))[SWEEP_COLUMNS]
+    if fmt == "table" and not stream.isatty():  # a pipe or a file: the columns alone, every one whole
+        stream.write(plain_table(df) + "\n")
+        return 0
+    write(f"{len(df)} sweep(s)", [ResultTable("sweeps", "recorded sweeps", df)], fmt, stream,
+          terminal=stream.isatty())
     return 0
