@@ -100,6 +100,8 @@ class PageReport:
     plotly_loaded: bool = False
     text: str = ""
     screenshot: bytes = b""
+    requests: list[str] = field(default_factory=list)  # every URL the page asked for, in order
+    probe: Any = None  # what the caller's JavaScript returned
 
 
 class CDPError(RuntimeError):
@@ -202,8 +204,9 @@ class Chromium:
         return res["result"].get("value")
 
     # --- pages --------------------------------------------------------------------------------
-    def load(self, url: str, settle_s: float = 1.0, width: int = 1400) -> PageReport:
-        """Open `url` in a new tab `width` CSS pixels wide; wait for load and for every plot to be drawn; report."""
+    def load(self, url: str, settle_s: float = 1.0, width: int = 1400, probe: str | None = None) -> PageReport:
+        """Open `url` in a new tab `width` CSS pixels wide; wait for load and for every plot to be drawn; report.
+        `probe`: a JavaScript expression evaluated in the page at the end, its JSON-able value in report.probe."""
         target = self._call("Target.createTarget", {"url": "about:blank"})["targetId"]
         session = self._call("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
         self._events.clear()
@@ -231,6 +234,10 @@ class Chromium:
         report.plotly_loaded = state["plotly"] != "undefined"
         report.text = state["text"]
         report.errors = self._errors(session)
+        report.requests = [ev["params"]["request"]["url"] for ev in self._events
+                           if ev.get("method") == "Network.requestWillBeSent" and ev.get("sessionId") in (None, session)]
+        if probe:
+            report.probe = json.loads(self._evaluate(f"JSON.stringify({probe})", session))
         metrics = self._call("Page.getLayoutMetrics", session=session)
         size = metrics.get("cssContentSize") or metrics["contentSize"]
         shot = self._call(

@@ -15,6 +15,12 @@ import plotly.io as pio
 
 PLOTLY_JS = "plotly.min.js"
 
+# Results may be unpublished: nothing on a page may send a figure off the machine. plotly.js shows a
+# "Share chart..." button (upload to Plotly Cloud) unless told not to, and the logo links to plotly.com;
+# an empty server URL makes an upload impossible even if a button came back.
+PLOT_CONFIG = {"displaylogo": False, "responsive": True, "showSendToCloud": False, "plotlyServerURL": "",
+               "modeBarButtonsToRemove": ["sendChartToCloud", "sendDataToCloud"]}
+
 
 @dataclass
 class Cell:
@@ -76,7 +82,30 @@ td.best{font-weight:700;background:#fff6cc}
 .tnote{font-size:12.5px;color:#5b6478;margin:2px 0 12px}
 .status-completed{color:#0a7d38}.status-running{color:#2450a6}.status-failed{color:#b3261e}.status-pending{color:#6b7280}
 .plot{margin:6px 0 14px}
+.tablewrap{overflow-x:auto;max-width:100%}
+@media (max-width:1000px){main{padding:8px 10px 30px}section{padding:6px 10px 12px}header,nav{padding-left:12px}}
 """
+
+# Below 1000 px a figure of two 3D scenes side by side leaves each too narrow for its axes: stack the
+# scenes (each the full width, the figure twice as tall). Runs in the page, after plotly.js drew it.
+STACK_JS = """
+window.addEventListener('load', function(){
+  if (window.innerWidth >= 1000) return;
+  for (const el of document.querySelectorAll('.js-plotly-plot')) {
+    const lay = el.layout || {};
+    const scenes = Object.keys(lay).filter(k => /^scene\\d*$/.test(k)).sort();
+    if (scenes.length !== 2) continue;
+    const h = (lay.height || 660);
+    const upd = {height: 2 * h - 80};
+    upd[scenes[0] + '.domain'] = {x: [0, 0.9], y: [0.53, 1]};
+    upd[scenes[1] + '.domain'] = {x: [0, 0.9], y: [0, 0.47]};
+    const ann = (lay.annotations || []).map((a, i) => i < 2 ? Object.assign({}, a, {x: 0.45, y: i ? 0.48 : 1.0}) : a);
+    if (ann.length) upd.annotations = ann;
+    Plotly.relayout(el, upd);
+  }
+});
+"""
+
 
 
 def esc(s) -> str:
@@ -84,7 +113,7 @@ def esc(s) -> str:
 
 
 def table_html(t: Table) -> str:
-    out = ["<table>"]
+    out = ['<div class="tablewrap"><table>']
     if t.caption:
         out.append(f"<caption>{esc(t.caption)}</caption>")
     if any(t.columns):  # a key/value table has no header row
@@ -101,7 +130,7 @@ def table_html(t: Table) -> str:
                 text = f'<a href="{esc(c.href)}">{text}</a>'
             cells.append(f"<td{attrs}>{text}</td>")
         out.append("<tr>" + "".join(cells) + "</tr>")
-    out.append("</tbody></table>")
+    out.append("</tbody></table></div>")
     if t.note:
         out.append(f'<p class="tnote">{esc(t.note)}</p>')
     return "".join(out)
@@ -114,7 +143,7 @@ def figure_html(fig: go.Figure, div_id: str) -> str:
         full_html=False,
         div_id=div_id,
         default_height=f"{int(fig.layout.height or 450)}px",
-        config={"displaylogo": False, "responsive": True},
+        config=PLOT_CONFIG,
     )
     return f'<div class="plot">{body}</div>'
 
@@ -157,5 +186,8 @@ def render_page(title: str, sections: Sequence[Section], *, plotly_src: str | No
             else:
                 body.append(f'<p class="intro">{esc(b)}</p>')
         body.append("</section>")
-    body.append("</main></body></html>")
+    body.append("</main>")
+    if n_fig:
+        body.append(f"<script>{STACK_JS}</script>")
+    body.append("</body></html>")
     return "\n".join(head + top + body)
