@@ -361,7 +361,7 @@ def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[
     own figures."""
     from snnsweep.dashboards.grid import mean_reward_vs_sim_time, reward_surfaces
     from snnsweep.dashboards.images import write_figure
-    from snnsweep.dashboards.study import table1_vs_paper_figure
+    from snnsweep.dashboards.table1 import table1_vs_paper_figure
     from snnsweep.dashboards.td3 import learning_curves, training_curves
 
     folder.mkdir(parents=True, exist_ok=True)

@@ -292,3 +292,59 @@ def sql(url: str, query: str, **params) -> list:
             return c.execute(text(query), params).all()
     finally:
         engine.dispose()
+
+
+# --- a pair of sweeps shaped like the paper-scale CartPole runs ------------------------------------
+# Two grid sweeps of one simulation time each (named so that the T = 10 one sorts first), every cell of
+# an alpha = beta x threshold plane, both encodings, every model scored on the emulator in the chip's
+# timing. At T = 3 the chip's one step of synaptic delay per layer leaves the readout silent, so every
+# model gets the same emulated return (9.4): the case a page must say in words.
+PAIR = {"pair-t10": 10, "pair-t3": 3}
+PAIR_ALPHAS = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+PAIR_THRESHOLDS = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
+SILENT_RETURN = 9.4  # the emulated return of a policy that never responds (CartPole's floor with one action)
+ANN_ENERGY_NJ = 20.6
+
+
+def build_pair(engine, checkpoint_dir: Path) -> None:
+    rng = np.random.default_rng(3)
+    for name, sim_time in PAIR.items():
+        trials = [_trial(len(PAIR_ALPHAS) * len(PAIR_THRESHOLDS) * e + len(PAIR_THRESHOLDS) * i + k, alpha=a, beta=a,
+                         threshold=th, sim_time=sim_time, encoding=enc)
+                  for e, enc in enumerate(("one-neuron", "two-neuron"))
+                  for i, a in enumerate(PAIR_ALPHAS) for k, th in enumerate(PAIR_THRESHOLDS)]
+        sid, ids = _create(engine, name, "grid", "dqn", trials)
+        records = []
+        for tr in trials:
+            rets = grid_returns(tr["alpha"], tr["threshold"], sim_time - 2, tr["encoding"], "reference", rng)
+            metric, solved, ets = paper_metrics(rets, CARTPOLE_THRESHOLD)
+            rates = [float(0.02 + 0.2 * tr["alpha"] * (1.1 - tr["threshold"])), float(0.01 + 0.1 * tr["alpha"])]
+            float_return = float(np.mean(rets[-10:]))
+            emulated = SILENT_RETURN if sim_time == 3 else float_return * (0.6 + 0.4 * tr["alpha"])
+            emu = {"float_return_mean": float_return, "emulated_return_mean": emulated,
+                   "retention": emulated / float_return, "energy_total_nj": 120.0 + 520.0 * rates[0] / 0.24,
+                   "energy_ann_nj": ANN_ENERGY_NJ, "timing": "chip", "sim_time": sim_time}
+            records.append(TrialRecord(trial_id=ids[tr["key"]], status="completed", error=None, host="test",
+                                       wall_time_s=2.0, env_steps=int(sum(rets)), returns=rets, metric=metric,
+                                       solved=solved, episodes_to_solve=ets, firing_rates=rates, extra={},
+                                       emulator=emu, emulator_episodes=5))
+        start_populations(engine, sid, trials, ids, [r.trial_id for r in records])
+        record_results(engine, sid, records, checkpoint_dir / name)
+        release_sweep(engine, sid, "completed")
+
+
+_PAIR: dict[str, str] = {}
+
+
+def pair_database(tmp_path_factory) -> str:
+    """The paper-shaped pair in a database of its own (one per test session)."""
+    if "url" not in _PAIR:
+        folder = tmp_path_factory.mktemp("dashboards-pair")
+        url = f"sqlite:///{folder / 'results.db'}"
+        engine = connect(url)
+        try:
+            build_pair(engine, folder / "checkpoints")
+        finally:
+            engine.dispose()
+        _PAIR["url"] = url
+    return _PAIR["url"]

@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
 from snnsweep import files, results  # noqa: E402
-from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, td3  # noqa: E402
+from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, table1, td3  # noqa: E402
 from snnsweep.dashboards.serve import make_server  # noqa: E402
 from snnsweep.errors import UserError  # noqa: E402
 
@@ -92,12 +92,18 @@ def test_mean_reward_vs_sim_time_equals_sql_average(db):
     rows = sql(db, "SELECT sim_time, encoding, timing, AVG(metric) AS m, COUNT(*) AS n FROM snn_trials t WHERE "
                    "t.sweep_id = (SELECT id FROM snn_sweeps WHERE name = :n) AND metric IS NOT NULL AND status IN "
                    "('completed', 'failed') GROUP BY sim_time, encoding, timing", n=data.GRID)
-    assert len(fig.data) == 4
+    means = [tr for tr in fig.data if tr.name.endswith(": mean")]
+    assert len(means) == 4 and len(fig.data) == 8  # a line and its percentile band per series
     for r in rows:
-        tr = next(tr for tr in fig.data if tr.name == f"{r.encoding} · {r.timing}")
+        tr = next(tr for tr in fig.data if tr.name == f"{r.encoding} · {r.timing}: mean")
         k = list(tr.x).index(r.sim_time)
         assert tr.y[k] == pytest.approx(r.m)
-        assert tr.customdata[k][1] == r.n
+        assert tr.customdata[k][2] == r.n
+        metrics = [m for (m,) in sql(db, "SELECT metric FROM snn_trials t WHERE t.sweep_id = (SELECT id FROM "
+                                         "snn_sweeps WHERE name = :n) AND metric IS NOT NULL AND status IN "
+                                         "('completed', 'failed') AND sim_time = :t AND encoding = :e AND timing = :m",
+                                         n=data.GRID, t=r.sim_time, e=r.encoding, m=r.timing)]
+        assert tr.customdata[k][:2] == pytest.approx(np.percentile(metrics, [25, 75]))
     assert "simulation time" in fig.layout.xaxis.title.text
 
 
@@ -126,16 +132,22 @@ def test_crossing_table_matches_hand_counts():
     assert c.loc[(5, "one-neuron"), ["solved", "total"]].tolist() == [2, 2]
     assert c.loc[(5, "two-neuron"), ["solved", "total"]].tolist() == [0, 2]
     assert c.loc[(3, "one-neuron"), "percent"] == pytest.approx(100 / 3)
-    table = grid.crossing_table(hand_frame(), ["encoding"], threshold=195)
-    assert table.columns == ["simulation time", "one-neuron encoding", "two-neuron encoding"]
-    cells = [[(cell.text, cell.best) for cell in row] for row in table.rows]
+    table = table1.table1_vs_paper(hand_frame().assign(env_id="CartPole-v0"), all_times=False)
+    assert table.columns[:7] == ["simulation time", "one-neuron: ours", "one-neuron: paper",
+                                 "one-neuron: Δ points [95% CI]", "two-neuron: ours", "two-neuron: paper",
+                                 "two-neuron: Δ points [95% CI]"]
+    cells = [[(cell.text, cell.best) for cell in (row[0], row[1], row[4])] for row in table.rows]
     assert cells == [
         [("3", False), ("33.33%", False), ("50.00%", True)],   # two-neuron's best is T=3
         [("5", False), ("100.00%", True), ("0.00%", False)],
     ]
+    d, lo, hi = table1.difference_ci(100 / 3, 3, 12.46, 361)  # Wald: both shares binomial samples of their grids
+    half = 1.959964 * 100 * ((1 / 3) * (2 / 3) / 3 + 0.1246 * 0.8754 / 361) ** 0.5
+    assert (d, lo, hi) == pytest.approx((100 / 3 - 12.46, 100 / 3 - 12.46 - half, 100 / 3 - 12.46 + half))
+    assert table.rows[0][3].text == f"{d:+.2f} [{lo:+.1f}, {hi:+.1f}]" and table.rows[0][2].text == "12.46%"
     html = page.table_html(table)
     assert '<td class="num best" title="2 of 2 finished combinations solved"><b>100.00%</b></td>' in html
-    assert "reward ≥ 195" in table.caption
+    assert "reward ≥ 195" in table.note
 
 
 def test_crossing_table_equals_sql_counts(db):
@@ -318,11 +330,19 @@ def test_emulator_figures_equal_the_stored_scores(db):
     for r in rows:
         s = json.loads(r.scores)
         assert pts[s["float_return_mean"]] == pytest.approx(s["emulated_return_mean"])
+    responds = fig.data[0]
+    assert responds.marker.cmin == 0 and responds.marker.cmax == 2  # retention's fixed scale, 1 in the middle
+    assert all("training timing = " in h and "emulated with chip timing" in h for h in responds.text)
     pareto = emulator.energy_pareto(scored)
     front = pareto.data[1]
+    assert "emulated return %{x" in front.hovertemplate and "<br>x: " not in front.hovertemplate
     # the front is non-dominated: along it, more reward costs more energy
     assert list(front.x) == sorted(front.x) and list(front.y) == sorted(front.y)
-    assert sum(retention_cells(f) for f in emulator.retention_heatmaps(scored)) == len(rows)
+    heat = emulator.retention_heatmaps(scored)
+    retention = [f for f in heat if "emulator retention" in f.layout.title.text]
+    returns = [f for f in heat if "emulated return" in f.layout.title.text]
+    assert sum(retention_cells(f) for f in retention) == sum(retention_cells(f) for f in returns) == len(rows)
+    assert all(f.layout.coloraxis.cmin == 0 and f.layout.coloraxis.cmax == 2 for f in retention)
 
 
 def test_results_emulator_summary_equals_sql(db):

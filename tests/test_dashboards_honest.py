@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
 from snnsweep import results  # noqa: E402
-from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, td3  # noqa: E402
+from snnsweep.dashboards import emulator, grid, optuna_figs, page, site, stats, table1, td3  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -47,8 +47,8 @@ def frame(rows: list[dict]) -> pd.DataFrame:
 def test_table1_is_na_with_the_reason_when_no_trial_has_a_metric():
     rows = [dict(sim_time=3, encoding=e, alpha=a, threshold=0.5, status="completed", metric=None, solved=False,
                  returns=[20.0] * 12) for e in ("one-neuron", "two-neuron") for a in (0.5, 1.0)]
-    table = grid.crossing_table(frame(rows), ["encoding"], threshold=195)
-    assert [c.text for c in table.rows[0][1:]] == ["n/a", "n/a"]  # was 0.00%: "nothing solved"
+    table = table1.table1_vs_paper(frame(rows), all_times=False)
+    assert [table.rows[0][i].text for i in (1, 4)] == ["n/a", "n/a"]  # was 0.00%: "nothing solved"
     assert "2 completed trial(s) without a metric" in table.rows[0][1].title
     assert "longest run recorded 12 episodes" in table.note
     # one measured trial in the cell: its percentage over the measured ones only
@@ -256,9 +256,12 @@ def test_energy_axis_and_retention_titles_say_what_they_show(db):
     scored = emulator.scored_trials(results.load_trials(db, data.GRID))
     fig = emulator.energy_figure(scored)
     assert fig.layout.xaxis.title.text == "encoding"  # was "group"
-    (heat,) = emulator.retention_heatmaps(scored)
-    assert "trained with chip timing" in heat.layout.title.text and "T = 5" in heat.layout.title.text
-    assert "emulated with chip timing" in heat.layout.title.text
+    returns, retention = emulator.retention_heatmaps(scored)  # the emulated return beside the retention
+    assert "emulated return" in returns.layout.title.text and "emulator retention" in retention.layout.title.text
+    for heat in (returns, retention):
+        assert "trained with chip timing" in heat.layout.title.text and "T = 5" in heat.layout.title.text
+        assert "emulated with chip timing" in heat.layout.title.text
+    assert fig.layout.yaxis.type == "log" and all(t.endswith(" nJ") for t in fig.layout.yaxis.ticktext)
 
 
 def test_trials_csv_is_a_link(db):

@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import dashboards_data as data  # noqa: E402
 from dashboards_data import sql  # noqa: E402
 from snnsweep import results  # noqa: E402
-from snnsweep.dashboards import paper_values, stats, study  # noqa: E402
+from snnsweep.dashboards import emulator, paper_values, stats, study, table1  # noqa: E402
 from snnsweep.errors import UserError  # noqa: E402
 
 
@@ -52,9 +52,11 @@ def test_paper_values_are_the_published_tables():
 def test_table1_beside_the_paper_with_the_difference(db, members):
     g = members.trials[members.trials["kind"] == "grid"]
     table = study.table1_vs_paper(g)
-    rows = {int(r[0].text): r for r in table.rows}
-    assert sorted(rows) == list(range(3, 11))  # the paper's simulation times, also where we ran none
     col = {c: i for i, c in enumerate(table.columns)}
+    assert table.columns[:2] == ["simulation time", "training timing"]  # the demo grid has both timings
+    rows = {(int(r[0].text), r[1].text): r for r in table.rows}
+    assert sorted({t for t, _ in rows}) == list(range(3, 11))  # the paper's simulation times, also where we ran none
+    assert [int(r[0].text) for r in table.rows] == sorted(int(r[0].text) for r in table.rows)
     counts = sql(db, "SELECT sim_time, encoding, timing, SUM(CASE WHEN t.status = 'completed' AND solved THEN 1 "
                      "ELSE 0 END) AS solved, SUM(CASE WHEN t.status = 'failed' OR metric IS NOT NULL THEN 1 ELSE 0 "
                      "END) AS total FROM snn_trials t JOIN snn_sweeps s ON s.id = t.sweep_id WHERE s.name = :n "
@@ -64,12 +66,14 @@ def test_table1_beside_the_paper_with_the_difference(db, members):
             continue
         ours = 100.0 * r.solved / r.total
         paper = paper_values.table1(r.sim_time, r.encoding)
-        row = rows[r.sim_time]
-        assert row[col[f"{r.encoding} · {r.timing}: ours"]].text == f"{ours:.2f}%"
+        row = rows[(r.sim_time, r.timing)]
+        assert row[col[f"{r.encoding}: ours"]].text == f"{ours:.2f}%"
+        assert f"sweep: {data.GRID}" in row[col[f"{r.encoding}: ours"]].title
         assert row[col[f"{r.encoding}: paper"]].text == f"{paper:.2f}%"
-        assert row[col[f"{r.encoding} · {r.timing}: Δ (points)"]].text == f"{ours - paper:+.2f}"
-    assert rows[8][col["one-neuron · reference: ours"]].text == "not run"
-    assert rows[9][col["two-neuron: paper"]].best and rows[10][col["one-neuron: paper"]].best  # the paper's bold
+        d, lo, hi = table1.difference_ci(ours, r.total, paper, paper_values.TABLE1_GRID)
+        assert row[col[f"{r.encoding}: Δ points [95% CI]"]].text == f"{d:+.2f} [{lo:+.1f}, {hi:+.1f}]"
+    assert rows[(8, "reference")][col["one-neuron: ours"]].text == "not run"
+    assert rows[(3, "chip")][col["combinations (paper)"]].text == paper_values.TABLE1_GRID_TEXT
     fig = study.table1_vs_paper_figure(g)
     paper_two = next(tr for tr in fig.data if tr.name == "paper · two-neuron")
     assert list(paper_two.y) == [paper_values.TABLE1[t]["two-neuron"] for t in range(3, 11)]
@@ -123,12 +127,18 @@ def test_fig5_has_a_panel_per_environment_with_the_right_curves(db, members):
 
 
 def test_emulator_table_per_sweep_equals_the_results_summary(db, members):
-    table = study.emulator_table(members.trials)
+    scored = emulator.scored_trials(members.trials)
+    table = emulator.emulator_table(scored)
     want = results.emulator_summary(results.load_trials(db, data.GRID))
-    assert len(table.rows) == len(want) > 0
-    for row, r in zip(table.rows, want.itertuples()):
-        assert row[0].text == data.GRID and row[5].text == f"{r.retention_mean:.3f}"
-        assert row[7].text == f"{r.energy_nj_est:.3g}" and row[-1].text == "not published"
+    col = {c: i for i, c in enumerate(table.columns)}
+    assert len(table.rows) == len(want) > 0 and "sweep" not in col  # one sweep scored: no sweep column
+    got = {(r[col["T"]].text, r[col["encoding"]].text, r[col["training timing"]].text): r for r in table.rows}
+    for r in want.itertuples():
+        row = got[(str(int(r.sim_time)), r.encoding, r.timing)]
+        assert row[col["retention (mean)"]].text == f"{r.retention_mean:.3f}"
+        assert row[col["emulated return (mean)"]].text == f"{r.emulated_return:.2f}"
+        assert row[col["SNN energy / inference (nJ, est.)"]].text == f"{r.energy_nj_est:.3g}"
+    assert "paper" not in col and "no emulator or energy numbers" in table.note
 
 
 def test_report_study_cli_writes_the_study_and_member_pages(db, tmp_path):

@@ -183,12 +183,13 @@ def reward_surfaces(trials: pd.DataFrame, title_suffix: str = "", solved_level: 
     fig.update_layout(
         coloraxis={"colorscale": style.COLOURSCALE, "cmin": zmin, "cmax": zmax,
                    "colorbar": {"title": {"text": "reward"}, "len": 0.75}},
+        # a slider only where there is something to pick
         sliders=[{"active": 0, "steps": steps, "currentvalue": {"prefix": "simulation time: "},
-                  "pad": {"t": 10}}],
-        legend={"orientation": "h", "x": 0, "y": -0.02, "yanchor": "top"},
+                  "y": -0.06, "pad": {"t": 10}}] if len(times) > 1 else [],
+        legend={"orientation": "h", "x": 0, "y": 0.0, "yanchor": "top"},
     )
     return style.finish(fig, _surface_title(times[0], title_suffix), height=660,
-                        margin={"l": 10, "r": 10, "t": 80, "b": 40})
+                        margin={"l": 10, "r": 10, "t": 80, "b": 110 if len(times) > 1 else 40})
 
 
 def _surface_title(t: int, suffix: str) -> str:
@@ -197,20 +198,39 @@ def _surface_title(t: int, suffix: str) -> str:
 
 def mean_reward_vs_sim_time(trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",),
                             title_suffix: str = "") -> go.Figure | None:
-    """Fig. 4: mean metric over all parameter combinations per simulation time, a line per series."""
+    """Fig. 4: mean metric over all parameter combinations per simulation time, a line per series in its
+    encoding's colour (a dash per timing or environment within it), with the FIG4_BAND percentile band."""
     m = stats.mean_metric_by_sim_time(trials, series_cols)
     if m.empty:
         return None
+    lo_q, hi_q = (f"{q:g}" for q in stats.FIG4_BAND)
     fig = go.Figure()
-    for i, name in enumerate(series_order(m["series"].unique())):
-        g = m[m["series"] == name]
+    dashes = ("solid", "dot", "dash", "dashdot")
+    encs = encodings_of(trials)
+    seen: dict[str, int] = {}
+    for name in series_order(m["series"].unique()):
+        g = m[m["series"] == name].sort_values("sim_time")
+        enc = name.split(" · ")[0]
+        colour = style.encoding_colour(enc, encs.index(enc) if enc in encs else 0)
+        dash = dashes[seen.setdefault(enc, 0) % len(dashes)]
+        seen[enc] += 1
+        x = list(g["sim_time"])
+        band = f"{name}: {lo_q}th–{hi_q}th percentile"
+        if len(x) > 1:
+            fig.add_trace(go.Scatter(x=x + x[::-1], y=list(g["hi"]) + list(g["lo"])[::-1], fill="toself",
+                                     fillcolor=colour, opacity=0.18, line={"width": 0}, hoverinfo="skip",
+                                     legendgroup=name, name=band))
         fig.add_trace(go.Scatter(
-            x=g["sim_time"], y=g["mean"], name=name, mode="lines+markers",
-            line={"color": style.colour(i)},
-            error_y={"type": "data", "array": g["std"].fillna(0), "visible": True, "thickness": 1},
-            customdata=np.stack([g["std"].fillna(0), g["n"]], axis=1),
-            hovertemplate=f"{name}<br>T = %{{x}}<br>mean reward %{{y:.2f}} ± %{{customdata[0]:.2f}} (std)"
-                          "<br>over %{customdata[1]} combinations<extra></extra>",
+            x=x, y=g["mean"], name=f"{name}: mean" if len(x) > 1 else f"{name}: mean, bar: {lo_q}th–{hi_q}th "
+                                                                       "percentile",
+            mode="lines+markers", legendgroup=name, line={"color": colour, "dash": dash},
+            # one simulation time has no band to fill: the same percentiles as a bar
+            error_y=None if len(x) > 1 else {"type": "data", "symmetric": False, "array": g["hi"] - g["mean"],
+                                             "arrayminus": g["mean"] - g["lo"], "color": colour},
+            customdata=np.stack([g["lo"], g["hi"], g["n"]], axis=1),
+            hovertemplate=f"{name}<br>T = %{{x}}<br>mean reward %{{y:.2f}}<br>{lo_q}th–{hi_q}th percentile "
+                          "%{customdata[0]:.2f} – %{customdata[1]:.2f}<br>over %{customdata[2]} combinations"
+                          "<extra></extra>",
         ))
     fig.update_xaxes(title_text=style.SIM_TIME, dtick=1)
     fig.update_yaxes(title_text="mean " + style.METRIC)
@@ -238,37 +258,12 @@ def crossing_cell(h: pd.Series, best: bool = False) -> Cell:
                 title=f"{int(h['solved'])} of {int(h['total'])} finished combinations solved{extra}")
 
 
-def crossing_table(trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",),
-                   threshold: float | None = None) -> Table | None:
-    """Table 1: % of finished combinations that solved the task, per simulation time; best per column bold."""
-    c = stats.crossing_counts(trials, series_cols)
-    if c.empty:
-        return None
-    c = c.assign(best=stats.best_per_series(c))
-    series = series_order(c["series"].unique())
-    rows = []
-    for t in sorted(c["sim_time"].unique()):
-        row: list = [Cell(str(int(t)), numeric=True)]
-        for s in series:
-            hit = c[(c["sim_time"] == t) & (c["series"] == s)]
-            row.append(crossing_cell(hit.iloc[0], bool(hit.iloc[0]["best"])) if len(hit) else Cell("–", numeric=True))
-        rows.append(row)
-    counts = "; ".join(f"{s}: {int(c.loc[c['series'] == s, 'total'].sum())} finished" for s in series)
-    na = f" n/a: {no_metric_reason(trials)}." if c["percent"].isna().any() else ""
-    thr = f" (reward ≥ {threshold:g})" if threshold is not None else ""
-    return Table(
-        ["simulation time"] + [f"{s} encoding" if s in ENCODINGS else s for s in series], rows,
-        caption=f"Table 1 · reward-threshold crossings{thr}: % of parameter combinations that solve the task",
-        note="Bold: highest percentage per column. Failed trials count as not solved; pending and running ones "
-             f"are left out. Hover a cell for counts. {counts}.{na}",
-    )
-
-
 HEATMAP_VALUES = {
     "metric": ("reward (max 100-episode average)", "reward", 1.0, "Viridis"),
     "episodes_to_solve": ("learning speed: episodes until solved (blank: not solved)", "episodes", 1.0, "Viridis_r"),
     "firing_rate": ("mean firing rate of the hidden layers", "% firing", 100.0, "Magma"),
-    "retention": ("emulator retention (emulated / float return)", "retention", 1.0, "RdYlGn"),
+    "retention": ("emulator retention (emulated / float return)", "retention", 1.0, style.RETENTION_SCALE),
+    "emulated_return_mean": ("emulated return (mean over episodes)", "emulated return", 1.0, "Viridis"),
 }
 
 
@@ -321,14 +316,15 @@ def metric_heatmaps(trials: pd.DataFrame, value: str = "metric", title_suffix: s
     for c in range(len(times)):
         fig.update_xaxes(title_text="decay α=β" if len(times) > 4 else style.DECAY, row=len(encs), col=c + 1)
     for r in range(len(encs)):
-        fig.update_yaxes(title_text=style.THRESHOLD if r == len(encs) - 1 or len(encs) == 1 else "θ", row=r + 1, col=1)
+        fig.update_yaxes(title_text=style.THRESHOLD, row=r + 1, col=1)
     for axis, update in (("x", fig.update_xaxes), ("y", fig.update_yaxes)):
         v = values[axis]
         if v.size <= MAX_TICKS:
             update(tickmode="array", tickvals=list(v), ticktext=[f"{x:g}" for x in v])
-    fig.update_layout(coloraxis={"colorscale": scale_name, "colorbar": {"title": {"text": unit}}},
+    colours = scale_name if isinstance(scale_name, dict) else {"colorscale": scale_name}
+    fig.update_layout(coloraxis={**colours, "colorbar": {"title": {"text": unit}}},
                       legend={"orientation": "h", "x": 1, "y": 1.09, "yanchor": "bottom", "xanchor": "right"})
-    fig.update_annotations(font_size=11)
+    fig.update_annotations(font_size=style.SUBPLOT_TITLE_PX)
     return style.finish(fig, f"Heatmaps · {title}{title_suffix}", height=260 + 230 * len(encs),
                         margin={"l": 60, "r": 30, "t": 110, "b": 55})
 
@@ -355,6 +351,8 @@ def top_table(trials: pd.DataFrame, n: int = 20, caption: str | None = None) -> 
     if "extra" in trials:
         top["optuna_trial"] = top["trial_id"].map(dict(zip(trials["trial_id"], optuna_numbers(trials))))
     cols = [(h, c) for h, c in TOP_COLUMNS if c in top.columns and top[c].notna().any()]
+    if {"alpha", "beta"} <= set(top.columns) and top["alpha"].equals(top["beta"]):  # the paper's alpha = beta grid
+        cols = [("α = β", c) if c == "alpha" else (h, c) for h, c in cols if c != "beta"]
     rows = []
     for _, r in top.iterrows():
         row = []

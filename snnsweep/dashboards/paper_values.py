@@ -31,6 +31,11 @@ TABLE1: dict[int, dict[str, float]] = {
     10: {"one-neuron": 43.49, "two-neuron": 48.47},
 }
 
+# The paper does not state its grid. Every published share is a whole number of 361 combinations (k / 361
+# to the printed digits), a 19 x 19 plane; the reports say "inferred" beside it.
+TABLE1_GRID = 361
+TABLE1_GRID_TEXT = "361 (19 × 19, inferred)"
+
 # Table 3: dependent t-test for paired samples of the training rewards, uniform vs randomised
 # membranes; every p-value is published as "p < 0.001".
 TABLE3_T: dict[str, float] = {"Ant": -36.39, "HalfCheetah": -53.95, "Hopper": -50.62, "Pendulum": -39.63}

@@ -21,7 +21,7 @@ import plotly
 import plotly.graph_objects as go
 import plotly.offline
 
-from snnsweep.dashboards import common, emulator, grid, optuna_figs, queries, stats, td3
+from snnsweep.dashboards import common, emulator, grid, optuna_figs, queries, stats, table1, td3
 from snnsweep.dashboards.page import PLOTLY_JS, Block, Cell, Note, Section, Table, render_page
 from snnsweep.errors import UserError
 from snnsweep.files import write_atomic
@@ -78,7 +78,7 @@ def split_columns(trials: pd.DataFrame, exclude: tuple[str, ...] = ()) -> list[s
     return [c for c in SPLIT_CANDIDATES if c in trials and c not in exclude and trials[c].dropna().nunique() > 1]
 
 
-def _splits(trials: pd.DataFrame, cols: list[str]):
+def split_views(trials: pd.DataFrame, cols: list[str]):
     if not cols:
         yield "", trials
         return
@@ -179,8 +179,8 @@ def emulator_section(data: SweepData) -> Section | None:
     scored = emulator.scored_trials(data.trials)
     if scored.empty:
         return None
-    figs = emulator.emulator_figures(scored)
-    if not figs:
+    figs = emulator.emulator_blocks(scored)
+    if not any(isinstance(b, go.Figure) for b in figs):
         return Section("Neuromorphic emulator", [Note("Emulator scores exist but none has a return yet.")],
                        anchor="emulator")
     return Section("Neuromorphic emulator", figs, anchor="emulator",
@@ -195,7 +195,8 @@ def spikes_pareto(trials: pd.DataFrame, title: str) -> Block | None:
         return None
     d["firing"] = d[["firing_rate_l1", "firing_rate_l2"]].mean(axis=1)
     return common.pareto_figure(d, "metric", "firing", x_title="reward (the sweep's metric)",
-                                y_title="mean firing rate, hidden layers (%)", y_scale=100.0, title=title)
+                                y_title="mean firing rate, hidden layers (%)", y_scale=100.0, title=title,
+                                x_name="reward", y_name="mean firing rate (%)")
 
 
 def _no_metric_note(trials: pd.DataFrame) -> Note:
@@ -206,13 +207,25 @@ def _no_metric_note(trials: pd.DataFrame) -> Note:
     return Note("No finished trials yet.")
 
 
+def fig3_intro(trials: pd.DataFrame, reward_threshold: float | None) -> str:
+    """What Fig. 3 shows and how to read it; the slider is named only where the figure has one."""
+    several = trials["sim_time"].dropna().nunique() > 1
+    solved = f" The translucent plane is the solved level (reward {reward_threshold:g})." if (
+        reward_threshold is not None) else ""
+    return ("Metric: the maximum 100-episode average of the training return. Drag to rotate"
+            + ("; the slider selects the simulation time. " if several else ". ")
+            + "Cells average over seeds when a configuration has several. A plane with failed or pending cells "
+              f"is drawn through its measured cells, and the empty cells are marked on the floor by why they are "
+              f"empty.{solved}")
+
+
 def grid_sections(data: SweepData) -> list[Section]:
     t = data.trials
     splits = split_columns(t)
     no_metric = _no_metric_note(t)
     surf: list[Block] = []
     heat: list[Block] = []
-    for suffix, g in _splits(t, splits):
+    for suffix, g in split_views(t, splits):
         surf.append(grid.reward_surfaces(g, suffix, data.reward_threshold) or no_metric)
         for value in ("metric", "episodes_to_solve", "firing_rate"):
             fig = grid.metric_heatmaps(g, value, suffix)
@@ -222,16 +235,10 @@ def grid_sections(data: SweepData) -> list[Section]:
         surf = [no_metric]  # one note, not one per timing
     series = ["encoding"] + splits
     fig4 = grid.mean_reward_vs_sim_time(t, series) or no_metric
-    table1 = grid.crossing_table(t, series, data.reward_threshold) or Note("No finished trials yet.")
-    solved = f" The translucent plane is the solved level (reward {data.reward_threshold:g})." if (
-        data.reward_threshold is not None) else ""
+    table = table1.table1_vs_paper(t, all_times=False) or Note("No finished trials yet.")
     out = [
-        Section("Reward surfaces (Fig. 3)", surf, anchor="fig3",
-                intro="Metric: the maximum 100-episode average of the training return. Drag to rotate; the slider "
-                      "selects the simulation time. Cells average over seeds when a configuration has several. "
-                      "A plane with failed or pending cells is drawn through its measured cells, and the empty "
-                      f"cells are marked on the floor by why they are empty.{solved}"),
-        Section("Robustness vs simulation time (Fig. 4, Table 1)", [fig4, table1], anchor="fig4"),
+        Section("Reward surfaces (Fig. 3)", surf, anchor="fig3", intro=fig3_intro(t, data.reward_threshold)),
+        Section("Robustness vs simulation time (Fig. 4, Table 1)", [fig4, table], anchor="fig4"),
         Section("Heatmaps", heat or [no_metric], anchor="heatmaps",
                 intro="The same grid flat: reward, learning speed (episodes until the 100-episode average first "
                       "reached the threshold) and firing rate. Cells without a result are marked: × failed, "
@@ -374,10 +381,10 @@ def build_index_page(sweeps: pd.DataFrame, counts: dict[str, dict[str, int]], re
         Note("The results database has no sweeps yet. Run one, e.g. `snnsweep grid cartpole --preset quick`.")]
     sections = [Section("Sweeps", blocks, anchor="sweeps")]
     if studies:
+        # the explanation as the section's intro: a caption is as narrow as its one-column table
         sections.append(Section("Studies", [Table(["study"], [[Cell(n, href=f"{STUDIES}/{n}/index.html")]
-                                                              for n in studies],
-                                                  caption="Several sweeps read against the paper")],
-                                anchor="studies"))
+                                                              for n in studies])],
+                                anchor="studies", intro="Several sweeps read together against the paper."))
     return render_page("snnsweep dashboards", sections, plotly_src=None,
                        subtitle="static pages rendered from the results database")
 

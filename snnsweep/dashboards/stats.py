@@ -17,6 +17,9 @@ FINISHED = ("completed", "failed")
 
 # Fig. 5 of the paper: mean with the 2nd-97th percentile band across seeds
 BAND_PERCENTILES = (2.0, 97.0)
+# Fig. 4: the middle half of the plane's combinations around the mean (a ±1 SD band ran past CartPole's cap
+# of 200 where the plane splits into solved and failed combinations)
+FIG4_BAND = (25.0, 75.0)
 
 
 def series_label(row: dict, cols: Sequence[str]) -> str:
@@ -75,17 +78,19 @@ def best_per_series(counts: pd.DataFrame, value: str = "percent") -> pd.Series:
 
 
 def mean_metric_by_sim_time(trials: pd.DataFrame, series_cols: Sequence[str] = ("encoding",)) -> pd.DataFrame:
-    """Fig. 4: mean (and std, count) of the metric over all parameter combinations per simulation time.
+    """Fig. 4: mean (and std, count, the FIG4_BAND percentiles) of the metric over all parameter combinations
+    per simulation time.
 
     Uses every finished trial that has a metric (a trial that failed before a full 100-episode
-    window has none and is left out). Columns: sim_time, series, mean, std, n.
+    window has none and is left out). Columns: sim_time, series, mean, std, n, lo, hi.
     """
     done = trials[trials["status"].isin(FINISHED) & trials["metric"].notna()]
     done = add_series(done, series_cols)
     if done.empty:
-        return pd.DataFrame(columns=["sim_time", "series", "mean", "std", "n"])
+        return pd.DataFrame(columns=["sim_time", "series", "mean", "std", "n", "lo", "hi"])
     g = done.groupby(["sim_time", "series"], sort=True)["metric"]
-    return g.agg(mean="mean", std="std", n="size").reset_index()
+    lo, hi = (g.quantile(q / 100.0).rename(name) for q, name in zip(FIG4_BAND, ("lo", "hi")))
+    return g.agg(mean="mean", std="std", n="size").join(lo).join(hi).reset_index()
 
 
 def grid_matrix(trials: pd.DataFrame, value: str = "metric") -> tuple[np.ndarray, np.ndarray, np.ndarray]:

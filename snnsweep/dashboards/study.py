@@ -14,23 +14,25 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
-import plotly.graph_objects as go
 
-from snnsweep.dashboards import emulator, grid, paper_values, queries, stats, style, td3
+from snnsweep.dashboards import emulator, grid, paper_values, queries, stats, table1, td3
 from snnsweep.dashboards.page import PLOTLY_JS, Block, Cell, Note, Section, Table, render_page
 from snnsweep.dashboards.site import (
     STUDIES,
     SWEEP_NAME,
     check_sweep_name,
     ensure_plotly_js,
+    fig3_intro,
     figures_of,
     fmt_duration,
     render_index,
     render_sweep,
+    split_columns,
+    split_views,
     status_line,
 )
+from snnsweep.dashboards.table1 import table1_vs_paper, table1_vs_paper_figure  # noqa: F401  (documented here)
 from snnsweep.errors import UserError
 from snnsweep.files import write_atomic
 
@@ -50,105 +52,24 @@ def _diff(ours, paper, unit: str = "") -> str:
 
 # --- Section 3: the grid ------------------------------------------------------------------------
 
-def grid_series(trials: pd.DataFrame) -> list[str]:
-    """Series of the grid comparison: the encoding, and what else varies across the grid sweeps."""
-    return ["encoding"] + [c for c in ("timing", "env_id", "sweep") if c in trials and trials[c].nunique() > 1]
-
-
-def _encoding_of(series: str) -> str:
-    return series.split(" · ")[0]
-
-
-def _by_encoding(series: Sequence[str]) -> list[tuple[str, list[str]]]:
-    """Our series grouped under their encoding, the paper's encodings first."""
-    encs = list(dict.fromkeys(_encoding_of(s) for s in grid.series_order(series)))
-    return [(e, [s for s in grid.series_order(series) if _encoding_of(s) == e]) for e in encs]
-
-
-def table1_vs_paper(trials: pd.DataFrame, series_cols: Sequence[str] | None = None) -> Table | None:
-    """Table 1 of the grid trials beside the paper's: per simulation time and encoding the paper's
-    percentage, then ours and the difference in percentage points per series (the encoding, plus
-    timing, environment or sweep where they vary)."""
-    series_cols = list(series_cols or grid_series(trials))
-    c = stats.crossing_counts(trials, series_cols)
-    if c.empty:
-        return None
-    c = c.assign(best=stats.best_per_series(c))
-    groups = _by_encoding(c["series"].unique())
-    times = sorted(set(int(t) for t in c["sim_time"]) | set(paper_values.TABLE1))
-    paper_best = {e: max(v[e] for v in paper_values.TABLE1.values()) for e in grid.ENCODINGS}
-    columns = ["simulation time"]
-    for enc, members in groups:
-        columns.append(f"{enc}: {PAPER_HEAD}")
-        for s in members:
-            columns += [f"{s}: ours", f"{s}: Δ (points)"]
-    rows = []
-    for t in times:
-        row: list = [Cell(str(t), numeric=True)]
-        for enc, members in groups:
-            paper = paper_values.table1(t, enc)
-            row.append(Cell(_pct(paper) if paper is not None else NOT_PUBLISHED, numeric=True,
-                            best=paper is not None and paper == paper_best.get(enc)))
-            for s in members:
-                hit = c[(c["sim_time"] == t) & (c["series"] == s)]
-                if hit.empty:
-                    row += [Cell("not run", numeric=True), Cell("–", numeric=True)]
-                    continue
-                h = hit.iloc[0]
-                row += [grid.crossing_cell(h, bool(h["best"])), Cell(_diff(h["percent"], paper), numeric=True)]
-        rows.append(row)
-    envs = ", ".join(sorted(trials["env_id"].dropna().unique()))
-    na = f" n/a: {grid.no_metric_reason(trials)}." if c["percent"].isna().any() else ""
-    return Table(columns, rows,
-                 caption=f"Table 1 · % of parameter combinations that solve the task (ours: {envs}; paper: "
-                         f"{paper_values.TABLE1_ENV}, reward ≥ {paper_values.TABLE1_THRESHOLD:g}, 1,000 episodes)",
-                 note=f"Bold: the best per column, ours and the paper's. Δ = ours − paper in percentage points. Paper: "
-                      f"{paper_values.CITATION}, Table 1.{na}")
-
-
-SERIES_SYMBOLS = ("circle", "square", "triangle-up", "x", "star")
-
-
-def table1_vs_paper_figure(trials: pd.DataFrame, series_cols: Sequence[str] | None = None) -> go.Figure | None:
-    """Table 1 as a figure: % solved against simulation time, ours solid and the paper's dashed, one
-    colour per encoding (a marker shape per series of ours within it)."""
-    series_cols = list(series_cols or grid_series(trials))
-    c = stats.crossing_counts(trials, series_cols)
-    if c.empty or c["percent"].notna().sum() == 0:
-        return None
-    fig = go.Figure()
-    for i, (enc, members) in enumerate(_by_encoding(c["series"].unique())):
-        colour = style.colour(i)
-        if enc in grid.ENCODINGS:
-            ts = sorted(paper_values.TABLE1)
-            fig.add_trace(go.Scatter(x=ts, y=[paper_values.TABLE1[t][enc] for t in ts], mode="lines+markers",
-                                     name=f"paper · {enc}", line={"color": colour, "dash": "dash"},
-                                     marker={"symbol": "diamond-open", "size": 9},
-                                     hovertemplate=f"paper · {enc}<br>T = %{{x}}<br>%{{y:.2f}}%<extra></extra>"))
-        for k, s in enumerate(members):
-            g = c[(c["series"] == s) & c["percent"].notna()]
-            fig.add_trace(go.Scatter(x=g["sim_time"], y=g["percent"], mode="lines+markers", name=f"ours · {s}",
-                                     line={"color": colour}, marker={"symbol": SERIES_SYMBOLS[k % len(SERIES_SYMBOLS)],
-                                                                     "size": 8},
-                                     customdata=np.stack([g["solved"], g["total"]], axis=1),
-                                     hovertemplate=f"ours · {s}<br>T = %{{x}}<br>%{{y:.2f}}% "
-                                                   "(%{customdata[0]} of %{customdata[1]})<extra></extra>"))
-    fig.update_xaxes(title_text=style.SIM_TIME, dtick=1)
-    fig.update_yaxes(title_text="parameter combinations that solve the task (%)", rangemode="tozero")
-    return style.finish(fig, "Table 1 as a figure · reward-threshold crossings vs simulation time, ours and the paper's")
-
-
 def grid_sections(trials: pd.DataFrame) -> list[Section]:
     g = trials[trials["kind"] == "grid"]
     if g.empty:
         return [Section("Membrane-parameter grid (Section 3)", [Note("No grid sweep in this study.")], anchor="grid")]
-    series = grid_series(g)
+    series = table1.series_of(g)
     fig4 = grid.mean_reward_vs_sim_time(g, series)
-    blocks: list[Block] = [table1_vs_paper(g, series) or Note("No finished grid trials yet."),
-                           table1_vs_paper_figure(g, series) or Note("Table 1 has no measured percentage yet (n/a)."),
+    blocks: list[Block] = [table1.table1_vs_paper(g) or Note("No finished grid trials yet."),
+                           table1.table1_vs_paper_figure(g) or Note("Table 1 has no measured percentage yet (n/a)."),
                            fig4 or Note("Fig. 4: no finished trial has a metric yet (it needs 100 episodes)."),
                            Note("Fig. 4: the paper publishes it as a plot only, so ours is shown without its values.")]
-    return [Section("Membrane-parameter grid (Section 3: Table 1, Fig. 4)", blocks, anchor="grid")]
+    surfaces: list[Block] = []
+    for suffix, part in split_views(g, split_columns(g)):
+        fig = grid.reward_surfaces(part, suffix, paper_values.TABLE1_THRESHOLD)
+        if fig is not None:
+            surfaces.append(fig)
+    return [Section("Membrane-parameter grid (Section 3: Table 1, Fig. 4)", blocks, anchor="grid"),
+            Section("Reward surfaces (Fig. 3)", surfaces or [Note("Fig. 3: no finished trial has a metric yet.")],
+                    anchor="fig3", intro=fig3_intro(g, paper_values.TABLE1_THRESHOLD))]
 
 
 # --- Section 4: TD3 ---------------------------------------------------------------------------
@@ -235,41 +156,14 @@ def td3_sections(trials: pd.DataFrame) -> list[Section]:
 
 # --- the emulator -------------------------------------------------------------------------------
 
-def emulator_table(trials: pd.DataFrame) -> Table | None:
-    """Per sweep (and timing, simulation time, encoding): retention and energy on the emulator."""
-    from snnsweep.results import emulator_summary
-
-    rows = []
-    for sweep, g in trials.groupby("sweep", sort=False):
-        s = emulator_summary(g)
-        for r in s.itertuples():
-            rows.append([Cell(str(sweep)), Cell(str(r.timing)), Cell(str(int(r.sim_time)), numeric=True),
-                         Cell(str(r.encoding)), Cell(str(int(r.scored)), numeric=True),
-                         Cell(_num(r.retention_mean, ".3f"), numeric=True),
-                         Cell(_num(r.retention_min, ".3f"), numeric=True),
-                         Cell(_num(r.energy_nj_est, ".3g"), numeric=True),
-                         Cell(_num(r.ann_energy_nj_est, ".3g"), numeric=True), Cell(NOT_PUBLISHED)])
-    if not rows:
-        return None
-    return Table(["sweep", "training timing", "T", "encoding", "scored", "retention (mean)", "retention (min)",
-                  "SNN energy / inference (nJ, est.)", "ANN energy / inference (nJ, est.)", PAPER_HEAD], rows,
-                 caption="Neuromorphic emulator · retention (emulated / float return) and energy per inference",
-                 note="The paper reports no emulator or energy numbers. Energies are estimates from published "
-                      "per-operation figures, not measurements.")
-
-
-def _num(v, fmt: str) -> str:
-    return "–" if v is None or pd.isna(v) else format(v, fmt)
-
-
 def emulator_sections(trials: pd.DataFrame) -> list[Section]:
-    table = emulator_table(trials)
-    if table is None:
+    scored = emulator.scored_trials(trials)
+    if scored.empty:
         return [Section("Neuromorphic emulator", [Note("No trial of this study has an emulator score.")],
                         anchor="emulator")]
-    scored = emulator.scored_trials(trials)
-    figs = [f for f in (emulator.float_vs_emulated(scored), emulator.energy_figure(scored)) if f is not None]
-    return [Section("Neuromorphic emulator", [table, *figs], anchor="emulator")]
+    blocks = [*emulator.silent_notes(scored), emulator.emulator_table(scored),
+              *[f for f in (emulator.float_vs_emulated(scored), emulator.energy_figure(scored)) if f is not None]]
+    return [Section("Neuromorphic emulator", blocks, anchor="emulator")]
 
 
 # --- the page -----------------------------------------------------------------------------------
