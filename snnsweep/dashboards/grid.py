@@ -217,7 +217,7 @@ def mean_reward_vs_sim_time(trials: pd.DataFrame, series_cols: Sequence[str] = (
         x = list(g["sim_time"])
         band = f"{name}: {lo_q}th–{hi_q}th percentile"
         if len(x) > 1:
-            fig.add_trace(go.Scatter(x=x + x[::-1], y=list(g["hi"]) + list(g["lo"])[::-1], fill="toself",
+            fig.add_trace(go.Scatter(x=x + x[::-1], y=list(g["hi"]) + list(g["lo"])[::-1], mode="lines", fill="toself",
                                      fillcolor=colour, opacity=0.18, line={"width": 0}, hoverinfo="skip",
                                      legendgroup=name, name=band))
         fig.add_trace(go.Scatter(
