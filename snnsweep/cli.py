@@ -228,12 +228,13 @@ def query_command(
     sql: str = typer.Argument(..., help="One SQL statement, e.g. \"SELECT alpha, metric FROM snn_trials\"."),
     fmt: str = typer.Option("table", "--format", help="table | csv | json (csv and json stream every row)."),
     limit: int = typer.Option(None, "--limit", help="Rows the table shows (default 1000); it says how many it left out."),
+    timeout: float = typer.Option(None, "--timeout", help="Seconds the statement may run (default 60; 0: no limit)."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Run one SQL statement on the results database, opened read-only (writes are refused); tables: snn_sweeps, snn_trials, snn_emulator_scores, snn_artifacts, snn_meta."""
     from snnsweep.sweep import commands
 
-    _run_exit(commands.query(sql, db, fmt, limit))
+    _run_exit(commands.query(sql, db, fmt, limit, timeout))
 
 
 # --- optuna (snnsweep.optuna.commands, snnsweep.optuna.search) ---

@@ -176,7 +176,7 @@ AGENT = {
 OPTIONS = {"--workers": _int(1, MAX_PARALLEL), "--concurrency": _int(1, MAX_PARALLEL), "--trials": OPTUNA["trials"],
            "--top": _int(1, 1_000_000), "--limit": _int(1, 10_000_000), "trial id": _int(1),
            "--episodes": _int(1, 100_000), "--seed": SEED, "--port": _int(0, 65_535),
-           "--population-size": EXECUTION["population_size"]}
+           "--population-size": EXECUTION["population_size"], "--timeout": Bound(0.0, 1e9)}  # --timeout 0: no limit
 
 
 def check(where: str, value: Any, bound: Bound) -> int | float:

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import signal
 import sqlite3
+import threading
+import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -179,16 +182,71 @@ class QueryResult:
     rows: Iterator[tuple[Any, ...]]
 
 
+QUERY_TIMEOUT_S = 60.0  # `query --timeout` default: a runaway statement (a recursive CTE, a cross join) ends
+PROGRESS_EVERY = 10_000  # SQLite virtual-machine steps between looks at Ctrl-C and the clock (well under 1 ms)
+
+
+class _Stopper:
+    """Ends a SQLite statement on Ctrl-C at once and after `timeout` seconds (None: no limit).
+
+    SQLite runs a statement inside one C call, where Python's Ctrl-C handler cannot run; its progress
+    handler calls back here every PROGRESS_EVERY steps and aborts the statement ("interrupted"), which
+    `reason` then turns into KeyboardInterrupt or the one line naming the time limit.
+    """
+
+    def __init__(self, timeout: float | None) -> None:
+        self.timeout, self.interrupted = timeout, False
+        self.deadline = time.monotonic() + timeout if timeout else None
+
+    def __call__(self) -> int:
+        return int(self.interrupted or (self.deadline is not None and time.monotonic() > self.deadline))
+
+    def on_sigint(self, _signum: int, _frame: object) -> None:
+        self.interrupted = True  # a statement in progress aborts at its next callback
+        raise KeyboardInterrupt  # outside a statement (printing rows): the usual Ctrl-C
+
+    def reason(self) -> BaseException | None:
+        if self.interrupted:
+            return KeyboardInterrupt()
+        if self.deadline is not None and time.monotonic() > self.deadline:
+            return _timed_out(self.timeout)
+        return None
+
+
+def _timed_out(timeout: float | None) -> UserError:
+    return UserError(f"query stopped: it ran longer than --timeout {timeout:g} s (--timeout 0: no limit)")
+
+
 @contextlib.contextmanager
-def open_query(db: str | None, sql: str) -> Iterator[QueryResult]:
+def _sqlite_stopper(dbapi_conn: sqlite3.Connection, timeout: float | None) -> Iterator[_Stopper]:
+    stopper = _Stopper(timeout)
+    dbapi_conn.set_progress_handler(stopper, PROGRESS_EVERY)
+    main = threading.current_thread() is threading.main_thread()  # signal handlers live in the main thread only
+    previous = signal.signal(signal.SIGINT, stopper.on_sigint) if main else None
+    try:
+        yield stopper
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
+        dbapi_conn.set_progress_handler(None, 0)
+
+
+@contextlib.contextmanager
+def open_query(db: str | None, sql: str, timeout: float | None = QUERY_TIMEOUT_S) -> Iterator[QueryResult]:
     """Run one user statement on a read-only connection; its rows stream from the database as they are read
     (SQLite: fetchmany; PostgreSQL: psycopg's single-row mode). Writing is refused, and a database error,
-    raised running the statement or while reading its rows, is one UserError line."""
+    raised running the statement or while reading its rows, is one UserError line. The statement stops
+    after `timeout` seconds (None or 0: no limit; PostgreSQL: statement_timeout) and, on SQLite, at Ctrl-C."""
     engine = connect_readonly(db)
     errors = (sqlite3.Error, DBAPIError, engine.dialect.loaded_dbapi.Error)  # the raw cursor raises the driver's own
     try:
-        with engine.connect() as conn:
-            cur = conn.connection.driver_connection.cursor()
+        with engine.connect() as conn, contextlib.ExitStack() as stack:
+            raw = conn.connection.driver_connection
+            stopper = stack.enter_context(_sqlite_stopper(raw, timeout)) if isinstance(raw, sqlite3.Connection) \
+                else None
+            if stopper is None and timeout:  # PostgreSQL ends the statement itself (SET is allowed read-only)
+                conn.exec_driver_sql(f"SET statement_timeout = {max(1, round(timeout * 1000))}")
+            cur = raw.cursor()
             try:
                 if hasattr(cur, "stream"):  # psycopg 3: a plain execute would buffer the whole result client-side
                     stream = cur.stream(sql)
@@ -198,9 +256,9 @@ def open_query(db: str | None, sql: str) -> Iterator[QueryResult]:
                     rows = _batches(cur)
                 columns = [d[0] for d in cur.description] if cur.description else []
             except errors as exc:
-                raise _query_error(exc) from None
+                raise _query_error(exc, stopper, timeout) from None
             try:
-                yield QueryResult(columns, _guarded(rows if columns else iter(()), errors))
+                yield QueryResult(columns, _guarded(rows if columns else iter(()), errors, stopper, timeout))
             finally:
                 cur.close()
     finally:
@@ -212,14 +270,20 @@ def _batches(cur: Any) -> Iterator[tuple[Any, ...]]:
         yield from batch
 
 
-def _guarded(rows: Iterator[tuple[Any, ...]], errors: tuple[type[BaseException], ...]) -> Iterator[tuple[Any, ...]]:
+def _guarded(rows: Iterator[tuple[Any, ...]], errors: tuple[type[BaseException], ...], stopper: _Stopper | None,
+             timeout: float | None) -> Iterator[tuple[Any, ...]]:
     try:
         yield from rows
     except errors as exc:
-        raise _query_error(exc) from None
+        raise _query_error(exc, stopper, timeout) from None
 
 
-def _query_error(exc: BaseException) -> UserError:
+def _query_error(exc: BaseException, stopper: _Stopper | None = None, timeout: float | None = None) -> BaseException:
+    """The one line for a failed statement; KeyboardInterrupt when Ctrl-C stopped it."""
+    if stopper is not None and (reason := stopper.reason()) is not None:
+        return reason
+    if timeout and "statement timeout" in str(exc):  # PostgreSQL's QueryCanceled
+        return _timed_out(timeout)
     msg = str(getattr(exc, "orig", exc)).splitlines()[0]
     if "readonly" in msg or "read-only" in msg or "not authorized" in msg or "query_only" in msg:
         return UserError(f"query refused: the results database is opened read-only ({msg})")

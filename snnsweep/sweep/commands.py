@@ -139,17 +139,18 @@ def list_sweeps(db: str | None) -> int:
     return 0
 
 
-def query(sql: str, db: str | None, fmt: str, limit: int | None = None) -> int:
+def query(sql: str, db: str | None, fmt: str, limit: int | None = None, timeout: float | None = None) -> int:
     """Print one read-only statement's result. CSV and JSON are written row by row as the database sends them
     (memory stays bounded however large the result); the table shows the first `limit` rows, then says how
-    many it left out."""
-    from snnsweep.results.queries import open_query
+    many it left out. The statement stops after `timeout` seconds (None: QUERY_TIMEOUT_S; 0: no limit)."""
+    from snnsweep.results.queries import QUERY_TIMEOUT_S, open_query
 
     if fmt not in QUERY_FORMATS:
         raise UserError(f"unknown --format {echo(fmt)}; expected one of {', '.join(QUERY_FORMATS)}")
     params.check_option("--limit", limit)
+    params.check_option("--timeout", timeout)
     limit = limit or QUERY_TABLE_ROWS
-    with open_query(db, sql) as result:
+    with open_query(db, sql, QUERY_TIMEOUT_S if timeout is None else timeout) as result:
         if fmt == "csv":
             writer = csv.writer(sys.stdout, lineterminator="\n")
             writer.writerow(result.columns)
