@@ -24,9 +24,10 @@ from snnsweep.results.store import (
 BIG = "big-grid"
 
 
-def big_grid_db(path: str, episodes: int = 300, checkpoint_dir=None) -> str:  # noqa: ANN001
-    """An 11 x 11 x 4 x 2 grid (968 trials) with `episodes`-long curves, all completed; returns the path."""
-    grid = list(itertools.product(np.round(np.linspace(0, 1, 11), 1), np.round(np.linspace(0, 1, 11), 1),
+def big_grid_db(path: str, episodes: int = 300, checkpoint_dir=None, side: int = 11) -> str:  # noqa: ANN001
+    """A side x side x 4 x 2 grid (968 trials by default) with `episodes`-long curves, all completed; returns the path."""
+    axis = np.round(np.linspace(0, 1, side), 1)
+    grid = list(itertools.product(axis, axis,
                                   (3, 5, 7, 9), ("one-neuron", "two-neuron")))
     trials = [dict(index=i, key=f"a={a},th={th},T={t},{enc}", population=f"T{t}-{enc}", algorithm="dqn",
                    env_id="CartPole-v0", variant="snn", network="snn", alpha=float(a), beta=float(a), threshold=float(th),

@@ -25,7 +25,7 @@ from sqlalchemy.exc import (
 from sqlalchemy.orm import Session
 
 from snnsweep.errors import UserError, echo
-from snnsweep.results.schema import SCHEMA_VERSION, SNN_TABLES, Meta
+from snnsweep.results.schema import OPTUNA_TABLES, SCHEMA_VERSION, SNN_TABLES, Meta, loads_stored_json
 
 DEFAULT_DB = "storage/snnsweep.db"
 SCHEMA_TRIES = 10  # creating the schema races with other drivers on a fresh database (one loss per table at most)
@@ -101,6 +101,8 @@ def _check_file(path: Path, create: bool) -> None:
             path.parent.mkdir(parents=True, exist_ok=True)
         elif not path.exists():
             raise UserError(f"no results database at {echo(str(path))} (run a sweep first, or pass --db)")
+        if path.exists() and not path.is_file():  # /dev/null, a folder, a FIFO: SQLite would misread or block
+            raise UserError(f"{echo(str(path))} is not a regular file, so it cannot be a results database")
     except OSError as exc:  # a name too long, a parent that is a file, no permission, ...
         raise UserError(f"cannot open database {echo(str(path))}: {exc.strerror or exc}") from None
 
@@ -111,7 +113,7 @@ def connect(db: str | None = None, create: bool = True) -> Engine:
     path = sqlite_path(url)
     if path is not None:
         _check_file(path, create)
-    engine = create_engine(url, future=True)
+    engine = create_engine(url, future=True, json_deserializer=loads_stored_json)
     sqlite = engine.dialect.name == "sqlite"
     if sqlite:
         _sqlite_pragmas(engine, readonly=False)
@@ -158,12 +160,16 @@ def connect_readonly(db: str | None = None) -> Engine:
     path = sqlite_path(url)
     if path is not None:
         _check_file(path, create=False)
-        engine = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", future=True)
+        engine = create_engine(f"sqlite:///file:{path}?mode=ro&uri=true", future=True,
+                               json_deserializer=loads_stored_json)
         _sqlite_pragmas(engine, readonly=True)
     else:
-        engine = create_engine(url, future=True, execution_options={"postgresql_readonly": True})
+        engine = create_engine(url, future=True, execution_options={"postgresql_readonly": True},
+                               json_deserializer=loads_stored_json)
+
     def check() -> None:
         with engine.connect() as conn:
+            check_ours(conn, create=False)
             check_version(conn)
 
     return _checked(engine, url, check)
@@ -180,6 +186,25 @@ def _checked(engine: Engine, url: str, check: Callable[[], None]) -> Engine:
         engine.dispose()
         raise
     return engine
+
+
+def check_ours(conn, create: bool) -> None:  # noqa: ANN001
+    """Refuse another program's database (a table neither ours nor Optuna's, and none of ours), and one
+    without our tables (a new or 0-byte file, an Optuna study's) unless the command creates them."""
+    tables = sorted(inspect(conn).get_table_names())
+    if Meta.__tablename__ in tables:
+        return
+    others = [t for t in tables if t not in OPTUNA_TABLES]
+    url = conn.engine.url
+    where = url.database.removeprefix("file:") if url.get_backend_name() == "sqlite" else \
+        url.render_as_string(hide_password=True)
+    if others:
+        shown = ", ".join(others[:5]) + (f" and {len(others) - 5} more" if len(others) > 5 else "")
+        raise UserError(f"{where} is not a snnsweep results database (it holds other tables: {echo(shown)}); "
+                        "pass another --db")
+    if not create:
+        raise UserError(f"{where} holds no snnsweep results ({'only an Optuna study' if tables else 'an empty database'}: "
+                        "run a sweep first, or pass --db)")
 
 
 def check_version(conn) -> None:  # noqa: ANN001
@@ -209,6 +234,7 @@ def check_schema(engine: Engine, create: bool = True) -> None:
         # a database that has every table is only read: no write lock, which a running driver may be
         # holding while it writes results (a second driver or reader would wait for it at connect)
         with engine.connect() as conn:
+            check_ours(conn, create)
             check_version(conn)
             found = inspect(conn)
             if all(found.has_table(t.name) for t in SNN_TABLES) and \
@@ -217,6 +243,7 @@ def check_schema(engine: Engine, create: bool = True) -> None:
     with engine.begin() as conn:
         if create:
             lock_for_writing(conn)
+        check_ours(conn, create)
         check_version(conn)
         if create:
             for table in SNN_TABLES:

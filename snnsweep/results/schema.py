@@ -8,9 +8,11 @@ is refused (see engine.check_schema).
 from __future__ import annotations
 
 import datetime as dt
+import json
+import sys
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint
+from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint, event
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 SCHEMA_VERSION = 1
@@ -139,3 +141,48 @@ class EmulatorScore(Base):
 
 
 SNN_TABLES = [t for t in Base.metadata.sorted_tables]
+# Optuna's RDB storage (optuna.storages._rdb.models, and its Alembic version table): a database holding
+# these and ours, or only these, is one we may share; any other table makes it another program's
+OPTUNA_TABLES = frozenset({
+    "studies", "study_directions", "study_user_attributes", "study_system_attributes", "trials",
+    "trial_user_attributes", "trial_system_attributes", "trial_params", "trial_values", "trial_intermediate_values",
+    "trial_heartbeats", "version_info", "alembic_version"})
+
+
+class MalformedJSON(dict):
+    """A JSON column whose stored text does not parse (written by hand or another program): empty and falsy,
+    so every reader sees no value and reads on; a warning names the row and the column once."""
+
+    def __init__(self, text: str, error: str) -> None:
+        super().__init__()
+        self.text, self.error = text, error
+
+
+def loads_stored_json(text: str) -> Any:
+    """The engines' JSON deserializer: json.loads, or MalformedJSON instead of a JSONDecodeError traceback."""
+    try:
+        return json.loads(text)
+    except ValueError as exc:
+        return MalformedJSON(text, str(exc))
+
+
+_JSON_COLUMNS = {  # model -> (how a warning names its row, its JSON columns)
+    Sweep: (lambda r: f"sweep {r.name}", ("spec_json",)),
+    Trial: (lambda r: f"trial {r.id}", ("settings", "returns", "firing_rates", "extra")),
+    EmulatorScore: (lambda r: f"the emulator score of trial {r.trial_id}", ("scores",)),
+}
+_warned: set[tuple[str, str]] = set()
+
+
+def _warn_malformed(row: Base, _context: object) -> None:
+    name, columns = _JSON_COLUMNS[type(row)]
+    for col in columns:
+        value = row.__dict__.get(col)
+        if isinstance(value, MalformedJSON) and (name(row), col) not in _warned:
+            _warned.add((name(row), col))
+            print(f"warning: {name(row)}: its {col} column holds malformed JSON ({value.error}); read as empty",
+                  file=sys.stderr)
+
+
+for _model in _JSON_COLUMNS:
+    event.listen(_model, "load", _warn_malformed)
