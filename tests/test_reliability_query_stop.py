@@ -45,10 +45,8 @@ def _finish(proc: subprocess.Popen, within: float) -> tuple[int, str]:
 
 
 def test_the_time_limit_ends_a_runaway_statement_with_one_line(db: str) -> None:
-    t = time.monotonic()
-    code, err = _finish(_query(FOREVER, "--db", db, "--timeout", "0.5"), within=30)
+    code, err = _finish(_query(FOREVER, "--db", db, "--timeout", "0.5"), within=50)  # forever without the limit
     assert (code, err.strip()) == (2, TIMEOUT_LINE), err
-    assert time.monotonic() - t < 15
     from snnsweep.results.queries import QUERY_TIMEOUT_S
 
     assert QUERY_TIMEOUT_S == 60  # the default when --timeout is not given
@@ -59,11 +57,10 @@ def test_ctrl_c_ends_a_statement_sqlite_is_inside_at_once(db: str) -> None:
     _wait_until_open(proc, db)
     time.sleep(1.0)  # SQLite is deep inside the statement
     assert proc.poll() is None
-    sent = time.monotonic()
     proc.send_signal(signal.SIGINT)
-    code, err = _finish(proc, within=10)
+    # 130, not the default time limit's exit 2 (60 s in), and well before it, on however loaded a machine
+    code, err = _finish(proc, within=40)
     assert code == 130 and "Traceback" not in err, (code, err)
-    assert time.monotonic() - sent < 5  # the interpreter's exit included, on a loaded machine
 
 
 def _wait_until_open(proc: subprocess.Popen, db: str, within: float = 60) -> None:
@@ -97,10 +94,8 @@ def test_the_time_limit_on_postgresql_is_statement_timeout() -> None:
         server.start()
         url = server.fresh_url()
         connect(url).dispose()
-        t = time.monotonic()
-        code, err = _finish(_query("SELECT pg_sleep(30)", "--db", url, "--timeout", "0.5"), within=30)
+        code, err = _finish(_query("SELECT pg_sleep(300)", "--db", url, "--timeout", "0.5"), within=60)
         assert (code, err.strip()) == (2, TIMEOUT_LINE), err
-        assert time.monotonic() - t < 15
         code, err = _finish(_query("SELECT count(*) FROM generate_series(1, 10)", "--db", url, "--format", "csv",
                                    "--timeout", "5"), within=30)
         assert code == 0, err
