@@ -121,3 +121,31 @@ def test_the_optuna_tables_we_share_a_file_with_are_optunas() -> None:
 
     assert {m.__tablename__ for m in vars(models).values() if hasattr(m, "__tablename__")} | {"alembic_version"} \
         == OPTUNA_TABLES
+
+
+IN_MEMORY = ["sqlite://", "sqlite:///:memory:", "sqlite:///file::memory:?uri=true",
+             "sqlite:///file:x?mode=memory&uri=true"]
+
+
+@pytest.mark.parametrize("url", IN_MEMORY)
+def test_an_in_memory_database_is_refused_before_anything_trains(url, tmp_path, capsys) -> None:
+    for argv in (["grid", "cartpole", "--preset", "smoke", "--executor", "inline", "--storage", str(tmp_path / "st"),
+                  "--dashboards", str(tmp_path / "d")], ["sweeps"], ["query", "SELECT 1"]):
+        code, err = _run_cli_main([*argv, "--db", url], capsys)
+        assert code == 2 and "is an in-memory database" in _only_line(err), err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_mode_ro_is_honoured_by_readers_and_refused_by_writers(tmp_path, capsys) -> None:
+    db = big_grid_db(str(tmp_path / "r.db"), episodes=110, side=3)
+    files = {p: p.read_bytes() for p in tmp_path.iterdir()}
+    url = f"sqlite:///{db}?mode=ro"
+    for argv in (["sweeps"], ["results", BIG], ["export", BIG, "--out", str(tmp_path / "x.csv.gz")]):
+        code, err = _run_cli_main([*argv, "--db", url], capsys)
+        assert code == 0 and not err.strip(), err
+    code, err = _run_cli_main(["grid", "cartpole", "--preset", "smoke", "--executor", "inline", "--db", url,
+                               "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "d")], capsys)
+    assert code == 2 and "asks for a read-only database (mode=ro), and this command stores results" in \
+        _only_line(err), err
+    assert {p: p.read_bytes() for p in files} == files and not (tmp_path / "st").exists()
+    assert len(load_export(tmp_path / "x.csv.gz")) == 72

@@ -57,7 +57,24 @@ def sqlite_path(url: str) -> Path | None:
     u = make_url(url)
     if u.get_backend_name() != "sqlite" or not u.database or u.database == ":memory:":
         return None
-    return Path(u.database)
+    return Path(u.database.removeprefix("file:") if u.query.get("uri") == "true" else u.database)
+
+
+def _in_memory(url: str) -> bool:
+    """A SQLite database that lives in this process only (sqlite://, :memory:, file::memory:, mode=memory)."""
+    u = make_url(url)
+    return u.get_backend_name() == "sqlite" and (
+        not u.database or u.database in (":memory:", "file::memory:") or u.query.get("mode") == "memory")
+
+
+def _asks_read_only(url: str) -> bool:
+    return make_url(url).get_backend_name() == "sqlite" and make_url(url).query.get("mode") == "ro"
+
+
+def _check_persistent(url: str) -> None:
+    if _in_memory(url):
+        raise UserError(f"--db {echo(url)} is an in-memory database: it holds nothing, and what a command stored "
+                        "there would be lost at exit; pass a file path or a server's URL")
 
 
 # pragmas that take an argument and only read (SQLAlchemy's inspector uses them)
@@ -108,8 +125,17 @@ def _check_file(path: Path, create: bool) -> None:
 
 
 def connect(db: str | None = None, create: bool = True) -> Engine:
-    """Engine for reading and writing results; creates the `snn_` tables (only those) if missing."""
+    """Engine for reading and writing results; creates the `snn_` tables (only those) if missing.
+
+    A SQLite URL with ?mode=ro is honoured: read-only for a command that only reads (create=False),
+    refused for one that stores results."""
     url = resolve_url(db)
+    _check_persistent(url)
+    if _asks_read_only(url):
+        if create:
+            raise UserError(f"--db {echo(url)} asks for a read-only database (mode=ro), and this command stores "
+                            "results; drop ?mode=ro")
+        return connect_readonly(db)
     path = sqlite_path(url)
     if path is not None:
         _check_file(path, create)
@@ -157,6 +183,7 @@ def _switch_to_wal(engine: Engine) -> None:
 def connect_readonly(db: str | None = None) -> Engine:
     """Engine on which no statement can write (user SQL runs here)."""
     url = resolve_url(db)
+    _check_persistent(url)
     path = sqlite_path(url)
     if path is not None:
         _check_file(path, create=False)
