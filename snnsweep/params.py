@@ -24,6 +24,15 @@ from snnsweep.errors import UserError, did_you_mean, echo
 INT_MAX = 2**31 - 1  # the largest value an Integer column holds on every backend
 MAX_TRIALS = 100_000  # a grid this size takes seconds to expand and record; more is refused before expanding
 MAX_PARALLEL = 65_536  # workers / concurrency: more than any cluster has CPUs
+# Upper bounds of what a trial trains with: memory grows with each (activations kept for backpropagation
+# through time with sim_time and the batch; replay with its size; evaluation envs with eval_parallel), so
+# a value far beyond any useful one is refused before anything trains instead of ending in a MemoryError
+MAX_SIM_TIME = 100  # ten times the paper's largest T (10)
+MAX_BATCH = 65_536
+MAX_REPLAY = 100_000_000  # transitions per member (the paper: 1e6)
+MAX_EPISODES = 10_000_000
+MAX_STEPS = 1_000_000_000
+MAX_EVAL_EPISODES = 100_000
 
 
 @dataclass(frozen=True)
@@ -136,11 +145,11 @@ class Param:
 PARAMETERS = {p.name: p for p in (
     Param("alpha", float, UNIT, unit="fraction kept per update", meaning="synaptic current decay"),
     Param("beta", float, UNIT, unit="fraction kept per update", meaning="membrane voltage decay"),
-    Param("threshold", float, NON_NEGATIVE, unit="membrane voltage",
+    Param("threshold", float, Bound(0.0, 100.0), unit="membrane voltage",
           meaning="firing threshold (a hidden neuron spikes above it, then resets to 0)"),
-    Param("sigma", float, NON_NEGATIVE, unit="fraction of the mean",
+    Param("sigma", float, Bound(0.0, 10.0), unit="fraction of the mean",
           meaning="relative std of the per-neuron draws of alpha, beta and threshold (0: uniform membranes)"),
-    Param("sim_time", int, _int(2), unit="simulation steps",
+    Param("sim_time", int, _int(2, MAX_SIM_TIME), unit="simulation steps",
           meaning="simulation steps per inference", why="T steps give T-1 updates"),
     Param("encoding", str, choices=("one-neuron", "two-neuron"),
           meaning="observation encoding (two-neuron: the signs split over two input neurons)"),
@@ -160,16 +169,20 @@ OPTUNA = {"trials": _int(1, MAX_TRIALS), "seeds": SEED, "sampler_seed": SEED, "s
 # set them and as their own validation checks them; `hidden` is checked per layer width; a test ties these to
 # the dataclasses' fields
 _SIM_TIME = PARAMETERS["sim_time"].bound
+_WEIGHT_SCALE = Bound(0.0, 1000.0, low_open=True)
+_LR = Bound(0.0, 1.0, low_open=True)
+_NOISE = Bound(0.0, 100.0)  # in units of the action range
 AGENT = {
-    "dqn": {"episodes": COUNT, "hidden": _int(1, 65_536), "sim_time": _SIM_TIME, "weight_scale": POSITIVE,
-            "batch_size": COUNT, "gamma": UNIT, "eps_start": UNIT, "eps_end": UNIT, "eps_decay": UNIT,
-            "learn_every": COUNT, "target_every": COUNT, "lr": POSITIVE, "replay_size": COUNT,
-            "member_chunk": COUNT0},  # 0: the whole population in one update call
-    "td3": {"steps": COUNT, "warmup_steps": COUNT0, "batch_size": COUNT, "gamma": UNIT, "tau": UNIT,
-            "policy_delay": COUNT, "policy_noise": NON_NEGATIVE, "noise_clip": NON_NEGATIVE,
-            "exploration_noise": NON_NEGATIVE, "actor_lr": POSITIVE, "critic_lr": POSITIVE, "hidden": _int(1, 65_536),
-            "replay_size": COUNT, "eval_every": COUNT0, "eval_episodes": COUNT, "final_eval_episodes": COUNT,
-            "eval_seed": SEED, "eval_parallel": COUNT, "sim_time": _SIM_TIME, "weight_scale": POSITIVE,
+    "dqn": {"episodes": _int(1, MAX_EPISODES), "hidden": _int(1, 65_536), "sim_time": _SIM_TIME,
+            "weight_scale": _WEIGHT_SCALE, "batch_size": _int(1, MAX_BATCH), "gamma": UNIT, "eps_start": UNIT,
+            "eps_end": UNIT, "eps_decay": UNIT, "learn_every": COUNT, "target_every": COUNT, "lr": _LR,
+            "replay_size": _int(1, MAX_REPLAY), "member_chunk": COUNT0},  # 0: the whole population in one update call
+    "td3": {"steps": _int(1, MAX_STEPS), "warmup_steps": _int(0, MAX_STEPS), "batch_size": _int(1, MAX_BATCH),
+            "gamma": UNIT, "tau": UNIT, "policy_delay": COUNT, "policy_noise": _NOISE, "noise_clip": _NOISE,
+            "exploration_noise": _NOISE, "actor_lr": _LR, "critic_lr": _LR, "hidden": _int(1, 65_536),
+            "replay_size": _int(1, MAX_REPLAY), "eval_every": COUNT0, "eval_episodes": _int(1, MAX_EVAL_EPISODES),
+            "final_eval_episodes": _int(1, MAX_EVAL_EPISODES), "eval_seed": SEED, "eval_parallel": _int(1, MAX_PARALLEL),
+            "sim_time": _SIM_TIME, "weight_scale": _WEIGHT_SCALE,
             "memory_fraction": Bound(0.0, 1.0, low_open=True), "progress_every": COUNT},
 }
 # command-line options (and arguments) that take a number

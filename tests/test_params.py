@@ -47,7 +47,7 @@ def test_a_spec_refuses_exactly_what_the_code_refuses(name):
             spec_ok = False
             assert str(exc) == f"x.toml: grid.{name} = {v!r} is out of range (allowed: {p.range})"
         code_ok = p.violation(v) is None
-        if p.type is int and v > params.INT_MAX:  # refused only where it would be stored (the results database)
+        if p.type is int and v > params.INT_MAX == p.bound.high:  # the database's cap, not the meaning's: refused only where stored
             assert not spec_ok and code_ok
         else:
             assert spec_ok == code_ok, (name, v)
@@ -59,23 +59,25 @@ def test_the_code_checks_read_the_table_and_keep_their_wording():
 
     with pytest.raises(ValueError, match=r"^beta must lie in \[0, 1\], got 1.2$"):
         Membrane(0.5, 1.2, 0.2)
-    with pytest.raises(ValueError, match=r"^threshold must be >= 0, got -1.0$"):
+    with pytest.raises(ValueError, match=r"^threshold must lie in \[0, 100\], got -1.0$"):
         Membrane(0.5, 0.5, -1.0)
-    with pytest.raises(ValueError, match=r"^sigma must be >= 0, got nan$"):
+    with pytest.raises(ValueError, match=r"^sigma must lie in \[0, 10\], got nan$"):
         Membrane(0.5, 0.5, 0.2, math.nan)
-    with pytest.raises(ValueError, match=r"^simulation time must be >= 2 \(T steps give T-1 updates\), got 1$"):
+    with pytest.raises(ValueError, match=r"^simulation time must lie in \[2, 100\] \(T steps give T-1 updates\), got 1$"):
         SpikingNetwork([2, 4, 1], [Membrane(0.5, 0.5, 0.2)], [0], sim_time=1)
-    with pytest.raises(ValueError, match=r"^sim_time must be >= 2 \(T steps give T-1 updates\), got 1$"):
+    with pytest.raises(ValueError, match=r"^sim_time must lie in \[2, 100\] \(T steps give T-1 updates\), got 1$"):
         DQNSettings(sim_time=1).validate()
     with pytest.raises(ValueError, match=r"^gamma must lie in \[0, 1\], got 1.5$"):
         DQNSettings(gamma=1.5).validate()
     with pytest.raises(ValueError, match=r"^hidden layer widths must lie in \[1, 65,536\] \(one or more layers\), got \(64, 0\)$"):
         DQNSettings(hidden=(64, 0)).validate()
-    with pytest.raises(UserError, match=r"^sim-time must be >= 2 \(T steps give T-1 updates\), got 1$"):
+    with pytest.raises(UserError, match=r"^sim-time must lie in \[2, 100\] \(T steps give T-1 updates\), got 1$"):
         TD3Settings(sim_time=1)
-    with pytest.raises(UserError, match=r"^replay-size must be >= 1, got 0$"):
+    with pytest.raises(UserError, match=r"^replay-size must lie in \[1, 100,000,000\], got 0$"):
         TD3Settings(replay_size=0)
-    assert TD3Settings(steps=10**12).steps == 10**12  # a run folder's budget is not a database column
+    assert TD3Settings(steps=params.MAX_STEPS).steps == params.MAX_STEPS  # the meaning's bound, not the database's
+    with pytest.raises(UserError, match=r"^steps must lie in \[1, 1,000,000,000\], got 1000000000001$"):
+        TD3Settings(steps=10**12 + 1)
 
 
 def test_spec_validation_does_not_import_torch():
@@ -130,9 +132,9 @@ def test_the_command_line_describes_the_swept_parameters_from_the_table():
     for command, function in commands.items():
         options = inspect.signature(function).parameters
         for name in set(options) & set(PARAMETERS):
-            text = options[name].default.help  # 'Firing threshold (...), >= 0 (published notebook: 0.2).'
+            text = options[name].default.help  # 'Firing threshold (...), in [0, 100] (published notebook: 0.2).'
             assert text.startswith(params.option_help(name).rstrip(".")), (command, name, text)
-    assert params.option_help("sim_time", "paper: 5") == "Simulation steps per inference, >= 2; T steps give T-1 updates (paper: 5)."
+    assert params.option_help("sim_time", "paper: 5") == "Simulation steps per inference, in [2, 100]; T steps give T-1 updates (paper: 5)."
 
 
 def test_the_architecture_doc_shows_the_table_as_it_is():
