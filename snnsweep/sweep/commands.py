@@ -12,7 +12,9 @@ import decimal
 import itertools
 import json
 import math
+import os
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +71,7 @@ def resume(
 def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address: str | None, executor: str,
          workers: int | None, device: str | None, dashboards: Path | None, retry_failed: bool,
          compile_mode: bool | None = None, population_size: int | None = None) -> int:
-    from snnsweep.agents.compiling import use_cache_under
+    from snnsweep.agents.compiling import CACHE_FOLDER, use_cache_under
     from snnsweep.results import connect, resolve_url
     from snnsweep.sweep.driver import SweepInterrupted, run_sweep
     from snnsweep.sweep.progress import RichReporter
@@ -79,6 +81,8 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     if executor not in EXECUTORS:
         raise UserError(f"unknown --executor {echo(executor)}; expected one of {', '.join(EXECUTORS)}")
     label, address = preflight(name, default_sweep_name(spec), address if executor == "ray" else None, device)
+    check_folders({"--storage": storage, "--storage's compile cache": storage / CACHE_FOLDER,
+                   "--dashboards": dashboards or Path("dashboards")})
     if compile_mode is not None:  # --compile / --no-compile: how it runs, so the sweep's identity is unchanged
         spec = dataclasses.replace(spec, execution=dataclasses.replace(spec.execution, compile=compile_mode))
     if population_size is not None:  # likewise (HASH_FREE_EXECUTION)
@@ -108,6 +112,24 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     out.print(f"checkpoints: {outcome.checkpoint_dir}")
     show_dashboards(out, url, outcome.sweep, dashboards)
     return 0
+
+
+def check_folders(folders: dict[str, Path]) -> None:
+    """Each folder a sweep writes into is a folder, or can be created where it would be: one line before the
+    database is opened, rather than "is the disk full or read-only?" after a population has trained."""
+    for option, path in folders.items():
+        probe = Path(path)
+        while not probe.exists() and not probe.is_symlink() and probe != probe.parent:
+            probe = probe.parent  # the nearest part of the path that exists: the folders below it are created
+        shown = echo(str(path))
+        if not probe.is_dir():
+            what = "a dangling symlink" if probe.is_symlink() and not probe.exists() else "a file"
+            where = "" if probe == Path(path) else f" ({echo(str(probe))} is {what})"
+            raise UserError(f"{option} {shown} cannot be a folder{where or f': it is {what}'}")
+        try:  # a real write (os.access says yes to root on a read-only file system); nothing is left behind
+            os.rmdir(tempfile.mkdtemp(prefix=".snnsweep-probe-", dir=probe))
+        except OSError as exc:
+            raise UserError(f"{option} {shown}: cannot write in {echo(str(probe))} ({exc.strerror or exc})") from None
 
 
 def _cell(v: Any) -> str:
