@@ -332,6 +332,9 @@ def report_command(
 ) -> None:
     """(Re)render sweeps' static Plotly dashboards (or one study of several sweeps) and the index; open offline."""
     from snnsweep.dashboards import render_study, render_sweep
+    from snnsweep.sweep.core import sigterm_as_interrupt
+
+    sigterm_as_interrupt()  # `kill` ends a render as Ctrl-C does: the images' browser and temp folder go with it
 
     pages = [render_study(db, study, sweeps, out, images=images, browser=browser)] if study else [
         render_sweep(db, s, out, images=images, browser=browser) for s in sweeps]

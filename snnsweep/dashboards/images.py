@@ -20,6 +20,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import urllib.parse
@@ -156,15 +157,23 @@ def _render_batch(exe: str, figures: Sequence[go.Figure], formats: Sequence[str]
         cmd = [exe, *FLAGS, f"--user-data-dir={folder / 'profile'}"]
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             cmd.append("--no-sandbox")  # Chromium refuses to start as root with its sandbox
-        try:
-            proc = subprocess.run([*cmd, page.as_uri()], capture_output=True, text=True, timeout=TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            raise UserError(f"{exe} did not finish drawing the images within {TIMEOUT_S} s") from None
+        try:  # its own process group: Chromium's helper processes are ended with it, whatever ends the draw
+            # TMPDIR inside the folder: what Chromium puts in the temp dir goes with the folder, even if it is killed
+            proc = subprocess.Popen([*cmd, page.as_uri()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                    start_new_session=True, env={**os.environ, "TMPDIR": str(folder)})
         except OSError as exc:
             raise UserError(f"cannot start {exe} to draw the images: {exc.strerror or exc}") from None
-    m = re.search(r'<pre id="out">(.*?)</pre>', proc.stdout, re.S)
+        try:
+            stdout, stderr = proc.communicate(timeout=TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            _end_group(proc)
+            raise UserError(f"{exe} did not finish drawing the images within {TIMEOUT_S} s") from None
+        except BaseException:  # Ctrl-C or SIGTERM (KeyboardInterrupt): no browser left running, no temp folder
+            _end_group(proc)
+            raise
+    m = re.search(r'<pre id="out">(.*?)</pre>', stdout, re.S)
     if m is None or m.group(1) == "pending":
-        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        last = (stderr.strip().splitlines() or ["no output"])[-1]
         raise UserError(f"{exe} drew no images (exit {proc.returncode}): {last[:300]}")
     results = json.loads(html.unescape(m.group(1)))
     images = []
@@ -173,6 +182,14 @@ def _render_batch(exe: str, figures: Sequence[go.Figure], formats: Sequence[str]
             raise UserError(f"plotly.js could not draw {title_of(fig) or 'a figure'!r}: {res['error']}")
         images.append({f: _decode(url) for f, url in res["images"].items()})
     return images
+
+
+def _end_group(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.communicate()
 
 
 def write_figures(figures: Mapping[str, go.Figure] | Iterable[tuple[str, go.Figure]], folder: str | Path,
