@@ -32,3 +32,34 @@ def test_a_folder_that_cannot_be_one_is_refused_before_anything_trains(option, v
     code, err = _run_cli_main(argv, capsys)
     assert code == 2 and words in _only_line(err), err
     assert sorted(tmp_path.rglob("*")) == before  # no database, no checkpoint or dashboards folder
+
+
+@pytest.mark.slow
+def test_the_resume_hint_after_sigterm_names_every_folder_and_option_the_command_was_given(tmp_path):
+    import shlex
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from test_sweep_e2e import RESUME_SPEC, _statuses, default_sigint
+
+    (tmp_path / "resume-test.toml").write_text(RESUME_SPEC)
+    given = ["--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards", str(tmp_path / "my dash"),
+             "--executor", "inline", "--population-size", "1", "--no-compile"]
+    proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "grid", str(tmp_path / "resume-test.toml"), *given],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
+    try:
+        deadline = time.monotonic() + 200
+        while _statuses(tmp_path / "r.db").get("completed", 0) < 1:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    hint = [ln for ln in err.splitlines() if ln.startswith("resume with: ")]
+    assert hint == ["resume with: " + shlex.join(["snnsweep", "resume", "resume-test", *given])], err

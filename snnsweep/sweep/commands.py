@@ -99,8 +99,14 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
         outcome = run_sweep(engine, spec, storage, name=label, executor=executor, address=address, workers=workers,
                             reporter=RichReporter(err), retry_failed=retry_failed, device=device, on_claimed=on_claimed)
     except SweepInterrupted as exc:
+        given = {"--dashboards": dashboards if dashboards not in (None, Path("dashboards")) else None,
+                 "--address": address, "--executor": executor if executor != "ray" else None, "--workers": workers,
+                 "--device": device, "--population-size": population_size}
+        options = [w for option, v in given.items() if v is not None for w in (option, str(v))]
+        if compile_mode is not None:
+            options.append("--compile" if compile_mode else "--no-compile")
         return report_interrupted(err, f"interrupted: {exc.done}/{exc.total} trials have results; nothing was lost.",
-                                  label, db, storage)
+                                  label, db, storage, options)
     finally:
         engine.dispose()
     url = resolve_url(db)

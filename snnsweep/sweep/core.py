@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 import traceback
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -209,20 +209,22 @@ def ctrl_c_deferred(stopping: str) -> Iterator[None]:
         raise KeyboardInterrupt
 
 
-def resume_hint(name: str, db: str | None, storage: Path) -> str:
-    """The command that continues the sweep, with the options it was run with."""
+def resume_hint(name: str, db: str | None, storage: Path, options: Sequence[str] = ()) -> str:
+    """The command that continues the sweep, with the options it was run with (`options`: the others that
+    differ from their defaults, as command-line words, e.g. ["--dashboards", "out"])."""
     parts = ["snnsweep", "resume", name]
     if db:
         parts += ["--db", db]
     if str(storage) != "storage":
         parts += ["--storage", str(storage)]
-    return " ".join(shlex.quote(p) for p in parts)
+    return " ".join(shlex.quote(p) for p in [*parts, *options])
 
 
-def report_interrupted(err: Console, kept: str, name: str, db: str | None, storage: Path) -> int:
+def report_interrupted(err: Console, kept: str, name: str, db: str | None, storage: Path,
+                       options: Sequence[str] = ()) -> int:
     """After Ctrl-C: say what was kept and how to resume; the exit code."""
     err.print(kept)
-    err.print(f"resume with: {resume_hint(name, db, storage)}")
+    err.print(f"resume with: {resume_hint(name, db, storage, options)}", soft_wrap=True)
     return EXIT_INTERRUPTED
 
 
