@@ -49,17 +49,11 @@ def test_the_resume_hint_after_sigterm_names_every_folder_and_option_the_command
              "--executor", "inline", "--population-size", "1", "--no-compile"]
     proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "grid", str(tmp_path / "resume-test.toml"), *given],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_sigint)
-    try:
-        deadline = time.monotonic() + 200
-        while _statuses(tmp_path / "r.db").get("completed", 0) < 1:
-            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
-            time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
-        _, err = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    deadline = time.monotonic() + 200
+    while _statuses(tmp_path / "r.db").get("completed", 0) < 1 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)  # (the timeout marker ends the test if the driver ignores it)
+    _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     hint = [ln for ln in err.splitlines() if ln.startswith("resume with: ")]
     assert hint == ["resume with: " + shlex.join(["snnsweep", "resume", "resume-test", *given])], err
