@@ -65,8 +65,21 @@ def compile_unavailable(device: str) -> str | None:
     return None
 
 
+NOTICES: list[str] = []  # every notice this process gave, in order: a worker sends its new ones to the driver
+_shown: set[str] = set()
+
+
 def notice(message: str) -> None:
-    print(f"notice: {message}", file=sys.stderr, flush=True)
+    NOTICES.append(message)
+    show_notice(message)
+
+
+def show_notice(message: str) -> None:
+    """A notice on this process's stderr, once: a Ray worker's stderr does not reach the terminal, so the
+    driver shows the notices its workers send back through here too (in-process ones are not repeated)."""
+    if message not in _shown:
+        _shown.add(message)
+        print(f"notice: {message}", file=sys.stderr, flush=True)
 
 
 def decide(mode: Any, pays: bool, device: torch.device | str) -> tuple[bool, str | None]:

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
 
+from snnsweep.agents.compiling import show_notice
 from snnsweep.errors import UserError
 from snnsweep.results import store
 from snnsweep.spec import SweepSpec, check_sweep_name
@@ -165,6 +166,9 @@ def _drive(
                 in_flight.pop(pop.label, None)
                 if isinstance(out, BaseException) and _interrupt_like(out):
                     raise KeyboardInterrupt
+                for message in dict.fromkeys(n for o in ([] if isinstance(out, BaseException) else out)
+                                             for n in o.notices):
+                    show_notice(message)  # once per driver: Ray does not forward its workers' stderr
                 records = trial_records(pop, out)
                 _write(name, engine, store.record_results, engine, sweep_id, records, checkpoint_dir)
                 done_now += len(records)

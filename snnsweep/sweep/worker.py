@@ -27,6 +27,7 @@ class WorkerOutcome:
     result: Any  # snnsweep.agents.common.MemberResult
     host: str
     emulator: dict[str, Any] | None = None  # snnsweep.emulator's score dict, or {"error": ...}; both carry emulator_wall_s
+    notices: tuple[str, ...] = ()  # what the worker noticed while training (a fallback): the driver shows them
 
 
 def run_population(
@@ -35,11 +36,15 @@ def run_population(
     import torch
 
     torch.set_num_threads(max(1, threads))  # one thread per task: tasks, not threads, fill the CPUs
+    from snnsweep.agents import compiling
+
     algo = get_algorithm(pop.algorithm)
+    seen = len(compiling.NOTICES)
     results = algo.load().train_population(pop.settings, pop.members(), progress=progress, device=device)
     host = worker_host()
     scores = emulator_scores(pop, results, device)
-    return [WorkerOutcome(r, host, s) for r, s in zip(results, scores, strict=True)]
+    notices = tuple(compiling.NOTICES[seen:])
+    return [WorkerOutcome(r, host, s, notices) for r, s in zip(results, scores, strict=True)]
 
 
 def worker_host() -> str:

@@ -1,0 +1,26 @@
+"""A notice a Ray worker gives while it trains (here: the native update cannot be built, because $CXX
+names no compiler) reaches the driver's terminal, once, though Ray does not forward its workers' stderr.
+The real CLI on the embedded local Ray."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from test_sweep_e2e import ray_tmp  # noqa: F401  (the fixture: Ray's temp dir, removed after the test)
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+
+def test_a_notice_inside_a_ray_worker_reaches_the_drivers_terminal_once(tmp_path, ray_tmp) -> None:  # noqa: F811
+    env = {**os.environ, "CXX": str(tmp_path / "no-compiler"), "RAY_USAGE_STATS_ENABLED": "0"}
+    out = subprocess.run([sys.executable, "-m", "snnsweep.cli", "grid", "cartpole", "--preset", "smoke",
+                          "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards",
+                          str(tmp_path / "d"), "--workers", "2"], env=env, capture_output=True, text=True, timeout=540)
+    assert out.returncode == 0, out.stderr[-3000:]
+    wanted = (f"notice: the native update cannot run here (the C++ compiler {tmp_path / 'no-compiler'} cannot run: "
+              "No such file or directory); training on the torch path")
+    lines = [ln.strip() for ln in out.stderr.splitlines() if "notice:" in ln]
+    assert sum(wanted in ln for ln in lines) == 1, out.stderr[-3000:]
