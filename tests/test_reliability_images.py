@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,8 +34,7 @@ def _browsers_using(folder: Path) -> list[int]:
 
 def test_sigterm_while_drawing_images_leaves_no_temp_folder_and_no_browser(tmp_path: Path) -> None:
     db = big_grid_db(str(tmp_path / "r.db"), episodes=110, side=3)
-    tmp = tmp_path / "tmp"
-    tmp.mkdir()
+    tmp = Path(tempfile.mkdtemp(prefix="snnt-", dir="/tmp"))  # short, as $TMPDIR usually is (Chromium's sockets)
     proc = subprocess.Popen([sys.executable, "-m", "snnsweep.cli", "report", BIG, "--images", "--db", db,
                              "--out", str(tmp_path / "dash")], env={**os.environ, "TMPDIR": str(tmp)},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -50,4 +50,6 @@ def test_sigterm_while_drawing_images_leaves_no_temp_folder_and_no_browser(tmp_p
     left = _browsers_using(tmp)
     for pid in left:  # the test's own cleanup, so a failure leaves nothing running either
         os.kill(pid, signal.SIGKILL)
-    assert left == [] and [p.name for p in tmp.iterdir()] == []
+    leftovers = [p.name for p in tmp.iterdir()]
+    shutil.rmtree(tmp, ignore_errors=True)
+    assert left == [] and leftovers == []

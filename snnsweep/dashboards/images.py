@@ -39,6 +39,7 @@ FORMATS = ("png", "svg")
 WIDTH = 1200  # pixels of a figure whose layout leaves the width to the page
 BATCH = 12  # figures per browser process: 3D scenes hold WebGL contexts, a browser gives a page ~16
 TIMEOUT_S = 300
+CHROMIUM_TMPDIR_MAX = 48  # characters: its socket folder and name (~45) must fit a Unix socket path (107 bytes)
 
 FLAGS = ["--headless", "--disable-gpu", "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--no-first-run",
          "--no-default-browser-check", "--disable-background-networking", "--disable-component-update",
@@ -158,9 +159,11 @@ def _render_batch(exe: str, figures: Sequence[go.Figure], formats: Sequence[str]
         if hasattr(os, "geteuid") and os.geteuid() == 0:
             cmd.append("--no-sandbox")  # Chromium refuses to start as root with its sandbox
         try:  # its own process group: Chromium's helper processes are ended with it, whatever ends the draw
-            # TMPDIR inside the folder: what Chromium puts in the temp dir goes with the folder, even if it is killed
+            # TMPDIR inside the folder: what Chromium puts in the temp dir goes with the folder, even if it is killed;
+            # not where the folder's path is long: Chromium's Unix sockets live there, and a socket path holds 107 bytes
+            env = {**os.environ, "TMPDIR": str(folder)} if len(str(folder)) <= CHROMIUM_TMPDIR_MAX else None
             proc = subprocess.Popen([*cmd, page.as_uri()], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                    start_new_session=True, env={**os.environ, "TMPDIR": str(folder)})
+                                    start_new_session=True, env=env)
         except OSError as exc:
             raise UserError(f"cannot start {exe} to draw the images: {exc.strerror or exc}") from None
         try:
