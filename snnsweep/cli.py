@@ -237,12 +237,13 @@ def query_command(
     sql: str = typer.Argument(..., help="One SQL statement, e.g. \"SELECT alpha, metric FROM snn_trials\"."),
     fmt: str = typer.Option("table", "--format", help="table | csv | json (csv and json stream every row)."),
     limit: int = typer.Option(None, "--limit", help="Rows the table shows (default 1000); it says how many it left out."),
+    timeout: float = typer.Option(None, "--timeout", help="Seconds the statement may run (default 60; 0: no limit)."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Run one SQL statement on the results database, opened read-only (writes are refused); tables: snn_sweeps, snn_trials, snn_emulator_scores, snn_artifacts, snn_meta."""
     from snnsweep.sweep import commands
 
-    _run_exit(commands.query(sql, db, fmt, limit))
+    _run_exit(commands.query(sql, db, fmt, limit, timeout))
 
 
 # --- optuna (snnsweep.optuna.commands, snnsweep.optuna.search) ---
@@ -340,6 +341,9 @@ def report_command(
 ) -> None:
     """(Re)render sweeps' static Plotly dashboards (or one study of several sweeps) and the index; open offline."""
     from snnsweep.dashboards import render_study, render_sweep
+    from snnsweep.sweep.core import sigterm_as_interrupt
+
+    sigterm_as_interrupt()  # `kill` ends a render as Ctrl-C does: the images' browser and temp folder go with it
 
     pages = [render_study(db, study, sweeps, out, images=images, browser=browser)] if study else [
         render_sweep(db, s, out, images=images, browser=browser) for s in sweeps]

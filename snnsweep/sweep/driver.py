@@ -18,6 +18,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
+from snnsweep.agents.compiling import show_notice
 from snnsweep.errors import UserError
 from snnsweep.files import remove_snapshot
 from snnsweep.results import store
@@ -173,6 +174,9 @@ def _drive(
                 in_flight.pop(pop.label, None)
                 if isinstance(out, BaseException) and _interrupt_like(out):
                     raise KeyboardInterrupt
+                for message in dict.fromkeys(n for o in ([] if isinstance(out, BaseException) else out)
+                                             for n in o.notices):
+                    show_notice(message)  # once per driver: Ray does not forward its workers' stderr
                 records = trial_records(pop, out)
                 _write(name, engine, store.record_results, engine, sweep_id, records, checkpoint_dir)
                 if pop.snapshot is not None:  # its results are safe: the snapshot is no longer needed
