@@ -12,6 +12,7 @@ import torch
 from snnsweep.agents import native_update
 from snnsweep.agents.compiling import CACHE_ENV
 from snnsweep.agents.dqn import DQNMember, DQNPopulation, DQNSettings, build_q_network
+from snnsweep.agents.native_step import NativeStep
 from snnsweep.native import boundary, build
 from snnsweep.snn import Membrane
 
@@ -118,8 +119,8 @@ def test_a_swapped_or_misshapen_argument_raises_before_the_kernel_runs(change, e
 
 def test_the_native_step_checks_its_arrays_and_its_member_rows_before_writing():
     pop = DQNPopulation(DQNSettings(episodes=2), MEMBERS)
-    step = pop.native_step
-    assert step is not None
+    assert pop.backends.env_step.name == "native"
+    step = NativeStep(pop)  # what the native backend binds at the population's first step
     before = pop.env.state.copy(), pop.replay.host_rows.copy(), pop.epsilon.copy()
     lib, M = native_update.library(), len(MEMBERS)
     outputs = dict(M=M, greedy=torch.zeros(M, dtype=torch.int64), spikes=torch.zeros(M, 2),
