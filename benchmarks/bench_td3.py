@@ -185,8 +185,9 @@ def study(env: str, a) -> dict:
     work = Path(tempfile.mkdtemp(prefix=f"bench-td3-{env}-"))
     bench = work / f"td3-{env}-bench.toml"
     steps = a.study_steps
+    # the paper preset's populations (population_size) and compiled losses (its budget compiles them)
     bench.write_text(spec.read_text() + f"\n[presets.bench]\nagent = {{ steps = {steps}, eval_every = {steps // 2}, "
-                     "final_eval_episodes = 10 }\nexecution = { emulator_episodes = 0 }\n")
+                     "final_eval_episodes = 10 }\nexecution = { emulator_episodes = 0, compile = true }\n")
     cmd = [sys.executable, "-m", "snnsweep.cli", "td3", str(bench), "--preset", "bench", "--db", str(work / "bench.db"),
            "--storage", str(work / "storage"), "--dashboards", str(work / "dashboards"), "--workers", str(a.workers)]
     start = time.perf_counter()
@@ -194,42 +195,34 @@ def study(env: str, a) -> dict:
     wall = time.perf_counter() - start
     if done.returncode != 0:
         raise SystemExit(f"snnsweep td3 {env} failed: {done.stderr.strip().splitlines()[-1:]}")
-    from snnsweep.results import load_trials
-    from snnsweep.spec import load_spec
-    from snnsweep.sweep.grid import expand
-    from snnsweep.sweep.populations import split_populations
+    return {"short_wall_s": wall, **project(env, work / "bench.db", steps, a.workers)}
 
-    df = load_trials(str(work / "bench.db"), f"td3-{env}-bench")
-    paper = load_spec(spec, "paper")
-    s = paper.agent
-    warmup = 1_000
-    evals = PAPER_STEPS // 5_000 - 1
-    max_len = 200 if env == "pendulum" else 1_000
-    # per population (its members share one timing record): the costs a longer budget scales
-    pops = {}
+
+def project(env: str, db: Path, steps: int, workers: int) -> dict:
+    """The paper preset's wall time from a short run of its populations (`study`): each population's
+    set-up and warm-up as measured, its learning cost per step times the paper's learning steps, its
+    evaluation cost per evaluated env step times the paper's evaluations at full episode length (an
+    upper bound: short runs end early), the populations longest first over the workers."""
+    from snnsweep.results import load_trials
+
+    df = load_trials(str(db), f"td3-{env}-bench")
+    warmup, evals, max_len = 1_000, PAPER_STEPS // 5_000 - 1, 200 if env == "pendulum" else 1_000
+    populations: dict[tuple, dict] = {}  # a population's members share one timing record
     for extra in df["extra"]:
         t = extra["timings"]
-        key = (t["setup_s"], t["learn_s"])
-        pops[key] = {"members": pops.get(key, {}).get("members", 0) + 1, "variant": extra["variant"], **t}
-    by_variant: dict[str, list[float]] = {}
-    for p in pops.values():
-        learn = p["learn_s"] / (steps - warmup)
-        eval_step = p["eval_s"] / max(p["eval_env_steps"], 1)
-        final_step = p["final_eval_s"] / max(p["final_eval_env_steps"], 1)
-        paper_s = (p["setup_s"] + p["warmup_s"] + learn * (PAPER_STEPS - warmup)
-                   + eval_step * evals * 10 * max_len * p["members"] + final_step * 100 * max_len * p["members"])
-        by_variant.setdefault(p["variant"], []).append(paper_s / p["members"])  # seconds per member
-    per_member = {v: float(np.mean(x)) for v, x in by_variant.items()}
-    # the paper preset's own populations, longest first over the workers
-    plans = expand(paper)
-    populations = split_populations(paper, plans, list(range(len(plans))), workers=a.workers)
-    durations = []
-    for pop in populations:
-        variants = [pl.variant for pl in pop.plans]
-        durations.append(sum(per_member.get(v, per_member.get("snn-uniform", 0.0)) for v in variants))
-    return {"env": env, "short_steps": steps, "short_wall_s": wall, "per_member_paper_h": {v: x / 3600 for v, x in per_member.items()},
-            "populations": [len(p.plans) for p in populations], "projected_paper_h": longest_first(durations, a.workers) / 3600,
-            "paper_steps": PAPER_STEPS, "eval_assumes_full_episodes": max_len, "agent": {k: s[k] for k in s if k == "steps"}}
+        pop = populations.setdefault(tuple(sorted(t.items())), {**t, "members": 0, "compiled": extra["compiled"]})
+        pop["members"] += 1
+    out = []
+    for p in populations.values():
+        learn_step = p["learn_s"] / (steps - warmup)
+        eval_s = p["eval_s"] / max(p["eval_env_steps"], 1) * evals * 10 * max_len * p["members"]
+        final_s = p["final_eval_s"] / max(p["final_eval_env_steps"], 1) * 100 * max_len * p["members"]
+        learn_s = learn_step * (PAPER_STEPS - warmup)
+        out.append({"members": p["members"], "compiled": p["compiled"], "ms_per_member_step": learn_step / p["members"] * 1e3,
+                    "paper_h": (p["setup_s"] + p["warmup_s"] + learn_s + eval_s + final_s) / 3600,
+                    "paper_learning_h": learn_s / 3600, "paper_evaluation_h_at_most": (eval_s + final_s) / 3600})
+    return {"env": env, "short_steps": steps, "populations": out, "workers": workers,
+            "projected_paper_h": longest_first([p["paper_h"] for p in out], workers)}
 
 
 def main(argv=None) -> dict:
