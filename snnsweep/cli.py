@@ -341,7 +341,7 @@ def report_command(
 ) -> None:
     """(Re)render sweeps' static Plotly dashboards (or one study of several sweeps) and the index; open offline."""
     from snnsweep.dashboards import render_study, render_sweep
-    from snnsweep.sweep.core import sigterm_as_interrupt
+    from snnsweep.sweep.interrupts import sigterm_as_interrupt
 
     sigterm_as_interrupt()  # `kill` ends a render as Ctrl-C does: the images' browser and temp folder go with it
 
