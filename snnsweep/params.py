@@ -145,7 +145,7 @@ class Param:
 PARAMETERS = {p.name: p for p in (
     Param("alpha", float, UNIT, unit="fraction kept per update", meaning="synaptic current decay"),
     Param("beta", float, UNIT, unit="fraction kept per update", meaning="membrane voltage decay"),
-    Param("threshold", float, Bound(0.0, 100.0), unit="membrane voltage",
+    Param("threshold", float, Bound(0.0, 1e30), unit="membrane voltage",  # any finite threshold runs (one that never fires too)
           meaning="firing threshold (a hidden neuron spikes above it, then resets to 0)"),
     Param("sigma", float, Bound(0.0, 10.0), unit="fraction of the mean",
           meaning="relative std of the per-neuron draws of alpha, beta and threshold (0: uniform membranes)"),
@@ -170,7 +170,7 @@ OPTUNA = {"trials": _int(1, MAX_TRIALS), "seeds": SEED, "sampler_seed": SEED, "s
 # the dataclasses' fields
 _SIM_TIME = PARAMETERS["sim_time"].bound
 _WEIGHT_SCALE = Bound(0.0, 1000.0, low_open=True)
-_LR = Bound(0.0, 1.0, low_open=True)
+_LR = Bound(0.0, 1e30, low_open=True)  # any positive rate trains; one that diverges fails with its reason
 _NOISE = Bound(0.0, 100.0)  # in units of the action range
 AGENT = {
     "dqn": {"episodes": _int(1, MAX_EPISODES), "hidden": _int(1, 65_536), "sim_time": _SIM_TIME,

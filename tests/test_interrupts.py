@@ -11,6 +11,15 @@ import pytest
 from snnsweep.sweep.interrupts import FORCE_PRESSES, InterruptGuard, ctrl_c_deferred, routed_to
 
 
+@pytest.fixture(autouse=True)
+def default_sigint():
+    """Ctrl-C's default action, as in a terminal: a test run started as a background job inherits SIGINT
+    ignored, which the deferred sections rightly leave alone (not theirs to change)."""
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, before)
+
+
 def _press(signum: int = signal.SIGINT) -> None:
     """A real signal to this (the main) thread; raise_signal runs its Python handler before it returns."""
     signal.raise_signal(signum)

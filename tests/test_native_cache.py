@@ -177,9 +177,9 @@ def test_no_private_folder_anywhere_trains_on_the_torch_path_after_one_notice(tm
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "RESULT [('completed', 'torch')]" in proc.stdout
     [line] = notices(proc)
-    assert line.startswith("notice: the native update cannot run here (no private folder for the native library: ")
+    assert line.startswith("notice: the native kernels cannot run here (no private folder for the native library: ")
     assert "is writable by other users (mode 777)" in line and "xdg-file/snnsweep" in line
-    assert line.endswith("training on the torch path")
+    assert line.endswith("the update, action selection and environment step run on the torch path")
 
 
 @pytest.mark.parametrize("damage", ["truncated", "zero-byte", "garbage", "no-hash-record"])
@@ -215,8 +215,9 @@ def test_a_library_without_the_entry_points_trains_on_the_torch_path_after_one_n
     proc = python(TRAIN, clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(cache)}))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "RESULT [('completed', 'torch')]" in proc.stdout
-    assert notices(proc) == [f"notice: the native update cannot run here (the native library {target} has no "
-                             f"entry point snn_td_update); training on the torch path"]
+    assert notices(proc) == [f"notice: the native kernels cannot run here (the native library {target} has no "
+                             "entry point snn_td_update); the update, action selection and environment step run on "
+                             "the torch path"]
     assert target.read_bytes() == stub.read_bytes()
 
 

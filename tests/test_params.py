@@ -59,7 +59,7 @@ def test_the_code_checks_read_the_table_and_keep_their_wording():
 
     with pytest.raises(ValueError, match=r"^beta must lie in \[0, 1\], got 1.2$"):
         Membrane(0.5, 1.2, 0.2)
-    with pytest.raises(ValueError, match=r"^threshold must lie in \[0, 100\], got -1.0$"):
+    with pytest.raises(ValueError, match=r"^threshold must lie in \[0, 1e\+30\], got -1.0$"):
         Membrane(0.5, 0.5, -1.0)
     with pytest.raises(ValueError, match=r"^sigma must lie in \[0, 10\], got nan$"):
         Membrane(0.5, 0.5, 0.2, math.nan)
@@ -132,7 +132,7 @@ def test_the_command_line_describes_the_swept_parameters_from_the_table():
     for command, function in commands.items():
         options = inspect.signature(function).parameters
         for name in set(options) & set(PARAMETERS):
-            text = options[name].default.help  # 'Firing threshold (...), in [0, 100] (published notebook: 0.2).'
+            text = options[name].default.help  # 'Firing threshold (...), in [0, 1e+30] (published notebook: 0.2).'
             assert text.startswith(params.option_help(name).rstrip(".")), (command, name, text)
     assert params.option_help("sim_time", "paper: 5") == "Simulation steps per inference, in [2, 100]; T steps give T-1 updates (paper: 5)."
 

@@ -20,7 +20,7 @@ def test_a_notice_inside_a_ray_worker_reaches_the_drivers_terminal_once(tmp_path
                           "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards",
                           str(tmp_path / "d"), "--workers", "2"], env=env, capture_output=True, text=True, timeout=540)
     assert out.returncode == 0, out.stderr[-3000:]
-    wanted = (f"notice: the native update cannot run here (the C++ compiler {tmp_path / 'no-compiler'} cannot run: "
-              "No such file or directory); training on the torch path")
+    wanted = (f"notice: the native kernels cannot run here (the C++ compiler {tmp_path / 'no-compiler'} cannot run: "
+              "No such file or directory); the update, action selection and environment step run on the torch path")
     lines = [ln.strip() for ln in out.stderr.splitlines() if "notice:" in ln]
     assert sum(wanted in ln for ln in lines) == 1, out.stderr[-3000:]

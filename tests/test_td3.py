@@ -165,7 +165,8 @@ def test_diverged_member_fails_others_continue():
 
 def test_replay_that_does_not_fit_is_refused():
     with pytest.raises(UserError, match="--replay-size"):
-        TD3Population(small(steps=10**12, replay_size=10**12), [TD3Member("ann", None, 0)])
+        # 8 members x 1e8 transitions (the largest replay the range table allows): tens of GB
+        TD3Population(small(steps=10**8, replay_size=10**8), [TD3Member("ann", None, s) for s in range(8)])
 
 
 def test_bad_variant_is_a_user_error():
@@ -307,7 +308,7 @@ def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path):
     common = dict(env="hopper", variants="ann,snn-uniform", seeds=5, steps=1000, timing="reference", sim_time=5,
                   alpha=None, beta=None, threshold=None, replay_size=1000, eval_every=0, bf16=False,
                   out=tmp_path / "run", command="test")
-    for change, message in (({"steps": 10**11, "replay_size": 10**11}, "--replay-size"),
+    for change, message in (({"steps": 10**8, "replay_size": 10**8}, "--replay-size"),
                             ({"threshold": -1.0}, "threshold"), ({"timing": "loihi"}, "--timing"),
                             ({"seeds": 0}, "--seeds")):
         with pytest.raises(UserError, match=message):
