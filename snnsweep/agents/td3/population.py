@@ -7,7 +7,6 @@ actor and target update every `policy_delay`, evaluation, and each member's resu
 from __future__ import annotations
 
 import copy
-import functools
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -55,7 +54,7 @@ class TD3Population:
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         slow = hardware.slow_matmul_dtype_notice(settings.matmul_dtype, self.device.type)
         if slow:
-            _notice_once(slow)
+            compiling.notice(slow)  # printed once per process, and sent on to the driver from a worker
         self.settings = s = settings
         self.membranes = [m.membrane if m.membrane is not None else default_membrane(s.env, m.variant) for m in members]
         seeds = [m.seed for m in members]
@@ -551,7 +550,3 @@ def _result(pop: TD3Population, p: int, final: dict, *, reward_threshold: float 
         artifacts=artifacts,
     )
 
-
-@functools.cache
-def _notice_once(message: str) -> None:
-    compiling.notice(message)
