@@ -24,9 +24,11 @@ machine the CPU seconds are what an idle core would take), with the load average
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import time
+from pathlib import Path
 
 import torch
 
@@ -119,6 +121,7 @@ def main() -> None:
     parser.add_argument("--population", action="store_true", help="time scoring one population instead")
     parser.add_argument("--sim-time", type=int, default=10, help="--population: CartPole simulation time")
     parser.add_argument("--sample", type=int, default=12, help="--population: CartPole members scored one at a time")
+    parser.add_argument("--json", help="also write the inference rates as JSON here")
     args = parser.parse_args()
     if args.population:
         population_costs(args.sim_time, args.sample)
@@ -131,6 +134,7 @@ def main() -> None:
     print("| network | batch | emulated | emulated, compiled | float | float, "
           f"{default_threads} threads (wall) | emulated / float (CPU) |")
     print("|---|---:|---:|---:|---:|---:|---:|")
+    rows = []
     for name, (sizes, readout) in NETWORKS.items():
         net = SpikingNetwork(sizes, [Membrane(0.5, 0.5, 1.0)], [0], SIM_TIME, "chip", readout).to(dev).eval()
         chip = convert(net.cpu(), sim_time=SIM_TIME)
@@ -161,6 +165,13 @@ def main() -> None:
 
             print(f"| {name} | {batch} | {pair(emu)} | {pair(emu_c)} | {pair(flt1)} | {fltn[0]:,.0f} | "
                   f"{emu[1] / flt1[1]:.2f} |", flush=True)
+            rows.append({"network": name, "batch": batch, "emulated": emu, "emulated_compiled": emu_c,
+                         "float_one_thread": flt1, "float_default_threads": fltn,
+                         "emulated_over_float_cpu": emu[1] / flt1[1]})
+    if args.json:
+        meta = {"device": str(dev), "torch": torch.__version__, "default_threads": default_threads,
+                "load_average_1min_at_end": os.getloadavg()[0], "rates": "[wall, per CPU-second] inferences/s"}
+        Path(args.json).write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

@@ -148,8 +148,9 @@ class ChipEngine:
     """
 
     def __init__(self, layers: list[ChipLayer], device: torch.device | str | None = None, compile: bool = False) -> None:
-        """compile=True fuses each LIF update with torch.compile: about 10x faster on big batches
-        (measured [256, 400] on the 2-core CPU), after ~15 s of compilation per process."""
+        """compile=True fuses each LIF update with torch.compile, after ~15 s of compilation per
+        process. Whether it pays depends on the processor: on the AVX2 benchmark machine it does not
+        (0.6-0.9x at batches 1-256, docs/BENCHMARKS.md), so scoring leaves it off."""
         self._setup([layers], False, device, compile)
 
     @classmethod
