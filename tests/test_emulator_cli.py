@@ -63,6 +63,20 @@ def test_emulate_scores_a_stored_trial_and_saves_it(database):
     assert table.exit_code == 0 and "emulated return" in table.output and "reference / chip" in table.output
 
 
+def test_emulate_reads_a_mode_ro_database_and_refuses_to_save_into_it(database):
+    """?mode=ro: scoring reads it; --save is one error line before any scoring, and the file is unchanged."""
+    before = database.read_bytes()
+    url = f"sqlite:///{database}?mode=ro"
+    read = CliRunner().invoke(app, ["emulate", "1", "--db", url, "--episodes", "1", "--json"])
+    assert read.exit_code == 0 and json.loads(read.output)["trial_id"] == 1, read.output
+    proc = subprocess.run([sys.executable, "-m", "snnsweep.cli", "emulate", "1", "--db", url, "--episodes", "1", "--save"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines() == [
+        f"error: --db '{url}' asks for a read-only database (mode=ro), and this command stores results; drop ?mode=ro"
+    ], proc.stderr
+    assert database.read_bytes() == before
+
+
 @pytest.mark.parametrize("trial, message", [
     ("2", "only spiking trials"),
     ("99", "no trial 99"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -70,7 +71,8 @@ def test_smoke_search_prunes_resumes_and_opens_in_optuna_dashboard(tmp_path: Pat
     first.send_signal(signal.SIGINT)
     _, err = first.communicate(timeout=120)
     assert first.returncode == 130, err[-3000:]
-    assert f"resume with: snnsweep resume {STUDY}" in err
+    hint = shlex.join(["snnsweep", "resume", STUDY, *common, "--dashboards", str(tmp_path / "d")])
+    assert f"resume with: {hint}" in err, err[-3000:]  # the folders this search was given, --dashboards too
 
     study = _study(url)
     before = {t.number: (t.state, t.values, t.params, t.datetime_complete) for t in _finished(study)}

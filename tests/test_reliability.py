@@ -17,6 +17,7 @@ import os
 import random
 import re
 import resource
+import shlex
 import signal
 import sqlite3
 import subprocess
@@ -257,7 +258,10 @@ def test_a_full_disk_mid_sweep_is_one_clear_error_and_keeps_the_results(life):
     assert proc.returncode == 2, stderr
     line = _one_error_line(stderr)
     assert line.startswith(f"error: cannot write results to {db}") and "disk full or read-only" in line
-    assert f"snnsweep resume {LIFE}" in line
+    # the whole command that finishes the sweep: every folder and option this one was given
+    hint = shlex.join(["snnsweep", "resume", LIFE, "--db", str(db), "--storage", str(d / "st"), "--dashboards",
+                       str(d / "dash"), "--executor", "inline"])
+    assert line.endswith(f"finish the sweep with `{hint}`"), line
     kept = _check_nothing_lost(life)
     assert len(kept) > base and len(kept) < LIFE_TRIALS
 

@@ -10,9 +10,11 @@ from test_reliability_input import _only_line
 
 pytestmark = pytest.mark.timeout(300)
 
-GRID = ["grid", "cartpole", "--preset", "smoke", "--executor", "inline"]
+COMMANDS = {"grid": ["grid", "cartpole", "--preset", "smoke", "--executor", "inline"],
+            "optuna": ["optuna", "pendulum", "--preset", "smoke"]}
 
 
+@pytest.mark.parametrize("command", COMMANDS)
 @pytest.mark.parametrize(("option", "value", "words"), [
     ("--storage", "a-file", "--storage 'a-file' cannot be a folder: it is a file"),
     ("--storage", "a-file/checkpoints", "--storage 'a-file/checkpoints' cannot be a folder ('a-file' is a file)"),
@@ -20,7 +22,7 @@ GRID = ["grid", "cartpole", "--preset", "smoke", "--executor", "inline"]
     ("--dashboards", "a-file", "--dashboards 'a-file' cannot be a folder: it is a file"),
     ("--storage", "/proc/storage", "--storage '/proc/storage': cannot write in '/proc'"),
 ])
-def test_a_folder_that_cannot_be_one_is_refused_before_anything_trains(option, value, words, tmp_path, capsys,
+def test_a_folder_that_cannot_be_one_is_refused_before_anything_trains(command, option, value, words, tmp_path, capsys,
                                                                         monkeypatch):
     monkeypatch.chdir(tmp_path)  # relative folders: the error quotes them whole (echo cuts at 80 characters)
     (tmp_path / "a-file").write_text("not a folder")
@@ -28,7 +30,7 @@ def test_a_folder_that_cannot_be_one_is_refused_before_anything_trains(option, v
     (tmp_path / "cache-is-a-file" / "compile-cache").write_text("")
     before = sorted(tmp_path.rglob("*"))
     others = {"--storage": "st", "--dashboards": "d"} | {option: value}
-    argv = [*GRID, "--db", "r.db", *(a for kv in others.items() for a in kv)]
+    argv = [*COMMANDS[command], "--db", "r.db", *(a for kv in others.items() for a in kv)]
     code, err = _run_cli_main(argv, capsys)
     assert code == 2 and words in _only_line(err), err
     assert sorted(tmp_path.rglob("*")) == before  # no database, no checkpoint or dashboards folder

@@ -1,6 +1,6 @@
 """A notice a Ray worker gives while it trains (here: the native update cannot be built, because $CXX
-names no compiler) reaches the driver's terminal, once, though Ray does not forward its workers' stderr.
-The real CLI on the embedded local Ray."""
+names no compiler) reaches the driver's terminal, once, though Ray does not forward its workers' stderr:
+a grid sweep's and an Optuna search's. The real CLI on the embedded local Ray."""
 from __future__ import annotations
 
 import os
@@ -22,5 +22,18 @@ def test_a_notice_inside_a_ray_worker_reaches_the_drivers_terminal_once(tmp_path
     assert out.returncode == 0, out.stderr[-3000:]
     wanted = (f"notice: the native kernels cannot run here (the C++ compiler {tmp_path / 'no-compiler'} cannot run: "
               "No such file or directory); the update, action selection and environment step run on the torch path")
+    lines = [ln.strip() for ln in out.stderr.splitlines() if "notice:" in ln]
+    assert sum(wanted in ln for ln in lines) == 1, out.stderr[-3000:]
+
+
+def test_a_notice_inside_an_optuna_trial_reaches_the_drivers_terminal_once(tmp_path, ray_tmp) -> None:  # noqa: F811
+    """Two trials, each in its own worker process, each giving the notice: the terminal shows it once."""
+    env = {**os.environ, "CXX": str(tmp_path / "no-compiler"), "RAY_USAGE_STATS_ENABLED": "0"}
+    out = subprocess.run([sys.executable, "-m", "snnsweep.cli", "optuna", "pendulum", "--preset", "smoke", "--trials", "2",
+                          "--db", str(tmp_path / "r.db"), "--storage", str(tmp_path / "st"), "--dashboards",
+                          str(tmp_path / "d")], env=env, capture_output=True, text=True, timeout=540)
+    assert out.returncode == 0, out.stderr[-3000:]
+    wanted = (f"notice: the native update cannot run here (the C++ compiler {tmp_path / 'no-compiler'} cannot run: "
+              "No such file or directory); training on the torch path")
     lines = [ln.strip() for ln in out.stderr.splitlines() if "notice:" in ln]
     assert sum(wanted in ln for ln in lines) == 1, out.stderr[-3000:]

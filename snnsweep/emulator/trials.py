@@ -51,7 +51,7 @@ def score_trial(
     device: str | None = None,
 ) -> dict[str, Any]:
     """Score trial `trial_id`; with save=True its row in snn_emulator_scores is replaced by this score."""
-    engine = connect(db, create=False)
+    engine = connect(db, create=False, writes=save)  # --save on a ?mode=ro database: refused before scoring
     try:
         with Session(engine) as session:
             trial = session.get(Trial, trial_id)

@@ -20,7 +20,14 @@ from snnsweep.errors import UserError
 from snnsweep.optuna.spec import load_optuna_spec
 from snnsweep.results import connect, connect_readonly, resolve_url
 from snnsweep.results.schema import Sweep
-from snnsweep.sweep.core import default_sweep_name, preflight, report_interrupted, show_dashboards
+from snnsweep.sweep.core import (
+    check_sweep_folders,
+    default_sweep_name,
+    preflight,
+    report_interrupted,
+    resume_options,
+    show_dashboards,
+)
 from snnsweep.sweep.interrupts import sigterm_as_interrupt
 
 out = Console(highlight=False)
@@ -87,6 +94,7 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     from snnsweep.optuna.search import SearchInterrupted, run_search  # Ray, optuna: only when a search runs
 
     label, address = preflight(name, default_sweep_name(spec), address, device)  # before the database is opened
+    check_sweep_folders(storage, dashboards)
     sigterm_as_interrupt()
     url = resolve_url(db)
     engine = connect(db)
@@ -99,7 +107,8 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
                              reporter=SearchProgress(err, header), device=device)
     except SearchInterrupted as exc:
         return report_interrupted(err, f"interrupted: {exc.done}/{exc.total} trials finished and are in the study; "
-                                  "unfinished ones were failed as interrupted and will be replaced.", label, db, storage)
+                                  "unfinished ones were failed as interrupted and will be replaced.", label, db, storage,
+                                  resume_options({"--dashboards": dashboards, "--address": address, "--device": device}))
     finally:
         engine.dispose()
     print_outcome(outcome, spec)

@@ -20,10 +20,11 @@ from typing import TYPE_CHECKING, Any, Protocol
 from ray import tune
 from sqlalchemy import Engine
 
+from snnsweep.agents.compiling import show_notice
 from snnsweep.optuna.space import population_for, row_key
 from snnsweep.optuna.spec import METRICS, OptunaSpec
 from snnsweep.optuna.study import best_value, storage_trial_id
-from snnsweep.optuna.trainable import PAYLOAD
+from snnsweep.optuna.trainable import NOTICES, PAYLOAD
 from snnsweep.results import store
 from snnsweep.results.store import TrialEnd
 from snnsweep.sweep.core import trial_records, trial_row
@@ -86,6 +87,8 @@ class Recorder:
 
     def result(self, trial_id: str, result: dict[str, Any]) -> None:
         payload = result.pop(PAYLOAD, None)  # Tune allows callbacks to edit the result: keep it out of its state
+        for message in filter(None, str(result.pop(NOTICES, "")).splitlines()):
+            show_notice(message)  # once per driver, as a grid sweep's (snnsweep.sweep.driver)
         live = self.live.get(trial_id)
         if live is None or self.interrupted.is_set():
             return

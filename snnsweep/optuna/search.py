@@ -35,6 +35,7 @@ from ray import tune
 from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
 from sqlalchemy import Engine
 
+from snnsweep.agents.compiling import use_cache_under
 from snnsweep.optuna.recorder import Recorder, SearchReporter
 from snnsweep.optuna.space import any_params, n_reports, population_for
 from snnsweep.optuna.spec import METRICS, OptunaSpec
@@ -80,6 +81,7 @@ def _search(engine: Engine, spec: OptunaSpec, storage_dir: Path, url: str, sweep
     counts = finished_count(study)
     remaining = spec.trials - sum(counts)
     checkpoint_dir = storage_dir / "checkpoints" / name
+    use_cache_under(storage_dir)  # as a grid sweep: before Ray starts, so that its workers inherit the cache's place
     recorder = Recorder(engine, spec, sweep_id, study, checkpoint_dir, reporter, counts)
     if remaining > 0:
         _tune(spec, storage, study, name, remaining, address, recorder, device)

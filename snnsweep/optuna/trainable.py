@@ -23,6 +23,7 @@ from snnsweep.sweep.populations import Population
 from snnsweep.sweep.worker import WorkerOutcome, emulator_scores
 
 PAYLOAD = "_outcomes"  # key of the final report that carries the members' results (popped by the driver)
+NOTICES = "_notices"  # key of every report: the notices the worker gave since its last report, one a line (the driver shows them)
 
 
 def spikes_per_inference(result: Any, settings: Any) -> float:
@@ -61,7 +62,16 @@ def train_trial(config: dict[str, Any], spec: OptunaSpec, device: str | None = N
     """Tune function trainable: train the trial's seeds as one population, report after each evaluation."""
     import torch  # in the worker only: the driver, which imports this module to hand it to Tune, never trains
 
+    from snnsweep.agents import compiling
+
     torch.set_num_threads(1)  # one trial per CPU: trials, not threads, fill the cluster
+    seen = len(compiling.NOTICES)
+
+    def new_notices() -> str:  # Ray drops a worker's stderr (log_to_driver=False): reports carry them, one a line
+        nonlocal seen
+        fresh, seen = "\n".join(compiling.NOTICES[seen:]), len(compiling.NOTICES)
+        return fresh
+
     number = int(config["optuna_trial"])
     pop = population_for(spec, config, number, [])
     algo = get_algorithm(pop.algorithm).load()
@@ -70,7 +80,7 @@ def train_trial(config: dict[str, Any], spec: OptunaSpec, device: str | None = N
         finite = [r for r in returns if math.isfinite(r)]
         tune.report({**dict.fromkeys(METRICS.values(), math.nan),  # Tune wants every objective in every report
                      "eval_return": float(np.mean(finite)) if finite else math.nan, "env_steps": int(env_steps),
-                     "final": False})
+                     "final": False, NOTICES: new_notices()})
 
     results = algo.train_population(pop.settings, pop.members(), device=device, on_eval=on_eval)
     host = socket.gethostname()
@@ -78,4 +88,5 @@ def train_trial(config: dict[str, Any], spec: OptunaSpec, device: str | None = N
     report = summarise(spec, pop, outcomes)
     report["env_steps"] = max((o.result.env_steps for o in outcomes), default=0)
     report[PAYLOAD] = pickle.dumps(outcomes)
+    report[NOTICES] = new_notices()
     tune.report(report)

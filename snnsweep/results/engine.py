@@ -124,15 +124,15 @@ def _check_file(path: Path, create: bool) -> None:
         raise UserError(f"cannot open database {echo(str(path))}: {exc.strerror or exc}") from None
 
 
-def connect(db: str | None = None, create: bool = True) -> Engine:
+def connect(db: str | None = None, create: bool = True, writes: bool | None = None) -> Engine:
     """Engine for reading and writing results; creates the `snn_` tables (only those) if missing.
 
-    A SQLite URL with ?mode=ro is honoured: read-only for a command that only reads (create=False),
-    refused for one that stores results."""
+    A SQLite URL with ?mode=ro is honoured: read-only for a command that only reads, refused for one
+    that stores results (`writes`; by default the commands that create, i.e. create=True)."""
     url = resolve_url(db)
     _check_persistent(url)
     if _asks_read_only(url):
-        if create:
+        if create if writes is None else writes:
             raise UserError(f"--db {echo(url)} asks for a read-only database (mode=ro), and this command stores "
                             "results; drop ?mode=ro")
         return connect_readonly(db)

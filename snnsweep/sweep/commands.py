@@ -12,9 +12,7 @@ import decimal
 import itertools
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -23,13 +21,21 @@ from rich.console import Console
 from rich.table import Table
 
 from snnsweep import params
-from snnsweep.agents.compiling import CACHE_FOLDER, use_cache_under
+from snnsweep.agents.compiling import use_cache_under
 from snnsweep.errors import UserError, echo
 from snnsweep.results import connect, load_sweeps, resolve_url
 from snnsweep.results.queries import QUERY_TIMEOUT_S, open_query
 from snnsweep.spec import find_spec, load_spec
-from snnsweep.sweep.core import default_sweep_name, preflight, report_interrupted, show_dashboards
-from snnsweep.sweep.driver import SweepInterrupted, resume_spec, run_sweep
+from snnsweep.sweep.core import (
+    check_sweep_folders,
+    default_sweep_name,
+    preflight,
+    report_interrupted,
+    resume_hint,
+    resume_options,
+    show_dashboards,
+)
+from snnsweep.sweep.driver import StorageError, SweepInterrupted, resume_spec, run_sweep
 from snnsweep.sweep.interrupts import sigterm_as_interrupt
 from snnsweep.sweep.progress import RichReporter
 
@@ -78,8 +84,7 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     if executor not in EXECUTORS:
         raise UserError(f"unknown --executor {echo(executor)}; expected one of {', '.join(EXECUTORS)}")
     label, address = preflight(name, default_sweep_name(spec), address if executor == "ray" else None, device)
-    check_folders({"--storage": storage, "--storage's compile cache": storage / CACHE_FOLDER,
-                   "--dashboards": dashboards or Path("dashboards")})
+    check_sweep_folders(storage, dashboards)
     if compile_mode is not None:  # --compile / --no-compile: how it runs, so the sweep's identity is unchanged
         spec = dataclasses.replace(spec, execution=dataclasses.replace(spec.execution, compile=compile_mode))
     if population_size is not None:  # likewise (HASH_FREE_EXECUTION)
@@ -87,6 +92,12 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     sigterm_as_interrupt()
     engine = connect(db)
     err = Console(stderr=True, highlight=False)
+
+    def options() -> list[str]:  # the words of this command that resuming it must repeat
+        words = resume_options({"--dashboards": dashboards, "--address": address,
+                                "--executor": executor if executor != "ray" else None, "--workers": workers,
+                                "--device": device, "--population-size": population_size})
+        return [*words, *([] if compile_mode is None else ["--compile" if compile_mode else "--no-compile"])]
 
     def on_claimed() -> None:  # this driver holds the sweep: a refusal before here was one line, and wrote no folder
         err.print(f"sweep {label}: {spec.description or spec.name} (preset {spec.preset or '-'})", soft_wrap=True)
@@ -96,14 +107,10 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
         outcome = run_sweep(engine, spec, storage, name=label, executor=executor, address=address, workers=workers,
                             reporter=RichReporter(err), retry_failed=retry_failed, device=device, on_claimed=on_claimed)
     except SweepInterrupted as exc:
-        given = {"--dashboards": dashboards if dashboards not in (None, Path("dashboards")) else None,
-                 "--address": address, "--executor": executor if executor != "ray" else None, "--workers": workers,
-                 "--device": device, "--population-size": population_size}
-        options = [w for option, v in given.items() if v is not None for w in (option, str(v))]
-        if compile_mode is not None:
-            options.append("--compile" if compile_mode else "--no-compile")
         return report_interrupted(err, f"interrupted: {exc.done}/{exc.total} trials have results; nothing was lost.",
-                                  label, db, storage, options)
+                                  label, db, storage, options())
+    except StorageError as exc:
+        raise exc.resumed_with(resume_hint(label, db, storage, options())) from None
     finally:
         engine.dispose()
     url = resolve_url(db)
@@ -115,24 +122,6 @@ def _run(spec: Any, *, name: str | None, db: str | None, storage: Path, address:
     out.print(f"checkpoints: {outcome.checkpoint_dir}")
     show_dashboards(out, url, outcome.sweep, dashboards)
     return 0
-
-
-def check_folders(folders: dict[str, Path]) -> None:
-    """Each folder a sweep writes into is a folder, or can be created where it would be: one line before the
-    database is opened, rather than "is the disk full or read-only?" after a population has trained."""
-    for option, path in folders.items():
-        probe = Path(path)
-        while not probe.exists() and not probe.is_symlink() and probe != probe.parent:
-            probe = probe.parent  # the nearest part of the path that exists: the folders below it are created
-        shown = echo(str(path))
-        if not probe.is_dir():
-            what = "a dangling symlink" if probe.is_symlink() and not probe.exists() else "a file"
-            where = "" if probe == Path(path) else f" ({echo(str(probe))} is {what})"
-            raise UserError(f"{option} {shown} cannot be a folder{where or f': it is {what}'}")
-        try:  # a real write (os.access says yes to root on a read-only file system); nothing is left behind
-            os.rmdir(tempfile.mkdtemp(prefix=".snnsweep-probe-", dir=probe))
-        except OSError as exc:
-            raise UserError(f"{option} {shown}: cannot write in {echo(str(probe))} ({exc.strerror or exc})") from None
 
 
 def _cell(v: Any) -> str:

@@ -16,14 +16,18 @@ through Optuna's storage and Tune's callbacks, not through a loop of its own.
 from __future__ import annotations
 
 import contextlib
+import os
 import shlex
 import sys
+import tempfile
 import threading
 import traceback
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from snnsweep.agents.compiling import CACHE_FOLDER
+from snnsweep.errors import UserError, echo
 from snnsweep.results import store
 from snnsweep.results.store import TrialRecord
 from snnsweep.spec import check_sweep_name
@@ -79,6 +83,7 @@ def default_sweep_name(spec: Any) -> str:
     return spec.name if spec.preset in ("", spec.default_preset) else f"{spec.name}-{spec.preset}"
 
 
+DASHBOARDS_FOLDER = "dashboards"  # where dashboards go unless --dashboards says otherwise (the CLI's default)
 HEARTBEAT_S = 30.0  # the claim's heartbeat: a driver on another host presumes a silent one dead after 120 s
 
 
@@ -160,6 +165,14 @@ def resume_hint(name: str, db: str | None, storage: Path, options: Sequence[str]
     return " ".join(shlex.quote(p) for p in [*parts, *options])
 
 
+def resume_options(given: dict[str, Any]) -> list[str]:
+    """Command-line words for the options a command was given that resuming it must repeat (None: not given;
+    `--dashboards` only where it is not the default folder)."""
+    if given.get("--dashboards") in (None, Path(DASHBOARDS_FOLDER)):
+        given = {**given, "--dashboards": None}
+    return [w for option, v in given.items() if v is not None for w in (option, str(v))]
+
+
 def report_interrupted(err: Console, kept: str, name: str, db: str | None, storage: Path,
                        options: Sequence[str] = ()) -> int:
     """After Ctrl-C: say what was kept and how to resume; the exit code."""
@@ -177,6 +190,31 @@ def preflight(name: str | None, default_name: str, address: str | None, device: 
     return label, check_address(address) if address else None
 
 
+def _check_folders(folders: dict[str, Path]) -> None:
+    """Each folder a sweep writes into is a folder, or can be created where it would be: one line before the
+    database is opened, rather than "is the disk full or read-only?" after a population has trained."""
+    for option, path in folders.items():
+        probe = Path(path)
+        while not probe.exists() and not probe.is_symlink() and probe != probe.parent:
+            probe = probe.parent  # the nearest part of the path that exists: the folders below it are created
+        shown = echo(str(path))
+        if not probe.is_dir():
+            what = "a dangling symlink" if probe.is_symlink() and not probe.exists() else "a file"
+            where = "" if probe == Path(path) else f" ({echo(str(probe))} is {what})"
+            raise UserError(f"{option} {shown} cannot be a folder{where or f': it is {what}'}")
+        try:  # a real write (os.access says yes to root on a read-only file system); nothing is left behind
+            os.rmdir(tempfile.mkdtemp(prefix=".snnsweep-probe-", dir=probe))
+        except OSError as exc:
+            raise UserError(f"{option} {shown}: cannot write in {echo(str(probe))} ({exc.strerror or exc})") from None
+
+
+def check_sweep_folders(storage: Path, dashboards: Path | None) -> None:
+    """The folders a sweep or search writes into (storage, its compile cache, dashboards), checked before it
+    opens the database."""
+    _check_folders({"--storage": storage, "--storage's compile cache": storage / CACHE_FOLDER,
+                    "--dashboards": dashboards or Path(DASHBOARDS_FOLDER)})
+
+
 def show_dashboards(out: Console, url: str, sweep: str, out_dir: Path | None) -> None:
     """Render the sweep's dashboards and say where they are; never fail the sweep."""
     page = _render_dashboards(url, sweep, out_dir)
@@ -191,7 +229,7 @@ def _render_dashboards(url: str, sweep: str, out_dir: Path | None) -> Path | Non
     except ImportError:
         return None
     try:
-        return Path(render_sweep(url, sweep, out_dir or Path("dashboards")))
+        return Path(render_sweep(url, sweep, out_dir or Path(DASHBOARDS_FOLDER)))
     except KeyboardInterrupt:
         print("dashboards: rendering interrupted (run `snnsweep report` to render them)", file=sys.stderr)
     except Exception as exc:  # the results are safe in the database; say what went wrong

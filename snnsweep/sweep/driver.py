@@ -44,16 +44,26 @@ class Reporter(Protocol):
 
 
 class StorageError(UserError):
-    """The database or the checkpoint folder cannot be written (disk full, read-only): resumable."""
+    """The database or the checkpoint folder cannot be written (disk full, read-only): resumable.
+
+    The driver knows the sweep's name; the command that ran it knows its options, and names the whole
+    resume command (`resumed_with`)."""
+
+    def __init__(self, name: str, where: str, reason: str, resume: str | None = None) -> None:
+        self.name, self.where, self.reason = name, where, reason
+        super().__init__(
+            f"cannot write results to {where} ({reason}): is the disk full or read-only? The results recorded so far "
+            f"are kept; once it is writable again, finish the sweep with `{resume or f'snnsweep resume {name}'}`"
+        )
+
+    def resumed_with(self, command: str) -> StorageError:
+        return StorageError(self.name, self.where, self.reason, command)
 
 
 def _storage_error(name: str, engine: Engine, exc: BaseException) -> StorageError:
     where = getattr(exc, "filename", None) or engine.url.database or str(engine.url)
     msg = str(getattr(exc, "orig", None) or getattr(exc, "strerror", None) or exc).splitlines()[0]
-    return StorageError(
-        f"cannot write results to {where} ({msg}): is the disk full or read-only? The results recorded so far "
-        f"are kept; once it is writable again, finish the sweep with `snnsweep resume {name}`"
-    )
+    return StorageError(name, str(where), msg)
 
 
 class SweepInterrupted(Interrupted):
