@@ -36,6 +36,10 @@ SHARE_SD_POINTS = 100 * (0.25 / 121) ** 0.5
 # T = 7, 10), the learning-rule slice (T = 5 two-neuron, bootstrapping through the time limit), and the
 # TD3 Pendulum comparison (Fig. 5, Tables 3 and 4)
 GRID_SWEEPS = ("cartpole-grid-reproduce", "cartpole-grid-reproduce-long")
+# the plane at step 0.05 (21 x 21 points per T and encoding): it holds the 11 x 11 plane (step 0.1) and every
+# 19-value candidate for the paper's 19 x 19 plane, per axis: 0.05..0.95, 0..0.9 or 0.1..1.0
+FINE_SWEEP = "cartpole-grid-reproduce-fine"
+FINE_AXES = {"0.05-0.95": range(1, 20), "0-0.9": range(0, 19), "0.1-1": range(2, 21)}  # steps of 0.05 (k / 20)
 RULE_SWEEP = "cartpole-grid-reproduce-bootstrap"
 TD3_SWEEPS = ("td3-pendulum-reproduce",)
 # the ANN "has plateaued" from the first evaluation after which its seed-mean never falls below
@@ -50,6 +54,7 @@ class Exports:
     grid: pd.DataFrame
     td3: pd.DataFrame
     rule: pd.DataFrame = field(default_factory=pd.DataFrame)  # the learning-rule slice
+    fine: pd.DataFrame = field(default_factory=pd.DataFrame)  # the plane at step 0.05
 
 
 def _load(sweeps: tuple[str, ...], folder: Path) -> pd.DataFrame:
@@ -65,7 +70,8 @@ def load_grid(folder: Path = EXPORTS) -> pd.DataFrame:
 
 
 def load_exports(folder: Path = EXPORTS) -> Exports:
-    return Exports(grid=_load(GRID_SWEEPS, folder), td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder))
+    return Exports(grid=_load(GRID_SWEEPS, folder), td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder),
+                   fine=_load((FINE_SWEEP,), folder))
 
 
 def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
@@ -121,6 +127,55 @@ def progress_block(trials: pd.DataFrame) -> str:
         "env-steps per trial (median)": g["env_steps"].median(),
     }).reset_index().rename(columns={"sim_time": "T"})
     return _md(frame, {"trials": "{:d}", "completed": "{:d}", "failed": "{:d}", "env-steps per trial (median)": "{:,.0f}"})
+
+
+def fine_subsets(plane: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    """One finished 21 x 21 plane's subsets: itself, the 11 x 11 plane (step 0.1) and the nine 19 x 19
+    candidates for the paper's plane (one 19-value range for alpha = beta, one for the threshold)."""
+    ka, kt = (plane["alpha"] * 20).round().astype(int), (plane["threshold"] * 20).round().astype(int)
+    subsets = [("21 x 21 (step 0.05)", plane), ("11 x 11 (step 0.1)", plane[(ka % 2 == 0) & (kt % 2 == 0)])]
+    for a_name, a_range in FINE_AXES.items():
+        for t_name, t_range in FINE_AXES.items():
+            subsets.append((f"19 x 19: alpha {a_name}, threshold {t_name}", plane[ka.isin(a_range) & kt.isin(t_range)]))
+    return subsets
+
+
+def fine_plane(trials: pd.DataFrame) -> pd.DataFrame:
+    """Per finished (T, encoding) plane of the step-0.05 sweep and per subset: the share that crossed 195
+    beside the paper's, and the gap in combined standard deviations (the binomial sampling noise of both
+    shares, each from one seed per point: ours over its points, the paper's over 361)."""
+    rows = []
+    for (sim_time, encoding), plane in whole_planes(trials).groupby(["sim_time", "encoding"]):
+        paper = paper_values.table1(sim_time, encoding)
+        for name, sub in fine_subsets(plane):
+            n, solved = len(sub), int(sub["solved"].fillna(False).astype(bool).sum())
+            ours = 100.0 * solved / n
+            row = {"T": int(sim_time), "encoding": encoding, "plane": name, "points": n, "solved": solved,
+                   "ours %": ours, "paper %": paper, "paper count": None, "difference (points)": None,
+                   "combined SD (points)": None, "gap (SDs)": None}
+            if paper is not None:
+                p, q = ours / 100, paper / 100
+                sd = 100 * (p * (1 - p) / n + q * (1 - q) / paper_values.TABLE1_GRID) ** 0.5
+                row.update({"paper count": round(paper * paper_values.TABLE1_GRID / 100),
+                            "difference (points)": ours - paper, "combined SD (points)": sd,
+                            "gap (SDs)": (ours - paper) / sd if sd > 0 else None})
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def fine_plane_block(exports: Exports) -> str:
+    if exports.fine.empty:
+        return "No export of the step-0.05 plane yet."
+    done = exports.fine["status"].isin(["completed", "failed"])
+    progress = exports.fine.assign(done=done).groupby(["sim_time", "encoding"])["done"].agg(["size", "sum"])
+    lines = ["Trained so far: " + "; ".join(f"T = {t} {e}: {int(d)} of {int(n)}" for (t, e), (n, d) in progress.iterrows())
+             + "."]
+    table = fine_plane(exports.fine)
+    if table.empty:
+        return "\n".join([*lines, "", "No (T, encoding) plane of it has finished yet."])
+    return "\n".join([*lines, "", _md(table, {"points": "{:d}", "solved": "{:d}", "ours %": "{:.2f}", "paper %": "{:.2f}",
+                                            "paper count": "{:.0f}", "difference (points)": "{:+.2f}",
+                                            "combined SD (points)": "{:.2f}", "gap (SDs)": "{:+.1f}"})])
 
 
 EMULATOR_COLUMNS = {"scored": "models", "float_return": "float return",
@@ -341,6 +396,7 @@ BLOCKS: dict[str, Callable[[Exports], str]] = {
     "grid-progress": _on_grid(progress_block), "table1": _on_grid(table1_block), "claims": _on_grid(claims_block),
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
+    "fine-plane": fine_plane_block,
 }
 
 

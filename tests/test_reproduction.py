@@ -159,3 +159,28 @@ def test_learning_rule_pairs_the_same_points_of_both_rules():
                       "both_faster_median": 100.0, "both_faster_count": 1}  # point 0.1: 400 -> 300 episodes
     exports = reproduction.Exports(published, pd.DataFrame(), boot)
     assert "only with the published rule 1, only when bootstrapping 1" in reproduction.learning_rule_block(exports)
+
+
+def test_the_fine_plane_holds_the_coarse_plane_and_every_19_by_19_candidate():
+    """A whole 21 x 21 plane (step 0.05) in which exactly the points with alpha <= 0.5 and threshold >= 0.5
+    solve: each subset's count follows from which of its values it keeps, and the gap to the paper is in
+    combined standard deviations of both shares."""
+    k = range(21)
+    trials = pd.DataFrame([{**_trial(5, "two-neuron", a <= 10 and t >= 10, 199.0 if a <= 10 and t >= 10 else 20.0),
+                            "alpha": a / 20, "beta": a / 20, "threshold": t / 20} for a in k for t in k])
+    trials["solved"] = trials["solved"].astype("boolean")
+    table = reproduction.fine_plane(trials).set_index("plane")
+    assert list(table["points"]) == [441, 121] + [361] * 9
+    assert table.loc["21 x 21 (step 0.05)", "solved"] == 11 * 11
+    assert table.loc["11 x 11 (step 0.1)", "solved"] == 6 * 6
+    # alpha 0.05..0.95 keeps alpha 0.05..0.5 (10 values); threshold 0..0.9 keeps 0.5..0.9 (9 values)
+    assert table.loc["19 x 19: alpha 0.05-0.95, threshold 0-0.9", "solved"] == 10 * 9
+    assert table.loc["19 x 19: alpha 0-0.9, threshold 0.1-1", "solved"] == 11 * 11
+    row = table.loc["19 x 19: alpha 0.1-1, threshold 0.05-0.95"]
+    paper = paper_values.TABLE1[5]["two-neuron"]
+    p, q = 9 * 10 / 361, paper / 100
+    assert row["solved"] == 9 * 10 and row["paper count"] == 174  # 48.19% = 174 / 361
+    assert row["combined SD (points)"] == pytest.approx(100 * (p * (1 - p) / 361 + q * (1 - q) / 361) ** 0.5)
+    assert row["gap (SDs)"] == pytest.approx((100 * p - paper) / row["combined SD (points)"])
+    pending = trials.assign(status=["pending"] + ["completed"] * 440)
+    assert reproduction.fine_plane(pending).empty  # a plane still training has no share yet
