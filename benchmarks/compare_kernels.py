@@ -82,7 +82,7 @@ def main() -> None:
         (l0, g0), (l1, g1) = results.values()
         # the kernels sum in different orders, so a margin within rounding of the threshold can
         # spike in one and not the other (a row's gradient then differs by a few parts in a
-        # thousand); a broken kernel differs by far more. tests/test_native_update.py checks each
+        # thousand); a broken kernel differs by far more. tests/agents/test_native_update.py checks each
         # against float64 autograd.
         deviation = max(((a - b).abs().max() / b.abs().max()).item() for a, b in zip([l1, *g1], [l0, *g0]))
         assert deviation < 5e-2, f"T = {T}: the kernels disagree by {deviation:.2g} of the largest value"

@@ -2,7 +2,7 @@
 
 Each arm trains the same members (snn-uniform, seeds 0..N-1, Table 2 membranes) as one population:
 the native actor (the default on a CPU) and the torch actor (`native_actor = false`). The two agree
-to float rounding at every update (tests/test_td3_native.py), but RL amplifies rounding, so the
+to float rounding at every update (tests/agents/test_td3_native.py), but RL amplifies rounding, so the
 trajectories part after some hundred updates: what can be compared is the distribution of outcomes.
 Reported per environment: the paired difference of the final evaluation's mean return (native -
 torch) with its 95% interval, paired t and Wilcoxon p, and what the interval can exclude.

@@ -11,7 +11,7 @@ source is driven by its bias alone, as the emulator drives its first layer), sim
 `Loihi2SimCfg(select_tag="fixed_pt")`, i.e. Lava's `PyLifModelBitAcc` and `PyDenseModelBitAcc`.
 Monitors record u, v and the spikes of every LIF at every step. The weights are written exactly as
 handed to Lava (floats, Lava's (out, in) layout), so the project's engine must reproduce Lava's own
-weight preparation too. The project's tests (tests/test_emulator_lava.py) replay these cases
+weight preparation too. The project's tests (tests/emulator/test_emulator_lava.py) replay these cases
 without Lava.
 """
 from __future__ import annotations
