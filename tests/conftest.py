@@ -1,7 +1,8 @@
 """Fixtures shared by test modules in more than one folder (plain helpers are in support/).
 
-pytest imports this file first and puts its folder, tests/, on sys.path: that is what makes
-`from support.cli import run_cli` work from every test folder.
+pytest imports this file before any test module and, in its default import mode (prepend), puts its
+folder, tests/, on sys.path: that is what makes `from support.cli import run_cli` work from every
+test folder. The same mode imports each test file by its bare name, so names stay unique across folders.
 """
 from __future__ import annotations
 
