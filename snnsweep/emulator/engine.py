@@ -2,7 +2,7 @@
 
 This module owns the fixed-point arithmetic of docs/EMULATOR.md ("The arithmetic"), which is what
 Lava 0.10.0's bit-accurate models compute (`PyLifModelBitAcc`, `PyDenseModelBitAcc`, tag
-"fixed_pt"); tests/test_emulator_lava.py checks it against vectors recorded with Lava. Two
+"fixed_pt"); tests/emulator/test_emulator_lava.py checks it against vectors recorded with Lava. Two
 generalisations of Lava's LIF: du, dv and vth are per-neuron vectors (randomised networks), and a
 leading batch axis B runs many independent inferences (episodes) in lockstep.
 

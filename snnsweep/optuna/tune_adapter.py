@@ -5,7 +5,7 @@ PRUNED, fails a trial whose member failed, keys intermediate values by environme
 Optuna trial number into the config. Doing so drives OptunaSearch's private `_ot_trials` (Tune
 trial id -> Optuna trial), `_ot_study` and `_completed_trials`. On resume, ASHA is given the study's
 earlier rung results through its private `_brackets[0]._rungs`. Nothing else in snnsweep touches
-Ray's private attributes; tests/test_optuna_tune_adapter.py checks, against the installed Ray, that
+Ray's private attributes; tests/optuna/test_optuna_tune_adapter.py checks, against the installed Ray, that
 they exist and behave as used here.
 """
 from __future__ import annotations

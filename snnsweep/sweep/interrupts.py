@@ -116,7 +116,7 @@ def ctrl_c_deferred(stopping: str) -> Iterator[None]:
 
     For what must not be cut half-way: ray.init / ray.shutdown (interrupted there, Ray's core worker can
     abort the driver in C++, "terminate called without an active exception", exit -6, no resume hint;
-    1 in 16 double Ctrl-C runs of tests/test_reliability_signals.py). `stopping` says what the driver
+    1 in 16 double Ctrl-C runs of tests/reliability/test_reliability_signals.py). `stopping` says what the driver
     finishes first. Where SIGINT already has another handler (an Optuna search's guard), that handler
     stays in charge.
     """

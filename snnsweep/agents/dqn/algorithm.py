@@ -3,7 +3,7 @@
 Read it top to bottom like CleanRL's dqn.py: the members, the Q-network, the TD target and the
 loss, exploration, the environment step and the update. This is the reference: every backend
 (`backends.py`: the torch backend, eager or compiled, chunked, bf16; the native kernels) computes
-these numbers, and tests/test_dqn_backends.py holds each of them to it. `population.py` runs them
+these numbers, and tests/agents/test_dqn_backends.py holds each of them to it. `population.py` runs them
 for a population (the working set of still-training members, `train_population`).
 
 Population layout: every member has its own CartPole, replay buffer, epsilon, counters and random

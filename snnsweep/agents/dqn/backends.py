@@ -3,7 +3,7 @@
 A step has three parts: action selection (`act`), the update's losses and gradients
 (`losses_and_gradients`; Adam's step is the algorithm's own), and the environment step
 (`env_step`: epsilon-greedy, CartPole, the replay write, the counters). `algorithm.py` is the
-reference; a backend computes the same numbers in its own way (tests/test_dqn_backends.py holds
+reference; a backend computes the same numbers in its own way (tests/agents/test_dqn_backends.py holds
 every backend in `BACKENDS` to it):
 
 - `TorchBackend`: the reference functions themselves, eager or torch.compile'd, the update taken
