@@ -17,6 +17,7 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -388,6 +389,41 @@ def learning_rule_block(exports: Exports) -> str:
             f"{paired['both_faster_median']:.0f} episodes.")
 
 
+def old_vs_new(grid: pd.DataFrame, fine: pd.DataFrame) -> dict[str, Any]:
+    """The 11 x 11 exports (trained on the torch path) against the same points of the step-0.05 run (the
+    native default path), paired by point: what both solve, what only one solves (McNemar's exact p), and
+    the mean of the paired metric differences with its 95% interval."""
+    def keyed(t: pd.DataFrame) -> pd.DataFrame:
+        t = t[t["status"].isin(["completed", "failed"])]
+        return t.assign(a=(t["alpha"] * 20).round().astype(int), t=(t["threshold"] * 20).round().astype(int))
+
+    both = keyed(grid).merge(keyed(fine), on=["a", "t", "sim_time", "encoding"], suffixes=("_old", "_new"))
+    old, new = both["solved_old"].fillna(False).astype(bool), both["solved_new"].fillna(False).astype(bool)
+    only_old, only_new = int((old & ~new).sum()), int((~old & new).sum())
+    diff = (both["metric_new"] - both["metric_old"]).dropna()
+    half = 1.96 * diff.std(ddof=1) / len(diff) ** 0.5 if len(diff) > 1 else float("nan")
+    return {"pairs": len(both), "planes": both.groupby(["sim_time", "encoding"]).size().to_dict(),
+            "solved_old": int(old.sum()), "solved_new": int(new.sum()), "only_old": only_old, "only_new": only_new,
+            "mcnemar_p": float(binomtest(only_old, only_old + only_new).pvalue) if only_old + only_new else 1.0,
+            "diff_mean": float(diff.mean()) if len(diff) else float("nan"), "diff_half": float(half),
+            "diff_sd": float(diff.std(ddof=1)) if len(diff) > 1 else float("nan")}
+
+
+def old_vs_new_block(exports: Exports) -> str:
+    if exports.grid.empty or exports.fine.empty:
+        return "No pair of exports to compare yet."
+    r = old_vs_new(exports.grid, exports.fine)
+    if not r["pairs"]:
+        return "No point of the step-0.05 run that the 11 x 11 exports hold has finished yet."
+    planes = "; ".join(f"T = {t} {e}: {n}" for (t, e), n in r["planes"].items())
+    return (f"{r['pairs']} points finished in both ({planes}). Solved on the torch path {r['solved_old']}, on the "
+            f"native path {r['solved_new']}; only on the torch path {r['only_old']}, only on the native path "
+            f"{r['only_new']} (McNemar's exact test, two-sided p = {_p(r['mcnemar_p'])}). Metric, native minus torch: "
+            f"{r['diff_mean']:+.1f} [{r['diff_mean'] - r['diff_half']:+.1f}, {r['diff_mean'] + r['diff_half']:+.1f}] "
+            f"(mean and 95% interval over the points; the paired differences' standard deviation is "
+            f"{r['diff_sd']:.1f}, one seed per point on each side).")
+
+
 def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
     return lambda exports: block(exports.grid)
 
@@ -396,7 +432,7 @@ BLOCKS: dict[str, Callable[[Exports], str]] = {
     "grid-progress": _on_grid(progress_block), "table1": _on_grid(table1_block), "claims": _on_grid(claims_block),
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
-    "fine-plane": fine_plane_block,
+    "fine-plane": fine_plane_block, "old-vs-new": old_vs_new_block,
 }
 
 

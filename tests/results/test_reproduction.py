@@ -184,3 +184,26 @@ def test_the_fine_plane_holds_the_coarse_plane_and_every_19_by_19_candidate():
     assert row["gap (SDs)"] == pytest.approx((100 * p - paper) / row["combined SD (points)"])
     pending = trials.assign(status=["pending"] + ["completed"] * 440)
     assert reproduction.fine_plane(pending).empty  # a plane still training has no share yet
+
+
+def test_old_exports_pair_with_the_same_points_of_the_fine_plane():
+    """Points pair by (alpha, threshold, T, encoding) whatever float spelling the two planes' values have;
+    a point finished on one side only is left out."""
+    def point(a: int, t: int, solved: bool, metric: float, step: float, status: str = "completed") -> dict:
+        return {**_trial(5, "two-neuron", solved, metric, status), "alpha": a * step, "threshold": t * step}
+
+    old = pd.DataFrame([point(3, 1, True, 196.0, 0.1), point(7, 2, False, 50.0, 0.1), point(1, 1, False, 20.0, 0.1),
+                        point(9, 9, True, 199.0, 0.1)])
+    fine = pd.DataFrame([point(6, 2, True, 198.0, 0.05), point(14, 4, True, 197.0, 0.05), point(2, 2, False, 24.0, 0.05),
+                         point(18, 18, True, 150.0, 0.05, status="pending"), point(1, 1, True, 199.0, 0.05)])
+    for t in (old, fine):
+        t["solved"] = t["solved"].astype("boolean")
+    r = reproduction.old_vs_new(old, fine)
+    assert r["pairs"] == 3 and r["planes"] == {(5, "two-neuron"): 3}
+    assert (r["solved_old"], r["solved_new"], r["only_old"], r["only_new"]) == (1, 2, 0, 1)
+    diffs = np.array([198.0 - 196.0, 197.0 - 50.0, 24.0 - 20.0])
+    assert r["diff_mean"] == pytest.approx(diffs.mean())
+    assert r["diff_half"] == pytest.approx(1.96 * diffs.std(ddof=1) / 3 ** 0.5)
+    assert r["mcnemar_p"] == pytest.approx(1.0)
+    assert "3 points finished in both (T = 5 two-neuron: 3)" in reproduction.old_vs_new_block(
+        reproduction.Exports(grid=old, td3=pd.DataFrame(), fine=fine))
