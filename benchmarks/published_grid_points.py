@@ -34,6 +34,7 @@ import math
 import multiprocessing
 import os
 import random
+import signal
 import socket
 import subprocess
 import sys
@@ -179,6 +180,9 @@ def train(args: argparse.Namespace) -> int:
         print(f"{name}: {len(points)} points, {len(todo)} to train, published code {revision[:12]}, "
               f"{args.workers} at a time", flush=True)
         ctx = multiprocessing.get_context("spawn")  # a fresh process per point: the published code seeds globals
+        # SIGTERM as Ctrl-C: leaving the `with` below then terminates the pool (the default action would kill
+        # this process alone and leave its workers training)
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
         with ctx.Pool(args.workers, maxtasksperchild=1) as pool:
             jobs = {int(row.trial_id): pool.apply_async(train_point, (str(code), float(row.alpha), float(row.threshold),
                                                                       args.sim_time, args.encoding, args.episodes,
@@ -199,6 +203,11 @@ def train(args: argparse.Namespace) -> int:
         if args.export:
             export_sweep(engine, name, args.export)
             print(f"exported {name} to {args.export}")
+    except KeyboardInterrupt:  # each point's result is one transaction: a write cut short is not stored
+        done = int((load_trials(engine, name)["status"] == "completed").sum())
+        print(f"interrupted: {done} of {len(points)} points have results (the points in training are lost); "
+              "run the same command again to continue", file=sys.stderr)
+        return 130
     finally:
         engine.dispose()
     return 0
