@@ -221,13 +221,11 @@ def _key(row: Any) -> tuple[float, float, int, str]:
 
 
 def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value from the discordant counts b and c (a binomial test at 1/2)."""
-    n = b + c
-    if n == 0:
-        return 1.0
-    k = min(b, c)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
-    return min(1.0, 2 * tail)
+    """Two-sided exact McNemar p-value from the discordant counts b and c (a binomial test at 1/2, as
+    snnsweep.reproduction computes it)."""
+    from scipy.stats import binomtest
+
+    return float(binomtest(b, b + c).pvalue) if b + c else 1.0
 
 
 def compare(args: argparse.Namespace) -> int:

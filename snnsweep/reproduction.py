@@ -130,10 +130,15 @@ def progress_block(trials: pd.DataFrame) -> str:
     return _md(frame, {"trials": "{:d}", "completed": "{:d}", "failed": "{:d}", "env-steps per trial (median)": "{:,.0f}"})
 
 
+def _lattice(t: pd.DataFrame, column: str) -> pd.Series:
+    """A plane's alpha or threshold as its step on the 0.05 lattice (k / 20): the planes' floats differ in spelling."""
+    return (t[column] * 20).round().astype(int)
+
+
 def fine_subsets(plane: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
     """One finished 21 x 21 plane's subsets: itself, the 11 x 11 plane (step 0.1) and the nine 19 x 19
     candidates for the paper's plane (one 19-value range for alpha = beta, one for the threshold)."""
-    ka, kt = (plane["alpha"] * 20).round().astype(int), (plane["threshold"] * 20).round().astype(int)
+    ka, kt = _lattice(plane, "alpha"), _lattice(plane, "threshold")
     subsets = [("21 x 21 (step 0.05)", plane), ("11 x 11 (step 0.1)", plane[(ka % 2 == 0) & (kt % 2 == 0)])]
     for a_name, a_range in FINE_AXES.items():
         for t_name, t_range in FINE_AXES.items():
@@ -395,7 +400,7 @@ def old_vs_new(grid: pd.DataFrame, fine: pd.DataFrame) -> dict[str, Any]:
     the mean of the paired metric differences with its 95% interval."""
     def keyed(t: pd.DataFrame) -> pd.DataFrame:
         t = t[t["status"].isin(["completed", "failed"])]
-        return t.assign(a=(t["alpha"] * 20).round().astype(int), t=(t["threshold"] * 20).round().astype(int))
+        return t.assign(a=_lattice(t, "alpha"), t=_lattice(t, "threshold"))
 
     both = keyed(grid).merge(keyed(fine), on=["a", "t", "sim_time", "encoding"], suffixes=("_old", "_new"))
     old, new = both["solved_old"].fillna(False).astype(bool), both["solved_new"].fillna(False).astype(bool)
