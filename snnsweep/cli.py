@@ -232,6 +232,22 @@ def export_command(
     print(f"exported {sweep} to {path}")
 
 
+@app.command("import")
+def import_command(
+    export: str = typer.Argument(..., help="A file `snnsweep export` wrote (<name>.csv.gz) of a grid or td3 sweep."),
+    db: str = _RUN_OPTIONS["db"],
+) -> None:
+    """Recreate an exported sweep in a database (results kept, checkpoints not): `snnsweep resume` trains the rest."""
+    from snnsweep.sweep.core import resume_hint
+    from snnsweep.sweep.restore import import_sweep
+
+    done = import_sweep(export, db)
+    counts = ", ".join(f"{n} {status}" for status, n in sorted(done.statuses.items()))
+    print(f"imported {done.sweep}: {done.total} trials ({counts})")
+    if done.statuses["pending"]:
+        print(f"train the rest with `{resume_hint(done.sweep, db, 'storage')}`")
+
+
 @app.command("query")
 def query_command(
     sql: str = typer.Argument(..., help="One SQL statement, e.g. \"SELECT alpha, metric FROM snn_trials\"."),

@@ -113,6 +113,28 @@ def _create_or_verify(
         return sweep.id
 
 
+def restore_sweep(engine: Engine, sweep: dict[str, Any], trials: Sequence[dict[str, Any]],
+                  scores: Mapping[int, dict[str, Any]]) -> int:
+    """A sweep rebuilt from its export in one transaction: its record, every trial row (`scores`: the emulator
+    score of the trial at that position of `trials`). Refused if the name is taken; its id."""
+    with Session(engine) as s, s.begin():
+        lock_for_writing(s.connection())
+        if s.scalars(select(Sweep.id).where(Sweep.name == sweep["name"])).one_or_none() is not None:
+            raise UserError(f"the database already has a sweep named {echo(sweep['name'])}; import into another --db")
+        row = Sweep(**sweep, n_trials=len(trials))
+        s.add(row)
+        s.flush()
+        objs = [Trial(sweep_id=row.id, **t) for t in trials]
+        s.add_all(objs)
+        s.flush()
+        for i, score in scores.items():
+            retention = score.get("retention")
+            s.add(EmulatorScore(trial_id=objs[i].id, episodes=score.get("episodes"), error=score.get("error"),
+                                retention=_finite(retention) if isinstance(retention, (int, float)) else None,
+                                scores=score))
+        return row.id
+
+
 def _verified(existing: Sweep, name: str, spec_hash: str) -> int:
     if existing.spec_hash != spec_hash:
         raise UserError(
