@@ -30,18 +30,20 @@ from snnsweep.results.export import load_export
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "REPRODUCTION.md"
 EXPORTS = ROOT / "docs" / "reproduction"
-# the standard deviation, in points, of the share of 121 independent grid points that cross 195 when
-# the true share is 50% (binomial; smaller away from 50%): a difference within two of these is noise
-SHARE_SD_POINTS = 100 * (0.25 / 121) ** 0.5
-# the exports, by sweep name: both halves of the grid with the published learning rule (T = 3, 5 and
-# T = 7, 10), the learning-rule slice (T = 5 two-neuron, bootstrapping through the time limit), and the
-# TD3 Pendulum comparison (Fig. 5, Tables 3 and 4)
-GRID_SWEEPS = ("cartpole-grid-reproduce", "cartpole-grid-reproduce-long")
-# the plane at step 0.05 (21 x 21 points per T and encoding): it holds the 11 x 11 plane (step 0.1) and every
-# 19-value candidate for the paper's 19 x 19 plane, per axis: 0.05..0.95, 0..0.9 or 0.1..1.0
+# the exports, by sweep name. The grid on today's default path (the native kernels): the plane at step 0.05
+# (21 x 21 points per T and encoding) at T = 3 and 5, which holds the 11 x 11 plane (step 0.1) and every
+# 19-value candidate for the paper's 19 x 19 plane, per axis 0.05..0.95, 0..0.9 or 0.1..1.0; and the 11 x 11
+# plane at the other six T. Table 1, Fig. 3, Fig. 4 and the claims come from the 11 x 11 plane of both.
 FINE_SWEEP = "cartpole-grid-reproduce-fine"
 FINE_AXES = {"0.05-0.95": range(1, 20), "0-0.9": range(0, 19), "0.1-1": range(2, 21)}  # steps of 0.05 (k / 20)
+REST_SWEEP = "cartpole-grid-reproduce-rest"
+# the 11 x 11 grid as first trained on the torch path (T = 3, 5 and T = 7, 10), kept for the old-vs-new
+# pairing and as the partner of the two slices trained beside it: the learning-rule slice (T = 5 two-neuron,
+# bootstrapping through the time limit) and the start-state slice
+OLD_SWEEPS = ("cartpole-grid-reproduce", "cartpole-grid-reproduce-long")
 RULE_SWEEP = "cartpole-grid-reproduce-bootstrap"
+# a gap of at most this many combined standard deviations (both shares' binomial noise) is read as agreement
+AGREE_SDS = 2.0
 TD3_SWEEPS = ("td3-pendulum-reproduce",)
 # the ANN "has plateaued" from the first evaluation after which its seed-mean never falls below
 # its final level (mean of the last three evaluations) by more than this share of its total gain
@@ -52,10 +54,11 @@ PLATEAU_SHARE = 0.1
 class Exports:
     """The exported trials the document is computed from: the CartPole grid and the TD3 comparison."""
 
-    grid: pd.DataFrame
+    grid: pd.DataFrame  # the 11 x 11 plane on today's path, every T (the fine plane's 0.1 steps and the rest)
     td3: pd.DataFrame
     rule: pd.DataFrame = field(default_factory=pd.DataFrame)  # the learning-rule slice
     fine: pd.DataFrame = field(default_factory=pd.DataFrame)  # the plane at step 0.05
+    old: pd.DataFrame = field(default_factory=pd.DataFrame)  # the 11 x 11 plane on the torch path
 
 
 def _load(sweeps: tuple[str, ...], folder: Path) -> pd.DataFrame:
@@ -65,14 +68,17 @@ def _load(sweeps: tuple[str, ...], folder: Path) -> pd.DataFrame:
     return pd.concat([load_export(f) for f in files], ignore_index=True)
 
 
-def load_grid(folder: Path = EXPORTS) -> pd.DataFrame:
-    """Every trial of the exported CartPole reproduction sweeps, one frame."""
-    return _load(GRID_SWEEPS, folder)
+def coarse(plane: pd.DataFrame) -> pd.DataFrame:
+    """The 11 x 11 plane (alpha and threshold in steps of 0.1) within a plane at step 0.05."""
+    return plane[(_lattice(plane, "alpha") % 2 == 0) & (_lattice(plane, "threshold") % 2 == 0)]
 
 
 def load_exports(folder: Path = EXPORTS) -> Exports:
-    return Exports(grid=_load(GRID_SWEEPS, folder), td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder),
-                   fine=_load((FINE_SWEEP,), folder))
+    fine = _load((FINE_SWEEP,), folder)
+    parts = [t for t in (coarse(fine) if not fine.empty else fine, _load((REST_SWEEP,), folder)) if not t.empty]
+    grid = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+    return Exports(grid=grid, td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder), fine=fine,
+                   old=_load(OLD_SWEEPS, folder))
 
 
 def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
@@ -98,23 +104,55 @@ def whole_planes(trials: pd.DataFrame) -> pd.DataFrame:
     return trials[done.groupby([trials["sim_time"], trials["encoding"]]).transform("all")]
 
 
-def table1(trials: pd.DataFrame) -> pd.DataFrame:
-    """Table 1: per simulation time and encoding, the share of the (whole) plane that crossed 195, beside the paper's."""
+def combined_sd(ours: float, n: int, paper: float) -> float:
+    """In points: the binomial sampling noise of our share (n points) and the paper's (its 361), combined; each
+    share is one seed per point, so each carries its own noise."""
+    p, q = ours / 100, paper / 100
+    return 100 * (p * (1 - p) / n + q * (1 - q) / paper_values.TABLE1_GRID) ** 0.5
+
+
+def _gap(ours: float, n: int, paper: float | None) -> float | None:
+    """Our share's distance from the paper's in combined standard deviations (None without a paper value)."""
+    if paper is None:
+        return None
+    sd = combined_sd(ours, n, paper)
+    return (ours - paper) / sd if sd > 0 else None
+
+
+def table1(trials: pd.DataFrame, fine: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Table 1: per simulation time and encoding, the share of the (whole) plane that crossed 195, beside the
+    paper's and its gap in combined standard deviations; with `fine` (the plane at step 0.05) also the share
+    of the 19 x 19 candidate that fits the paper best, where that plane has finished."""
     finished = whole_planes(trials)
     counts = crossing_counts(finished)
     counts["paper %"] = [paper_values.table1(t, e) for t, e in zip(counts["sim_time"], counts["encoding"])]
     counts["difference (points)"] = counts["percent_solved"] - counts["paper %"]
-    return counts.rename(columns={"sim_time": "T", "trials": "trials", "solved": "solved",
-                                  "percent_solved": "ours %", "mean_metric": "mean metric (Fig. 4)"})[
-        ["T", "encoding", "trials", "solved", "ours %", "paper %", "difference (points)", "mean metric (Fig. 4)"]]
+    counts["gap (SDs)"] = [_gap(o, n, p) for o, n, p in zip(counts["percent_solved"], counts["trials"], counts["paper %"])]
+    columns = ["T", "encoding", "trials", "solved", "ours %", "paper %", "difference (points)", "gap (SDs)"]
+    counts = counts.rename(columns={"sim_time": "T", "percent_solved": "ours %", "mean_metric": "mean metric (Fig. 4)"})
+    best = best_candidate(fine) if fine is not None and not fine.empty else None
+    if best is not None:
+        shares = fine_plane(fine).query("plane == @best").set_index(["T", "encoding"])
+        key = list(zip(counts["T"], counts["encoding"]))
+        counts["19 x 19 %"] = [shares["ours %"].get(k) for k in key]
+        counts["19 x 19 gap (SDs)"] = [shares["gap (SDs)"].get(k) for k in key]
+        columns += ["19 x 19 %", "19 x 19 gap (SDs)"]
+    return counts[[*columns, "mean metric (Fig. 4)"]]
 
 
-def table1_block(trials: pd.DataFrame) -> str:
+def table1_block(trials: pd.DataFrame, fine: pd.DataFrame | None = None) -> str:
     if trials.empty:
         return "No exported CartPole results yet."
-    t = table1(trials)
-    return _md(t, {"trials": "{:d}", "solved": "{:d}", "ours %": "{:.2f}", "paper %": "{:.2f}",
-                   "difference (points)": "{:+.2f}", "mean metric (Fig. 4)": "{:.1f}"})
+    t = table1(trials, fine)
+    best = best_candidate(fine) if fine is not None and not fine.empty else None
+    text = _md(t, {"trials": "{:d}", "solved": "{:d}", "ours %": "{:.2f}", "paper %": "{:.2f}",
+                   "difference (points)": "{:+.2f}", "gap (SDs)": "{:+.1f}", "19 x 19 %": "{:.2f}",
+                   "19 x 19 gap (SDs)": "{:+.1f}", "mean metric (Fig. 4)": "{:.1f}"})
+    if best is None:
+        return text
+    return (f"{text}\n\nThe 19 x 19 columns: the candidate for the paper's plane that fits its shares best over every "
+            f"finished plane at step 0.05 (least sum of squared gaps), {best.removeprefix('19 x 19: ')}; n/a where the "
+            "plane at step 0.05 was not trained.")
 
 
 def progress_block(trials: pd.DataFrame) -> str:
@@ -160,13 +198,23 @@ def fine_plane(trials: pd.DataFrame) -> pd.DataFrame:
                    "ours %": ours, "paper %": paper, "paper count": None, "difference (points)": None,
                    "combined SD (points)": None, "gap (SDs)": None}
             if paper is not None:
-                p, q = ours / 100, paper / 100
-                sd = 100 * (p * (1 - p) / n + q * (1 - q) / paper_values.TABLE1_GRID) ** 0.5
                 row.update({"paper count": round(paper * paper_values.TABLE1_GRID / 100),
-                            "difference (points)": ours - paper, "combined SD (points)": sd,
-                            "gap (SDs)": (ours - paper) / sd if sd > 0 else None})
+                            "difference (points)": ours - paper, "combined SD (points)": combined_sd(ours, n, paper),
+                            "gap (SDs)": _gap(ours, n, paper)})
             rows.append(row)
     return pd.DataFrame(rows)
+
+
+def best_candidate(fine: pd.DataFrame) -> str | None:
+    """The 19 x 19 candidate whose shares sit closest to the paper's over every finished plane at step 0.05
+    (least sum of squared gaps in combined standard deviations); None before a plane has finished."""
+    table = fine_plane(fine)
+    if table.empty:
+        return None
+    candidates = table[table["plane"].str.startswith("19 x 19") & table["gap (SDs)"].notna()]
+    if candidates.empty:
+        return None
+    return str((candidates["gap (SDs)"].astype(float) ** 2).groupby(candidates["plane"], sort=False).sum().idxmin())
 
 
 def fine_plane_block(exports: Exports) -> str:
@@ -219,11 +267,12 @@ def _share(t1: pd.DataFrame, sim_time: int, encoding: str) -> float | None:
     return None if row.empty else float(row["ours %"].iloc[0])
 
 
-def _distance(ours: float, paper: float) -> str:
-    """How far our share is from the paper's, against the sampling noise of one seed per grid point:
-    a binomial share of n = 121 points has a standard deviation of about 4.5 points near 50%."""
-    d = ours - paper
-    return f"{'yes' if abs(d) <= 2 * SHARE_SD_POINTS else 'no'}: {d:+.1f} points"
+def _distance(t1: pd.DataFrame, sim_time: int, encoding: str) -> str:
+    """How far our share is from the paper's, against the sampling noise of both (one seed per grid point on
+    each side: a share of 121 points near 50% has a standard deviation of 4.5 points, the paper's of 361 2.6)."""
+    row = t1[(t1["T"] == sim_time) & (t1["encoding"] == encoding)].iloc[0]
+    gap = _gap(float(row["ours %"]), int(row["trials"]), float(row["paper %"]))
+    return f"{'yes' if abs(gap) <= AGREE_SDS else 'no'}: {row['ours %'] - row['paper %']:+.1f} points ({gap:+.1f} SDs)"
 
 
 def _verdict(ok: bool | None) -> str:
@@ -236,9 +285,15 @@ def claims_block(trials: pd.DataFrame) -> str:
     rows = []
     one = {int(t): _share(t1, int(t), "one-neuron") for t in t1.loc[t1["encoding"] == "one-neuron", "T"]}
     ts = sorted(one)
-    rising = None if len(ts) < 2 else all(one[a] < one[b] for a, b in zip(ts, ts[1:]))
+    # a trend, not every step: neighbouring T differ by less than one seed's noise in the paper too (T = 8, 9)
+    rising = None if len(ts) < 2 else bool(np.polyfit(ts, [one[t] for t in ts], 1)[0] > 0 and one[ts[-1]] > one[ts[0]])
     rows.append(("one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)",
                  ", ".join(f"T = {t}: {one[t]:.2f}%" for t in ts) or "n/a", _verdict(rising)))
+    steps = {b: one[b] - one[a] for a, b in zip(ts, ts[1:]) if b == a + 1}
+    jump = None if 10 not in steps or len(steps) < 7 else max(steps, key=steps.get) == 10
+    rows.append(("one-neuron: the large rise comes only at T = 10 (+15.79 points from T = 9; at most +4.71 before)",
+                 ", ".join(f"T = {t}: {d:+.2f}" for t, d in steps.items()) if jump is not None else "n/a",
+                 _verdict(jump)))
     both = [t for t in ts if _share(t1, t, "two-neuron") is not None]
     above = None if not both else all(_share(t1, t, "two-neuron") > one[t] for t in both)
     rows.append(("two-neuron above one-neuron at every T",
@@ -252,15 +307,28 @@ def claims_block(trials: pd.DataFrame) -> str:
     for t, ours in two.items():
         paper = paper_values.table1(t, "two-neuron")
         rows.append((f"two-neuron {paper:.2f}% at T = {t}", "n/a" if ours is None else f"{ours:.2f}%",
-                     "not measured yet" if ours is None else _distance(ours, paper)))
+                     "not measured yet" if ours is None else _distance(t1, t, "two-neuron")))
     two5, one10 = _share(t1, 5, "two-neuron"), _share(t1, 10, "one-neuron")
     rows.append(("two-neuron at T = 5 above one-neuron at T = 10",
                  "n/a" if None in (two5, one10) else f"{two5:.2f}% vs {one10:.2f}%",
                  _verdict(None if None in (two5, one10) else two5 > one10)))
     for t in ts:
         paper = paper_values.table1(t, "one-neuron")
-        rows.append((f"one-neuron {paper:.2f}% at T = {t}", f"{one[t]:.2f}%", _distance(one[t], paper)))
+        rows.append((f"one-neuron {paper:.2f}% at T = {t}", f"{one[t]:.2f}%", _distance(t1, t, "one-neuron")))
+    rows.append(_best_cell_claim(t1))
     return _md(pd.DataFrame(rows, columns=["paper's claim", "ours", "agrees"]), {})
+
+
+def _best_cell_claim(t1: pd.DataFrame) -> tuple[str, str, str]:
+    """The paper's best cell of Table 1 against ours (only once all sixteen planes have finished)."""
+    value, t, encoding = max((v, k, e) for k, row in paper_values.TABLE1.items() for e, v in row.items())
+    claim = f"the best cell of Table 1: {encoding} at T = {t} ({value:.2f}%)"
+    if len(t1) < sum(len(row) for row in paper_values.TABLE1.values()):
+        return claim, "n/a", "not measured yet"
+    best = t1.loc[t1["ours %"].astype(float).idxmax()]
+    ours = f"{best['encoding']} at T = {int(best['T'])} ({best['ours %']:.2f}%); {encoding} at T = {t}: " \
+           f"{_share(t1, t, encoding):.2f}%"
+    return claim, ours, _verdict(int(best["T"]) == t and best["encoding"] == encoding)
 
 
 NO_TD3 = "No exported TD3 results yet."
@@ -382,9 +450,9 @@ def learning_rule(grid: pd.DataFrame, rule: pd.DataFrame) -> tuple[pd.DataFrame,
 
 
 def learning_rule_block(exports: Exports) -> str:
-    if exports.rule.empty or exports.grid.empty:
+    if exports.rule.empty or exports.old.empty:
         return "No exported learning-rule slice yet."
-    table, paired = learning_rule(exports.grid, exports.rule)
+    table, paired = learning_rule(exports.old, exports.rule)
     text = _md(table, {"points": "{:d}", "solved": "{:d}", "solved %": "{:.2f}", "mean metric": "{:.1f}",
                        "episodes to solve (median, solved points)": "{:.0f}"})
     return (f"{text}\n\nPaired over the {paired['pairs']} points: solved by both {paired['both']}, only with the "
@@ -394,15 +462,15 @@ def learning_rule_block(exports: Exports) -> str:
             f"{paired['both_faster_median']:.0f} episodes.")
 
 
-def old_vs_new(grid: pd.DataFrame, fine: pd.DataFrame) -> dict[str, Any]:
-    """The 11 x 11 exports (trained on the torch path) against the same points of the step-0.05 run (the
-    native default path), paired by point: what both solve, what only one solves (McNemar's exact p), and
+def old_vs_new(old: pd.DataFrame, new: pd.DataFrame) -> dict[str, Any]:
+    """The 11 x 11 exports trained on the torch path against the same points trained on today's native default
+    path (the plane at step 0.05 and the rest of the grid), paired by point: what both solve, what only one solves (McNemar's exact p), and
     the mean of the paired metric differences with its 95% interval."""
     def keyed(t: pd.DataFrame) -> pd.DataFrame:
         t = t[t["status"].isin(["completed", "failed"])]
         return t.assign(a=_lattice(t, "alpha"), t=_lattice(t, "threshold"))
 
-    both = keyed(grid).merge(keyed(fine), on=["a", "t", "sim_time", "encoding"], suffixes=("_old", "_new"))
+    both = keyed(old).merge(keyed(new), on=["a", "t", "sim_time", "encoding"], suffixes=("_old", "_new"))
     old, new = both["solved_old"].fillna(False).astype(bool), both["solved_new"].fillna(False).astype(bool)
     only_old, only_new = int((old & ~new).sum()), int((~old & new).sum())
     diff = (both["metric_new"] - both["metric_old"]).dropna()
@@ -415,11 +483,11 @@ def old_vs_new(grid: pd.DataFrame, fine: pd.DataFrame) -> dict[str, Any]:
 
 
 def old_vs_new_block(exports: Exports) -> str:
-    if exports.grid.empty or exports.fine.empty:
+    if exports.old.empty or exports.grid.empty:
         return "No pair of exports to compare yet."
-    r = old_vs_new(exports.grid, exports.fine)
+    r = old_vs_new(exports.old, exports.grid)
     if not r["pairs"]:
-        return "No point of the step-0.05 run that the 11 x 11 exports hold has finished yet."
+        return "No point of the torch path's exports has finished on today's path yet."
     planes = "; ".join(f"T = {t} {e}: {n}" for (t, e), n in r["planes"].items())
     return (f"{r['pairs']} points finished in both ({planes}). Solved on the torch path {r['solved_old']}, on the "
             f"native path {r['solved_new']}; only on the torch path {r['only_old']}, only on the native path "
@@ -434,7 +502,8 @@ def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
 
 
 BLOCKS: dict[str, Callable[[Exports], str]] = {
-    "grid-progress": _on_grid(progress_block), "table1": _on_grid(table1_block), "claims": _on_grid(claims_block),
+    "grid-progress": _on_grid(progress_block), "table1": lambda exports: table1_block(exports.grid, exports.fine),
+    "claims": _on_grid(claims_block),
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
     "fine-plane": fine_plane_block, "old-vs-new": old_vs_new_block,

@@ -37,10 +37,50 @@ def test_table1_counts_the_plane_against_the_paper():
     assert one["ours %"] == pytest.approx(25.0)
     assert one["paper %"] == paper_values.TABLE1[3]["one-neuron"]
     assert one["difference (points)"] == pytest.approx(25.0 - 12.46)
+    # both shares carry one seed's noise: ours over its 4 points, the paper's over its 361
+    sd = 100 * (0.25 * 0.75 / 4 + 0.1246 * 0.8754 / 361) ** 0.5
+    assert one["gap (SDs)"] == pytest.approx((25.0 - 12.46) / sd)
     assert one["mean metric (Fig. 4)"] == pytest.approx((196 + 40 + 20) / 3)
     assert t1.loc["two-neuron", "ours %"] == pytest.approx(100.0)
     block = reproduction.table1_block(trials)
-    assert "| 3 | one-neuron | 4 | 1 | 25.00 | 12.46 | +12.54 | 85.3 |" in block
+    assert f"| 3 | one-neuron | 4 | 1 | 25.00 | 12.46 | +12.54 | {(25.0 - 12.46) / sd:+.1f} | 85.3 |" in block
+    assert "19 x 19" not in block  # no plane at step 0.05 given
+
+
+def _fine_plane(t: int, encoding: str, solves) -> list[dict]:  # noqa: ANN001
+    """A whole 21 x 21 plane (step 0.05) in which the points (a, t) with solves(a, t) cross 195 (k / 20 each)."""
+    return [{**_trial(t, encoding, solves(a, k), 199.0 if solves(a, k) else 20.0), "alpha": a / 20, "beta": a / 20,
+             "threshold": k / 20} for a in range(21) for k in range(21)]
+
+
+def test_table1_beside_the_19_by_19_candidate_that_fits_the_paper_best():
+    """Two finished planes at step 0.05 built so that the candidate alpha 0.1-1 x threshold 0.1-1 holds exactly
+    the paper's counts (73 and 174 of 361, T = 5) and every other candidate fewer (their solving points lie in
+    the rows alpha = 1 and columns threshold = 1 that the others drop): that candidate is the best fit, and
+    Table 1 shows its shares beside the 11 x 11 plane's."""
+    def solves(count):  # noqa: ANN001, ANN202
+        inside = sorted(((a, k) for a in range(2, 21) for k in range(2, 21)), key=lambda p: (-p[0], -p[1]))
+        chosen = set(inside[:count])
+        return lambda a, k: (a, k) in chosen
+
+    fine = pd.DataFrame(_fine_plane(5, "one-neuron", solves(73)) + _fine_plane(5, "two-neuron", solves(174)))
+    fine["solved"] = fine["solved"].astype("boolean")
+    best = reproduction.best_candidate(fine)
+    assert best == "19 x 19: alpha 0.1-1, threshold 0.1-1"
+    t1 = reproduction.table1(reproduction.coarse(fine), fine).set_index("encoding")
+    assert list(t1["trials"]) == [121, 121]
+    assert t1.loc["one-neuron", "19 x 19 %"] == pytest.approx(100 * 73 / 361)
+    assert t1.loc["two-neuron", "19 x 19 %"] == pytest.approx(100 * 174 / 361)
+    assert abs(t1.loc["two-neuron", "19 x 19 gap (SDs)"]) < 0.01  # 174 / 361 = 48.199%: the paper's 48.19%
+    assert t1.loc["two-neuron", "gap (SDs)"] < -1  # the 11 x 11 plane misses most of the solving corner
+    assert "alpha 0.1-1, threshold 0.1-1" in reproduction.table1_block(reproduction.coarse(fine), fine)
+
+
+def test_coarse_keeps_the_points_at_step_0_1():
+    fine = pd.DataFrame(_fine_plane(3, "one-neuron", lambda a, k: False))
+    plane = reproduction.coarse(fine)
+    assert len(plane) == 121
+    assert sorted(set((plane["alpha"] * 10).round())) == list(range(11))
 
 
 def test_table1_leaves_out_a_plane_still_training_and_progress_counts_it():
@@ -78,8 +118,9 @@ def test_claims_say_yes_no_or_not_measured_from_the_data():
     assert lines["one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)"].endswith(
         "| T = 3: 25.00%, T = 5: 50.00% | yes |")
     assert lines["two-neuron above one-neuron at every T"].endswith("| no |")
-    assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | no: +44.3 points |")
-    assert lines["one-neuron 20.22% at T = 5"].endswith("| 50.00% | no: +29.8 points |")
+    # four points per plane: our shares' noise is large, and the verdict says so in combined SDs
+    assert lines["two-neuron 30.74% at T = 3"].endswith("| 75.00% | no: +44.3 points (+2.0 SDs) |")
+    assert lines["one-neuron 20.22% at T = 5"].endswith("| 50.00% | yes: +29.8 points (+1.2 SDs) |")
     assert lines["two-neuron at T = 5 above one-neuron at T = 10"].endswith("| n/a | not measured yet |")
     assert lines["two-neuron: higher at T = 10 than at T = 3 (30.74% to 48.47%)"].endswith("| n/a | not measured yet |")
     ten = pd.DataFrame([_trial(10, enc, i < 2, 196.0 if i < 2 else 50.0) for enc in ("one-neuron", "two-neuron") for i in range(4)])
@@ -88,8 +129,33 @@ def test_claims_say_yes_no_or_not_measured_from_the_data():
              for line in reproduction.claims_block(pd.concat([trials, ten], ignore_index=True)).splitlines()[2:]}
     assert lines["two-neuron: higher at T = 10 than at T = 3 (30.74% to 48.47%)"].endswith(
         "| T = 3: 75.00%, T = 10: 50.00% | no |")
-    assert lines["two-neuron 48.47% at T = 10"].endswith("| 50.00% | yes: +1.5 points |")
+    assert lines["two-neuron 48.47% at T = 10"].endswith("| 50.00% | yes: +1.5 points (+0.1 SDs) |")
     assert lines["two-neuron at T = 5 above one-neuron at T = 10"].endswith("| 25.00% vs 50.00% | no |")
+
+
+def test_claims_of_all_sixteen_planes_the_best_cell_and_the_rise_at_t10():
+    """Sixteen planes of 20 points: one-neuron rising by one point a T, then by six at T = 10; two-neuron best
+    at T = 9. Then the best cell moved to T = 8 and the largest one-neuron step to T = 6."""
+    def claims(one: list[int], two: list[int]) -> dict[str, str]:
+        rows = [_trial(t, enc, i < n, 196.0 if i < n else 50.0)
+                for enc, counts in (("one-neuron", one), ("two-neuron", two))
+                for t, n in zip(range(3, 11), counts) for i in range(20)]
+        trials = pd.DataFrame(rows)
+        trials["solved"] = trials["solved"].astype("boolean")
+        block = reproduction.claims_block(trials)
+        return {line.split(" | ")[0].lstrip("| "): line for line in block.splitlines()[2:]}
+
+    lines = claims([2, 3, 4, 5, 6, 7, 8, 14], [5, 6, 7, 8, 9, 10, 16, 12])
+    best = lines["the best cell of Table 1: two-neuron at T = 9 (52.07%)"]
+    assert best.endswith("| two-neuron at T = 9 (80.00%); two-neuron at T = 9: 80.00% | yes |")
+    rise = lines["one-neuron: the large rise comes only at T = 10 (+15.79 points from T = 9; at most +4.71 before)"]
+    assert rise.endswith("T = 9: +5.00, T = 10: +30.00 | yes |")
+    assert lines["one-neuron: the share crossing 195 rises with T (12.46% at T = 3 to 43.49% at T = 10)"].endswith("| yes |")
+    lines = claims([2, 3, 4, 12, 6, 7, 8, 14], [5, 6, 7, 8, 9, 17, 16, 12])
+    assert lines["the best cell of Table 1: two-neuron at T = 9 (52.07%)"].endswith(
+        "| two-neuron at T = 8 (85.00%); two-neuron at T = 9: 80.00% | no |")
+    assert lines["one-neuron: the large rise comes only at T = 10 (+15.79 points from T = 9; at most +4.71 before)"
+                 ].endswith("| no |")  # T = 6: +40 points, T = 10: +30
 
 
 def _td3(variant: str, seed: int, metric: float, curve: list[float], l1: float = 0.05, l2: float = 0.1) -> dict:
@@ -157,7 +223,7 @@ def test_learning_rule_pairs_the_same_points_of_both_rules():
     assert table["episodes to solve (median, solved points)"].tolist() == [500.0, 550.0]
     assert paired == {"pairs": 3, "both": 1, "only_published": 1, "only_bootstrap": 1, "mcnemar_p": 1.0,
                       "both_faster_median": 100.0, "both_faster_count": 1}  # point 0.1: 400 -> 300 episodes
-    exports = reproduction.Exports(published, pd.DataFrame(), boot)
+    exports = reproduction.Exports(pd.DataFrame(), pd.DataFrame(), boot, old=published)
     assert "only with the published rule 1, only when bootstrapping 1" in reproduction.learning_rule_block(exports)
 
 
@@ -206,4 +272,4 @@ def test_old_exports_pair_with_the_same_points_of_the_fine_plane():
     assert r["diff_half"] == pytest.approx(1.96 * diffs.std(ddof=1) / 3 ** 0.5)
     assert r["mcnemar_p"] == pytest.approx(1.0)
     assert "3 points finished in both (T = 5 two-neuron: 3)" in reproduction.old_vs_new_block(
-        reproduction.Exports(grid=old, td3=pd.DataFrame(), fine=fine))
+        reproduction.Exports(grid=fine, td3=pd.DataFrame(), old=old))
