@@ -20,7 +20,9 @@ as it is. Each point trains in its own process, one torch thread, `--workers` at
         --theirs docs/reproduction/published-dsrl-T5-two-neuron.csv.gz
 
 `train` is resumable: run it again with the same arguments and it trains only the points that have no
-result yet (Ctrl-C loses at most the points in training). `--points "0.5,0.2;0.3,0.45"` names
+result yet (Ctrl-C loses at most the points in training). With `--export`, the export is rewritten after
+every point, and the points it holds are not trained again even in a new database: the run continues on
+another machine from the committed export alone. `--points "0.5,0.2;0.3,0.45"` names
 (alpha, threshold) pairs instead of a random sample of the 0.05-step plane.
 """
 from __future__ import annotations
@@ -175,8 +177,12 @@ def train(args: argparse.Namespace) -> int:
             engine, name=name, kind="grid", algorithm="dqn", preset="published-code", spec_path=str(code / NOTEBOOK),
             spec_toml="", spec_json=spec_json, spec_hash=spec_hash,
             trials=[trial_row(i, a, t, args) for i, (a, t) in enumerate(points)])
+        checkpoints = Path(args.db).parent / "checkpoints" / name  # none are written: the points keep no model
+        restored = restore_from_export(engine, sweep_id, name, args.export, checkpoints)
         trials = load_trials(engine, name)
         todo = trials[trials["status"] != "completed"]
+        if restored:
+            print(f"{restored} points restored from {args.export}", flush=True)
         print(f"{name}: {len(points)} points, {len(todo)} to train, published code {revision[:12]}, "
               f"{args.workers} at a time", flush=True)
         ctx = multiprocessing.get_context("spawn")  # a fresh process per point: the published code seeds globals
@@ -196,10 +202,12 @@ def train(args: argparse.Namespace) -> int:
                     out["returns"], metric, solved, to_solve, [],
                     {"published_best_average": out["best_average"], "published_best_after": out["best_after"],
                      "published_seed": out["seed"], "code_revision": revision})
-                store.record_results(engine, sweep_id, [record], Path(args.db).parent / "checkpoints" / name)
+                store.record_results(engine, sweep_id, [record], checkpoints)
                 shown = "-" if metric is None else f"{metric:.2f}"  # None: fewer episodes than the window
                 print(f"[{done}/{len(jobs)}] trial {trial_id}: metric {shown} "
                       f"({'solved' if solved else 'not solved'}), {out['wall_time_s']:.0f} s", flush=True)
+                if args.export:  # after every point: what the repository keeps is never behind the database
+                    export_sweep(engine, name, args.export)
         if args.export:
             export_sweep(engine, name, args.export)
             print(f"exported {name} to {args.export}")
@@ -211,6 +219,33 @@ def train(args: argparse.Namespace) -> int:
     finally:
         engine.dispose()
     return 0
+
+
+def restore_from_export(engine: Any, sweep_id: int, name: str, export: str | None,
+                        checkpoint_dir: Path) -> int:
+    """Record the points an earlier run's export holds (same sweep, same published code) that the database
+    lacks; how many. A missing export is a first run."""
+    import pandas as pd
+
+    from snnsweep.results import load_trials, store
+    from snnsweep.results.export import read_export
+
+    if not export or not Path(export).exists():
+        return 0
+    record, done = read_export(export)
+    if record.get("name") != name or record.get("spec_hash") != store.sweep_by_name(engine, name).spec_hash:
+        raise SystemExit(f"error: {export} holds another run (sweep {record.get('name')!r} or other arguments); "
+                         "give another --export")
+    trials = load_trials(engine, name)
+    open_trials = trials[trials["status"] != "completed"]
+    ids = dict(zip(open_trials["key"], open_trials["trial_id"]))
+    records = [store.TrialRecord(int(ids[r.key]), "completed", None, None, float(r.wall_time_s), int(r.env_steps),
+                                 list(r.returns), r.metric, bool(r.solved),
+                                 None if pd.isna(r.episodes_to_solve) else int(r.episodes_to_solve), [], dict(r.extra))
+               for r in done.itertuples() if r.status == "completed" and r.key in ids]
+    if records:
+        store.record_results(engine, sweep_id, records, checkpoint_dir)
+    return len(records)
 
 
 # -- the comparison ------------------------------------------------------------------------------
