@@ -44,7 +44,8 @@ OLD_SWEEPS = ("cartpole-grid-reproduce", "cartpole-grid-reproduce-long")
 RULE_SWEEP = "cartpole-grid-reproduce-bootstrap"
 # a gap of at most this many combined standard deviations (both shares' binomial noise) is read as agreement
 AGREE_SDS = 2.0
-TD3_SWEEPS = ("td3-pendulum-reproduce",)
+# Section 4: each environment's `snnsweep td3 ENV --preset reproduce` (Fig. 5, Tables 3 and 4)
+TD3_SWEEPS = ("td3-pendulum-reproduce", "td3-hopper-reproduce", "td3-halfcheetah-reproduce", "td3-ant-reproduce")
 # the ANN "has plateaued" from the first evaluation after which its seed-mean never falls below
 # its final level (mean of the last three evaluations) by more than this share of its total gain
 PLATEAU_SHARE = 0.1
@@ -359,12 +360,13 @@ def plateau_step(steps: np.ndarray, curve: np.ndarray) -> float | None:
 
 
 def td3_runs(td3: pd.DataFrame) -> pd.DataFrame:
-    """Per variant: seeds, steps, the 100-episode final evaluation over seeds, and where the curve plateaus."""
+    """Per environment and variant: seeds, steps, the 100-episode final evaluation over seeds, and where the
+    curve plateaus."""
     rows = []
-    for variant, g in td3.groupby("variant", sort=False):
+    for (env_id, variant), g in td3.groupby(["env_id", "variant"], sort=False):
         done = g[g["status"] == "completed"]
         steps, curve = _mean_curve(done)
-        rows.append({"variant": variant, "seeds": len(g), "completed": len(done),
+        rows.append({"environment": env_id, "variant": variant, "seeds": len(g), "completed": len(done),
                      "steps per seed": done["budget"].max() if len(done) else None,
                      "final evaluation (mean)": done["metric"].mean(), "(sd over seeds)": done["metric"].std(ddof=1),
                      "best seed": done["metric"].max(), "worst seed": done["metric"].min(),
@@ -419,7 +421,7 @@ def table4_block(exports: Exports) -> str:
 
 def td3_emulator_block(exports: Exports) -> str:
     """The emulator's score of every spiking actor, per variant."""
-    return (emulator_table(exports.td3, {"variant": "variant"}, "{:.0f}")
+    return (emulator_table(exports.td3, {"env_id": "environment", "variant": "variant"}, "{:.0f}")
             or "No emulator scores in the TD3 exports yet.")
 
 
