@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy.stats import binomtest
+from scipy.stats import binomtest, chi2
 
 from snnsweep.dashboards import paper_values, stats
 from snnsweep.results import crossing_counts, emulator_summary
@@ -216,6 +216,36 @@ def best_candidate(fine: pd.DataFrame) -> str | None:
     if candidates.empty:
         return None
     return str((candidates["gap (SDs)"].astype(float) ** 2).groupby(candidates["plane"], sort=False).sum().idxmin())
+
+
+def candidate_fit(fine: pd.DataFrame) -> pd.DataFrame:
+    """Per 19 x 19 candidate for the paper's plane: its gap at every finished plane at step 0.05, the sum of their
+    squares and that sum's chi-square p with one degree of freedom per plane. Each gap is a difference of two
+    binomial shares over its combined standard deviation, so if the candidate were the paper's plane and our
+    training gave the paper's distribution, the sum would follow a chi-square law; a small p rejects the two
+    together, not either alone. Best fit first."""
+    table = fine_plane(fine)
+    table = table[table["plane"].str.startswith("19 x 19") & table["gap (SDs)"].notna()] if not table.empty else table
+    if table.empty:
+        return pd.DataFrame()
+    table = table.assign(where=[f"T = {t} {e}" for t, e in zip(table["T"], table["encoding"])],
+                         gap=table["gap (SDs)"].astype(float))
+    gaps = table.pivot(index="plane", columns="where", values="gap")[list(dict.fromkeys(table["where"]))]
+    squares = (gaps**2).sum(axis=1)
+    within = (gaps.abs() <= AGREE_SDS).sum(axis=1)
+    wide = gaps.assign(**{"planes within 2 SDs": [f"{int(k)} of {gaps.shape[1]}" for k in within],
+                          "sum of squared gaps": squares, "p (chi-square)": chi2.sf(squares, df=gaps.shape[1])})
+    wide = wide.sort_values("sum of squared gaps", kind="stable")
+    return wide.reset_index().rename(columns={"plane": "candidate"}).assign(
+        candidate=lambda f: f["candidate"].str.removeprefix("19 x 19: "))
+
+
+def candidate_fit_block(exports: Exports) -> str:
+    fit = candidate_fit(exports.fine) if not exports.fine.empty else pd.DataFrame()
+    if fit.empty:
+        return "No plane at step 0.05 has finished yet."
+    gaps = [c for c in fit.columns if c.startswith("T = ")]
+    return _md(fit, {**{c: "{:+.1f}" for c in gaps}, "sum of squared gaps": "{:.1f}", "p (chi-square)": "{:.2g}"})
 
 
 def fine_plane_block(exports: Exports) -> str:
@@ -508,7 +538,7 @@ BLOCKS: dict[str, Callable[[Exports], str]] = {
     "claims": _on_grid(claims_block),
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
-    "fine-plane": fine_plane_block, "old-vs-new": old_vs_new_block,
+    "fine-plane": fine_plane_block, "candidate-fit": candidate_fit_block, "old-vs-new": old_vs_new_block,
 }
 
 

@@ -1,6 +1,8 @@
 """docs/REPRODUCTION.md's numbers are the exports' numbers: regenerating its tables changes nothing."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -53,11 +55,10 @@ def _fine_plane(t: int, encoding: str, solves) -> list[dict]:  # noqa: ANN001
              "threshold": k / 20} for a in range(21) for k in range(21)]
 
 
-def test_table1_beside_the_19_by_19_candidate_that_fits_the_paper_best():
-    """Two finished planes at step 0.05 built so that the candidate alpha 0.1-1 x threshold 0.1-1 holds exactly
-    the paper's counts (73 and 174 of 361, T = 5) and every other candidate fewer (their solving points lie in
-    the rows alpha = 1 and columns threshold = 1 that the others drop): that candidate is the best fit, and
-    Table 1 shows its shares beside the 11 x 11 plane's."""
+def _paper_count_planes() -> pd.DataFrame:
+    """Two finished T = 5 planes at step 0.05 whose candidate alpha 0.1-1 x threshold 0.1-1 holds exactly the
+    paper's counts (73 and 174 of 361): the solving points fill that candidate from its corner alpha = 1,
+    threshold = 1, the row and column the other candidates drop, so every other candidate holds fewer."""
     def solves(count):  # noqa: ANN001, ANN202
         inside = sorted(((a, k) for a in range(2, 21) for k in range(2, 21)), key=lambda p: (-p[0], -p[1]))
         chosen = set(inside[:count])
@@ -65,6 +66,15 @@ def test_table1_beside_the_19_by_19_candidate_that_fits_the_paper_best():
 
     fine = pd.DataFrame(_fine_plane(5, "one-neuron", solves(73)) + _fine_plane(5, "two-neuron", solves(174)))
     fine["solved"] = fine["solved"].astype("boolean")
+    return fine
+
+
+def test_table1_beside_the_19_by_19_candidate_that_fits_the_paper_best():
+    """Two finished planes at step 0.05 built so that the candidate alpha 0.1-1 x threshold 0.1-1 holds exactly
+    the paper's counts (73 and 174 of 361, T = 5) and every other candidate fewer (their solving points lie in
+    the rows alpha = 1 and columns threshold = 1 that the others drop): that candidate is the best fit, and
+    Table 1 shows its shares beside the 11 x 11 plane's."""
+    fine = _paper_count_planes()
     best = reproduction.best_candidate(fine)
     assert best == "19 x 19: alpha 0.1-1, threshold 0.1-1"
     t1 = reproduction.table1(reproduction.coarse(fine), fine).set_index("encoding")
@@ -74,6 +84,30 @@ def test_table1_beside_the_19_by_19_candidate_that_fits_the_paper_best():
     assert abs(t1.loc["two-neuron", "19 x 19 gap (SDs)"]) < 0.01  # 174 / 361 = 48.199%: the paper's 48.19%
     assert t1.loc["two-neuron", "gap (SDs)"] < -1  # the 11 x 11 plane misses most of the solving corner
     assert "alpha 0.1-1, threshold 0.1-1" in reproduction.table1_block(reproduction.coarse(fine), fine)
+
+
+def test_candidate_fit_tests_each_candidate_jointly_over_the_finished_planes():
+    """The planes of the test above: the candidate that holds the paper's counts has gaps of zero at both planes
+    (chi-square p = 1); a candidate that drops the solving row alpha = 1 falls short at both, its p is the
+    chi-square tail of its squared gaps with two degrees of freedom, and it is ranked below."""
+    fine = _paper_count_planes()
+    fit = reproduction.candidate_fit(fine).set_index("candidate")
+    assert len(fit) == 9
+    assert fit.index[0] == "alpha 0.1-1, threshold 0.1-1"
+    exact = fit.loc["alpha 0.1-1, threshold 0.1-1"]
+    assert abs(exact["T = 5 two-neuron"]) < 0.01 and exact["planes within 2 SDs"] == "2 of 2"
+    assert exact["p (chi-square)"] == pytest.approx(1.0, abs=1e-3)
+    short = fit.loc["alpha 0-0.9, threshold 0.1-1"]  # loses the 19 points of alpha = 1 on each plane
+    gaps = reproduction.fine_plane(fine).set_index(["plane", "encoding"])["gap (SDs)"]
+    for encoding in ("one-neuron", "two-neuron"):
+        gap = gaps["19 x 19: alpha 0-0.9, threshold 0.1-1", encoding]
+        assert gap < 0 and short[f"T = 5 {encoding}"] == pytest.approx(gap)
+    squares = short["T = 5 one-neuron"] ** 2 + short["T = 5 two-neuron"] ** 2
+    assert short["sum of squared gaps"] == pytest.approx(squares)
+    assert short["p (chi-square)"] == pytest.approx(math.exp(-squares / 2))  # chi-square, 2 dof: exp(-x / 2)
+    assert list(fit["sum of squared gaps"]) == sorted(fit["sum of squared gaps"])
+    block = reproduction.candidate_fit_block(reproduction.Exports(grid=pd.DataFrame(), td3=pd.DataFrame(), fine=fine))
+    assert block.splitlines()[2].startswith("| alpha 0.1-1, threshold 0.1-1 |") and "| 2 of 2 | 0.0 | 1 |" in block
 
 
 def test_coarse_keeps_the_points_at_step_0_1():
