@@ -209,13 +209,8 @@ def fine_plane(trials: pd.DataFrame) -> pd.DataFrame:
 def best_candidate(fine: pd.DataFrame) -> str | None:
     """The 19 x 19 candidate whose shares sit closest to the paper's over every finished plane at step 0.05
     (least sum of squared gaps in combined standard deviations); None before a plane has finished."""
-    table = fine_plane(fine)
-    if table.empty:
-        return None
-    candidates = table[table["plane"].str.startswith("19 x 19") & table["gap (SDs)"].notna()]
-    if candidates.empty:
-        return None
-    return str((candidates["gap (SDs)"].astype(float) ** 2).groupby(candidates["plane"], sort=False).sum().idxmin())
+    fit = candidate_fit(fine)
+    return None if fit.empty else f"19 x 19: {fit['candidate'].iloc[0]}"
 
 
 def candidate_fit(fine: pd.DataFrame) -> pd.DataFrame:
@@ -230,7 +225,9 @@ def candidate_fit(fine: pd.DataFrame) -> pd.DataFrame:
         return pd.DataFrame()
     table = table.assign(where=[f"T = {t} {e}" for t, e in zip(table["T"], table["encoding"])],
                          gap=table["gap (SDs)"].astype(float))
-    gaps = table.pivot(index="plane", columns="where", values="gap")[list(dict.fromkeys(table["where"]))]
+    # candidates in fine_subsets' order, so that a tie goes to the first of them
+    gaps = table.pivot(index="plane", columns="where", values="gap").loc[
+        list(dict.fromkeys(table["plane"])), list(dict.fromkeys(table["where"]))]
     squares = (gaps**2).sum(axis=1)
     within = (gaps.abs() <= AGREE_SDS).sum(axis=1)
     wide = gaps.assign(**{"planes within 2 SDs": [f"{int(k)} of {gaps.shape[1]}" for k in within],

@@ -76,6 +76,13 @@ def _finite(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
+def _emulator_score(trial_id: int, episodes: int | None, scores: dict[str, Any]) -> EmulatorScore:
+    """A trial's emulator row from its scores dict: the error and a finite retention in their own columns."""
+    retention = scores.get("retention")
+    return EmulatorScore(trial_id=trial_id, episodes=episodes, error=scores.get("error"),
+                         retention=_finite(retention) if isinstance(retention, (int, float)) else None, scores=scores)
+
+
 def create_or_verify_sweep(
     engine: Engine, *, name: str, kind: str, algorithm: str, preset: str, spec_path: str, spec_toml: str,
     spec_json: dict[str, Any], spec_hash: str, trials: Sequence[dict[str, Any]],
@@ -128,10 +135,7 @@ def restore_sweep(engine: Engine, sweep: dict[str, Any], trials: Sequence[dict[s
         s.add_all(objs)
         s.flush()
         for i, score in scores.items():
-            retention = score.get("retention")
-            s.add(EmulatorScore(trial_id=objs[i].id, episodes=score.get("episodes"), error=score.get("error"),
-                                retention=_finite(retention) if isinstance(retention, (int, float)) else None,
-                                scores=score))
+            s.add(_emulator_score(objs[i].id, score.get("episodes"), score))
         return row.id
 
 
@@ -278,12 +282,7 @@ def record_results(engine: Engine, sweep_id: int, records: Sequence[TrialRecord]
                 s.add(Artifact(trial_id=rec.trial_id, name=aname, path=path, sha256=sha))
             if rec.emulator is not None:
                 s.execute(EmulatorScore.__table__.delete().where(EmulatorScore.trial_id == rec.trial_id))
-                scores = _plain(rec.emulator)
-                retention = scores.get("retention")
-                s.add(EmulatorScore(
-                    trial_id=rec.trial_id, episodes=rec.emulator_episodes, error=scores.get("error"),
-                    retention=_finite(retention) if isinstance(retention, (int, float)) else None, scores=scores,
-                ))
+                s.add(_emulator_score(rec.trial_id, rec.emulator_episodes, _plain(rec.emulator)))
         _fault_pause(s)
         s.execute(update(Sweep).where(Sweep.id == sweep_id).values(heartbeat_at=utcnow()))
 
