@@ -32,7 +32,6 @@ import contextlib
 import hashlib
 import io
 import json
-import math
 import multiprocessing
 import os
 import random
@@ -181,6 +180,8 @@ def train(args: argparse.Namespace) -> int:
         restored = restore_from_export(engine, sweep_id, name, args.export, checkpoints)
         trials = load_trials(engine, name)
         todo = trials[trials["status"] != "completed"]
+        # in a random order: a run stopped part-way then holds a random subset of the sample, not its low-alpha end
+        todo = todo.sample(frac=1.0, random_state=args.sample_seed)
         if restored:
             print(f"{restored} points restored from {args.export}", flush=True)
         print(f"{name}: {len(points)} points, {len(todo)} to train, published code {revision[:12]}, "
@@ -251,47 +252,25 @@ def restore_from_export(engine: Any, sweep_id: int, name: str, export: str | Non
 # -- the comparison ------------------------------------------------------------------------------
 
 
-def _key(row: Any) -> tuple[float, float, int, str]:
-    return (round(float(row.alpha), 2), round(float(row.threshold), 2), int(row.sim_time), str(row.encoding))
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value from the discordant counts b and c (a binomial test at 1/2, as
-    snnsweep.reproduction computes it)."""
-    from scipy.stats import binomtest
-
-    return float(binomtest(b, b + c).pvalue) if b + c else 1.0
-
-
 def compare(args: argparse.Namespace) -> int:
+    from snnsweep.reproduction import paired_points
     from snnsweep.results import load_export
 
-    ours = {_key(r): r for r in load_export(args.ours).itertuples() if r.status == "completed"}
-    theirs = {_key(r): r for r in load_export(args.theirs).itertuples() if r.status == "completed"}
-    shared = sorted(set(ours) & set(theirs))
-    if not shared:
-        raise SystemExit("error: the two exports have no completed grid point in common")
-    both = sum(bool(ours[k].solved) and bool(theirs[k].solved) for k in shared)
-    only_ours = sum(bool(ours[k].solved) and not bool(theirs[k].solved) for k in shared)
-    only_theirs = sum(not bool(ours[k].solved) and bool(theirs[k].solved) for k in shared)
-    diffs = np.array([float(ours[k].metric) - float(theirs[k].metric) for k in shared])
-    half = 1.96 * diffs.std(ddof=1) / math.sqrt(len(diffs)) if len(diffs) > 1 else math.nan
-    result = {
-        "points": len(shared), "solved_ours": both + only_ours, "solved_published": both + only_theirs,
-        "solved_both": both, "solved_only_ours": only_ours, "solved_only_published": only_theirs,
-        "mcnemar_p": mcnemar_exact(only_ours, only_theirs), "metric_diff_mean": float(diffs.mean()),
-        "metric_diff_ci95": [float(diffs.mean() - half), float(diffs.mean() + half)],
-        "rows": [{"alpha": k[0], "threshold": k[1], "sim_time": k[2], "encoding": k[3],
-                  "metric_ours": float(ours[k].metric), "metric_published": float(theirs[k].metric),
-                  "solved_ours": bool(ours[k].solved), "solved_published": bool(theirs[k].solved)} for k in shared],
-    }
-    print(f"{len(shared)} shared points: solved by snnsweep {result['solved_ours']}, by the published code "
-          f"{result['solved_published']} (both {both}, only snnsweep {only_ours}, only published {only_theirs}; "
-          f"exact McNemar p = {result['mcnemar_p']:.3g})")
-    print(f"metric, snnsweep minus published: {result['metric_diff_mean']:+.1f} "
-          f"[{result['metric_diff_ci95'][0]:+.1f}, {result['metric_diff_ci95'][1]:+.1f}] (mean, 95% CI over points)")
+    theirs, ours = load_export(args.theirs), load_export(args.ours)
+    r = paired_points(theirs, ours)  # a: the published code, b: snnsweep
+    if not r["pairs"]:
+        raise SystemExit("error: the two exports have no finished grid point in common")
+    both = r["solved_a"] - r["only_a"]
+    print(f"{r['pairs']} shared points: solved by snnsweep {r['solved_b']}, by the published code {r['solved_a']} "
+          f"(both {both}, only snnsweep {r['only_b']}, only published {r['only_a']}; "
+          f"exact McNemar p = {r['mcnemar_p']:.3g})")
+    print(f"metric, snnsweep minus published: {r['diff_mean']:+.1f} "
+          f"[{r['diff_mean'] - r['diff_half']:+.1f}, {r['diff_mean'] + r['diff_half']:+.1f}] (mean, 95% CI over points)")
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1))
+        rows = r.pop("rows").rename(columns={"metric_a": "metric_published", "metric_b": "metric_ours",
+                                             "solved_a": "solved_published", "solved_b": "solved_ours"})
+        r["planes"] = {f"T{t} {e}": n for (t, e), n in r["planes"].items()}
+        Path(args.json).write_text(json.dumps({**r, "rows": rows.to_dict("records")}, indent=1, default=str))
     return 0
 
 

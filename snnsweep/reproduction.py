@@ -46,6 +46,9 @@ RULE_SWEEP = "cartpole-grid-reproduce-bootstrap"
 AGREE_SDS = 2.0
 # Section 4: each environment's `snnsweep td3 ENV --preset reproduce` (Fig. 5, Tables 3 and 4)
 TD3_SWEEPS = ("td3-pendulum-reproduce", "td3-hopper-reproduce", "td3-halfcheetah-reproduce", "td3-ant-reproduce")
+# the published code (github.com/mahmoudakl/dsrl) on sampled points of the plane at step 0.05, trained by
+# benchmarks/published_grid_points.py: its T = 5 two-neuron sample, and the same points one-neuron as a control
+PUBLISHED_SWEEPS = ("published-dsrl-T5-two-neuron", "published-dsrl-T5-one-neuron")
 # the ANN "has plateaued" from the first evaluation after which its seed-mean never falls below
 # its final level (mean of the last three evaluations) by more than this share of its total gain
 PLATEAU_SHARE = 0.1
@@ -60,6 +63,7 @@ class Exports:
     rule: pd.DataFrame = field(default_factory=pd.DataFrame)  # the learning-rule slice
     fine: pd.DataFrame = field(default_factory=pd.DataFrame)  # the plane at step 0.05
     old: pd.DataFrame = field(default_factory=pd.DataFrame)  # the 11 x 11 plane on the torch path
+    published: pd.DataFrame = field(default_factory=pd.DataFrame)  # the published code on sampled points
 
 
 def _load(sweeps: tuple[str, ...], folder: Path) -> pd.DataFrame:
@@ -79,7 +83,7 @@ def load_exports(folder: Path = EXPORTS) -> Exports:
     parts = [t for t in (coarse(fine) if not fine.empty else fine, _load((REST_SWEEP,), folder)) if not t.empty]
     grid = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
     return Exports(grid=grid, td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder), fine=fine,
-                   old=_load(OLD_SWEEPS, folder))
+                   old=_load(OLD_SWEEPS, folder), published=_load(PUBLISHED_SWEEPS, folder))
 
 
 def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
@@ -491,39 +495,76 @@ def learning_rule_block(exports: Exports) -> str:
             f"{paired['both_faster_median']:.0f} episodes.")
 
 
-def old_vs_new(old: pd.DataFrame, new: pd.DataFrame) -> dict[str, Any]:
-    """The 11 x 11 exports trained on the torch path against the same points trained on today's native default
-    path (the plane at step 0.05 and the rest of the grid), paired by point: what both solve, what only one solves (McNemar's exact p), and
-    the mean of the paired metric differences with its 95% interval."""
+def paired_points(a: pd.DataFrame, b: pd.DataFrame) -> dict[str, Any]:
+    """Two runs of the same grid points paired by point (alpha, threshold, T, encoding; a point finished on one
+    side only is left out): what each solves, what only one solves with McNemar's exact p, and the mean of the
+    paired metric differences (b minus a) with its 95% interval."""
     def keyed(t: pd.DataFrame) -> pd.DataFrame:
         t = t[t["status"].isin(["completed", "failed"])]
         return t.assign(a=_lattice(t, "alpha"), t=_lattice(t, "threshold"))
 
-    both = keyed(old).merge(keyed(new), on=["a", "t", "sim_time", "encoding"], suffixes=("_old", "_new"))
-    old, new = both["solved_old"].fillna(False).astype(bool), both["solved_new"].fillna(False).astype(bool)
-    only_old, only_new = int((old & ~new).sum()), int((~old & new).sum())
-    diff = (both["metric_new"] - both["metric_old"]).dropna()
+    both = keyed(a).merge(keyed(b), on=["a", "t", "sim_time", "encoding"], suffixes=("_a", "_b"))
+    in_a, in_b = both["solved_a"].fillna(False).astype(bool), both["solved_b"].fillna(False).astype(bool)
+    only_a, only_b = int((in_a & ~in_b).sum()), int((~in_a & in_b).sum())
+    diff = (both["metric_b"] - both["metric_a"]).dropna()
     half = 1.96 * diff.std(ddof=1) / len(diff) ** 0.5 if len(diff) > 1 else float("nan")
     return {"pairs": len(both), "planes": both.groupby(["sim_time", "encoding"]).size().to_dict(),
-            "solved_old": int(old.sum()), "solved_new": int(new.sum()), "only_old": only_old, "only_new": only_new,
-            "mcnemar_p": float(binomtest(only_old, only_old + only_new).pvalue) if only_old + only_new else 1.0,
+            "solved_a": int(in_a.sum()), "solved_b": int(in_b.sum()), "only_a": only_a, "only_b": only_b,
+            "mcnemar_p": float(binomtest(only_a, only_a + only_b).pvalue) if only_a + only_b else 1.0,
             "diff_mean": float(diff.mean()) if len(diff) else float("nan"), "diff_half": float(half),
-            "diff_sd": float(diff.std(ddof=1)) if len(diff) > 1 else float("nan")}
+            "diff_sd": float(diff.std(ddof=1)) if len(diff) > 1 else float("nan"),
+            "rows": both[["alpha_a", "threshold_a", "sim_time", "encoding", "metric_a", "metric_b", "solved_a",
+                          "solved_b"]].rename(columns={"alpha_a": "alpha", "threshold_a": "threshold"})}
 
 
 def old_vs_new_block(exports: Exports) -> str:
     if exports.old.empty or exports.grid.empty:
         return "No pair of exports to compare yet."
-    r = old_vs_new(exports.old, exports.grid)
+    r = paired_points(exports.old, exports.grid)
     if not r["pairs"]:
         return "No point of the torch path's exports has finished on today's path yet."
     planes = "; ".join(f"T = {t} {e}: {n}" for (t, e), n in r["planes"].items())
-    return (f"{r['pairs']} points finished in both ({planes}). Solved on the torch path {r['solved_old']}, on the "
-            f"native path {r['solved_new']}; only on the torch path {r['only_old']}, only on the native path "
-            f"{r['only_new']} (McNemar's exact test, two-sided p = {_p(r['mcnemar_p'])}). Metric, native minus torch: "
+    return (f"{r['pairs']} points finished in both ({planes}). Solved on the torch path {r['solved_a']}, on the "
+            f"native path {r['solved_b']}; only on the torch path {r['only_a']}, only on the native path "
+            f"{r['only_b']} (McNemar's exact test, two-sided p = {_p(r['mcnemar_p'])}). Metric, native minus torch: "
             f"{r['diff_mean']:+.1f} [{r['diff_mean'] - r['diff_half']:+.1f}, {r['diff_mean'] + r['diff_half']:+.1f}] "
             f"(mean and 95% interval over the points; the paired differences' standard deviation is "
             f"{r['diff_sd']:.1f}, one seed per point on each side).")
+
+
+def published_code(exports: Exports) -> pd.DataFrame:
+    """Per (T, encoding) plane the published code ran on: its share solved over the points it finished beside
+    ours on the same points (the plane at step 0.05 where it has the plane, else the 11 x 11 grid) and the
+    paper's, the paired counts with McNemar's exact p, and the paired metric difference, ours minus published."""
+    fine_planes = set(zip(exports.fine["sim_time"], exports.fine["encoding"])) if not exports.fine.empty else set()
+    grid = exports.grid
+    rest = grid[[p not in fine_planes for p in zip(grid["sim_time"], grid["encoding"])]] if not grid.empty else grid
+    ours = pd.concat([t for t in (exports.fine, rest) if not t.empty], ignore_index=True)
+    rows = []
+    for (sim_time, encoding), theirs in exports.published.groupby(["sim_time", "encoding"]):
+        r = paired_points(theirs, ours) if not ours.empty else {"pairs": 0}
+        if not r["pairs"]:
+            continue
+        n, paper = r["pairs"], paper_values.table1(sim_time, encoding)
+        published = 100.0 * r["solved_a"] / n
+        rows.append({"T": int(sim_time), "encoding": encoding, "points finished": n,
+                     "of planned": int(len(theirs)), "published solved": r["solved_a"], "published %": published,
+                     "ours solved": r["solved_b"], "ours %": 100.0 * r["solved_b"] / n, "paper %": paper,
+                     "published vs paper (SDs)": _gap(published, n, paper), "only published": r["only_a"],
+                     "only ours": r["only_b"], "McNemar p": r["mcnemar_p"],
+                     "metric, ours minus published": f"{r['diff_mean']:+.1f} [{r['diff_mean'] - r['diff_half']:+.1f}, "
+                                                     f"{r['diff_mean'] + r['diff_half']:+.1f}]"})
+    return pd.DataFrame(rows)
+
+
+def published_code_block(exports: Exports) -> str:
+    table = published_code(exports) if not exports.published.empty else pd.DataFrame()
+    if table.empty:
+        return "No point of the published code's run has finished yet."
+    return _md(table, {"points finished": "{:d}", "of planned": "{:d}", "published solved": "{:d}", "published %": "{:.1f}",
+                       "ours solved": "{:d}", "ours %": "{:.1f}", "paper %": "{:.2f}",
+                       "published vs paper (SDs)": "{:+.1f}", "only published": "{:d}", "only ours": "{:d}",
+                       "McNemar p": "{:.2g}"})
 
 
 def _on_grid(block: Callable[[pd.DataFrame], str]) -> Callable[[Exports], str]:
@@ -536,6 +577,7 @@ BLOCKS: dict[str, Callable[[Exports], str]] = {
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
     "fine-plane": fine_plane_block, "candidate-fit": candidate_fit_block, "old-vs-new": old_vs_new_block,
+    "published-code": published_code_block,
 }
 
 

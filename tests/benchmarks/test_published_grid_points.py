@@ -58,3 +58,25 @@ def test_a_new_database_takes_the_points_of_the_export(script, tmp_path):
     other_id = _sweep(script, other, points, spec_hash="b" * 64)  # other arguments: another run
     with pytest.raises(SystemExit, match="holds another run"):
         script.restore_from_export(connect(other), other_id, NAME, str(export), tmp_path / "ck")
+
+
+def test_compare_pairs_the_two_exports_by_point(script, tmp_path, capsys):
+    points = [(0.1, 0.2), (0.5, 0.5), (0.9, 0.05)]
+    runs = {"theirs": {0: [200.0] * 3, 1: [10.0] * 3, 2: [196.0] * 3}, "ours": {0: [199.0] * 3, 1: [198.0] * 3}}
+    exports = {}
+    for side, trained in runs.items():
+        db = str(tmp_path / f"{side}.db")
+        sweep_id = _sweep(script, db, points)
+        ids = list(load_trials(db, NAME).sort_values("key")["trial_id"])  # the same point on both sides
+        store.record_results(connect(db), sweep_id, [
+            store.TrialRecord(int(ids[i]), "completed", None, "h", 1.0, 3, r, max(r), max(r) >= 195, None, [], {})
+            for i, r in trained.items()], tmp_path / "ck")
+        exports[side] = tmp_path / f"{side}.csv.gz"
+        export_sweep(db, NAME, exports[side])
+    out = tmp_path / "compare.json"
+    assert script.compare(argparse.Namespace(ours=str(exports["ours"]), theirs=str(exports["theirs"]), json=str(out))) == 0
+    printed = capsys.readouterr().out
+    assert "2 shared points: solved by snnsweep 2, by the published code 1 (both 1, only snnsweep 1, only published 0" in printed
+    result = json.loads(out.read_text())
+    assert result["pairs"] == 2 and result["diff_mean"] == pytest.approx(((199 - 200) + (198 - 10)) / 2)
+    assert sorted(r["metric_published"] for r in result["rows"]) == [10.0, 200.0]

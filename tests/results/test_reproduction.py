@@ -298,12 +298,42 @@ def test_old_exports_pair_with_the_same_points_of_the_fine_plane():
                          point(18, 18, True, 150.0, 0.05, status="pending"), point(1, 1, True, 199.0, 0.05)])
     for t in (old, fine):
         t["solved"] = t["solved"].astype("boolean")
-    r = reproduction.old_vs_new(old, fine)
+    r = reproduction.paired_points(old, fine)
     assert r["pairs"] == 3 and r["planes"] == {(5, "two-neuron"): 3}
-    assert (r["solved_old"], r["solved_new"], r["only_old"], r["only_new"]) == (1, 2, 0, 1)
+    assert (r["solved_a"], r["solved_b"], r["only_a"], r["only_b"]) == (1, 2, 0, 1)
     diffs = np.array([198.0 - 196.0, 197.0 - 50.0, 24.0 - 20.0])
     assert r["diff_mean"] == pytest.approx(diffs.mean())
     assert r["diff_half"] == pytest.approx(1.96 * diffs.std(ddof=1) / 3 ** 0.5)
     assert r["mcnemar_p"] == pytest.approx(1.0)
     assert "3 points finished in both (T = 5 two-neuron: 3)" in reproduction.old_vs_new_block(
         reproduction.Exports(grid=fine, td3=pd.DataFrame(), old=old))
+
+
+def test_the_published_code_pairs_with_our_points_of_the_same_plane():
+    """The published code's sampled points pair with ours by point (the step-0.05 plane where it is there, else the
+    11 x 11 grid); a point it has not finished is counted as planned, not paired."""
+    def point(t: int, a: int, k: int, solved: bool, metric: float, status: str = "completed") -> dict:
+        return {**_trial(t, "two-neuron", solved, metric, status), "alpha": a / 20, "threshold": k / 20}
+
+    fine = pd.DataFrame([point(5, 3, 4, True, 199.0), point(5, 10, 10, False, 60.0), point(5, 7, 1, True, 196.0),
+                         point(5, 2, 2, False, 30.0)])
+    grid = pd.DataFrame([point(7, 4, 4, True, 198.0), point(5, 10, 10, True, 199.0)])  # T = 5 comes from `fine`
+    theirs = pd.DataFrame([point(5, 3, 4, True, 197.0), point(5, 10, 10, True, 195.5), point(5, 7, 1, False, 100.0),
+                           point(5, 2, 2, False, 10.0), point(5, 19, 19, False, 0.0, status="pending"),
+                           point(7, 4, 4, False, 50.0)])
+    for t in (fine, grid, theirs):
+        t["solved"] = t["solved"].astype("boolean")
+    table = reproduction.published_code(reproduction.Exports(grid=grid, td3=pd.DataFrame(), fine=fine,
+                                                             published=theirs)).set_index("T")
+    five = table.loc[5]
+    assert (five["points finished"], five["of planned"]) == (4, 5)
+    assert (five["published solved"], five["ours solved"], five["only published"], five["only ours"]) == (2, 2, 1, 1)
+    assert five["published %"] == pytest.approx(50.0) and five["McNemar p"] == pytest.approx(1.0)
+    paper = paper_values.TABLE1[5]["two-neuron"]
+    assert five["published vs paper (SDs)"] == pytest.approx((50.0 - paper) / reproduction.combined_sd(50.0, 4, paper))
+    diffs = np.array([199.0 - 197.0, 60.0 - 195.5, 196.0 - 100.0, 30.0 - 10.0])
+    half = 1.96 * diffs.std(ddof=1) / 2
+    assert five["metric, ours minus published"] == f"{diffs.mean():+.1f} [{diffs.mean() - half:+.1f}, {diffs.mean() + half:+.1f}]"
+    seven = table.loc[7]  # from the 11 x 11 grid
+    assert (seven["points finished"], seven["published solved"], seven["only ours"]) == (1, 0, 1)
+    assert "No point of the published code" in reproduction.published_code_block(NONE)
