@@ -25,7 +25,7 @@ from scipy.stats import binomtest, chi2
 
 from snnsweep.dashboards import paper_values, stats
 from snnsweep.results import crossing_counts, emulator_summary
-from snnsweep.results.export import load_export
+from snnsweep.results.export import export_artifacts, load_export
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "REPRODUCTION.md"
@@ -64,6 +64,7 @@ class Exports:
     fine: pd.DataFrame = field(default_factory=pd.DataFrame)  # the plane at step 0.05
     old: pd.DataFrame = field(default_factory=pd.DataFrame)  # the 11 x 11 plane on the torch path
     published: pd.DataFrame = field(default_factory=pd.DataFrame)  # the published code on sampled points
+    td3_rasters: dict[str, bytes] = field(default_factory=dict)  # trial key -> its raster.npz (Fig. 6)
 
 
 def _load(sweeps: tuple[str, ...], folder: Path) -> pd.DataFrame:
@@ -82,8 +83,10 @@ def load_exports(folder: Path = EXPORTS) -> Exports:
     fine = _load((FINE_SWEEP,), folder)
     parts = [t for t in (coarse(fine) if not fine.empty else fine, _load((REST_SWEEP,), folder)) if not t.empty]
     grid = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+    rasters = {key: files["raster.npz"] for name in TD3_SWEEPS if (folder / f"{name}.csv.gz").exists()
+               for key, files in export_artifacts(folder / f"{name}.csv.gz").items() if "raster.npz" in files}
     return Exports(grid=grid, td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder), fine=fine,
-                   old=_load(OLD_SWEEPS, folder), published=_load(PUBLISHED_SWEEPS, folder))
+                   old=_load(OLD_SWEEPS, folder), published=_load(PUBLISHED_SWEEPS, folder), td3_rasters=rasters)
 
 
 def _md(frame: pd.DataFrame, formats: dict[str, str]) -> str:
@@ -599,7 +602,7 @@ def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[
     from snnsweep.dashboards.grid import mean_reward_vs_sim_time, reward_surfaces
     from snnsweep.dashboards.images import write_figure
     from snnsweep.dashboards.table1 import table1_vs_paper_figure
-    from snnsweep.dashboards.td3 import learning_curves, training_curves
+    from snnsweep.dashboards.td3 import best_raster_figure, learning_curves, training_curves
 
     folder.mkdir(parents=True, exist_ok=True)
     made = []
@@ -616,6 +619,9 @@ def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[
     for env in sorted(exports.td3["env_id"].dropna().unique()) if not exports.td3.empty else []:
         wanted[f"fig5-{env}.png"] = learning_curves(exports.td3, env)
         wanted[f"training-{env}.png"] = training_curves(exports.td3, env)
+        for variant in ("snn-uniform", "snn-random"):  # Fig. 6: the best seed's first final-evaluation episode
+            wanted[f"fig6-{env}-{variant}.png"] = best_raster_figure(exports.td3, env, variant,
+                                                                     lambda row: exports.td3_rasters.get(row["key"]))
     for name, fig in wanted.items():
         if fig is not None:
             made.append(write_figure(fig, folder / name, browser=browser))

@@ -296,17 +296,7 @@ def td3_sections(data: SweepData) -> list[Section]:
 
 
 def _raster_for(data: SweepData, env: str, variant: str):
-    t = data.trials
-    cand = t[(t["env_id"] == env) & (t["variant"] == variant) & (t["status"] == "completed")]
-    for _, row in cand.sort_values("metric", ascending=False).iterrows():
-        path = data.raster_path(row)
-        if path is None or not path.exists():
-            continue
-        layers, sim_time = td3.load_raster(path)
-        return td3.raster_figure(
-            layers, f"Fig. 6 · {env}, {variant} (trial {row['trial_id']}, seed {row['seed']}): spikes in one "
-                    "evaluation episode", sim_time)
-    return None
+    return td3.best_raster_figure(data.trials, env, variant, data.raster_path)
 
 
 def optuna_sections(data: SweepData) -> list[Section]:
@@ -403,19 +393,15 @@ def _reward_threshold(env_ids) -> float | None:
 
 def _raster_locator(db_url: str) -> Callable[[pd.Series], Path | None]:
     """The driver writes a trial's artifacts beside its checkpoint: <dir>/<id>.pt -> <dir>/<id>.raster.npz."""
-    from snnsweep.results.engine import sqlite_path
-
-    db_file = sqlite_path(db_url)
-    bases = [Path.cwd()] + ([db_file.parent, db_file.parent.parent] if db_file is not None else [])
+    from snnsweep.results.artifacts import stored_file
 
     def locate(row: pd.Series) -> Path | None:
         ck = row.get("checkpoint_path")
         if not ck:
             return None
         p = Path(ck)
-        name = p.name[: -len(p.suffix)] + ".raster.npz" if p.suffix else p.name + ".raster.npz"
-        candidates = [p.with_name(name)] if p.is_absolute() else [b / p.with_name(name) for b in bases]
-        return next((c for c in candidates if c.exists()), None)
+        return stored_file(p.with_name(p.name[: -len(p.suffix)] + ".raster.npz" if p.suffix else p.name + ".raster.npz"),
+                           db_url)
 
     return locate
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import base64
 import struct
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -247,11 +247,27 @@ def raster_figure(layers: Sequence[np.ndarray], title: str, steps_per_obs: int |
     return style.finish(fig, title, height=280 + 260 * len(layers))
 
 
-def load_raster(path: Path) -> tuple[list[np.ndarray], int | None]:
-    """A TD3 trial's raster.npz (snnsweep.agents.raster) as Fig. 6 draws it, and T.
+def load_raster(source: Path | bytes) -> tuple[list[np.ndarray], int | None]:
+    """A TD3 trial's raster.npz (snnsweep.agents.raster; its path or its bytes) as Fig. 6 draws it, and T.
 
     Per hidden layer bool [env steps * T, N], the all-zero step 0 of every inference put back,
     so the raster's mean equals the reported firing rate (`raster.per_simulation_step`).
     """
-    layers, sim_time = raster.decode(path)
+    layers, sim_time = raster.decode(source)
     return raster.per_simulation_step(layers, sim_time), sim_time
+
+
+def best_raster_figure(trials: pd.DataFrame, env: str, variant: str,
+                       raster_of: Callable[[pd.Series], Path | bytes | None]) -> go.Figure | None:
+    """Fig. 6 for the best completed trial of `variant` on `env` that has a raster (`raster_of(row)`: its
+    raster.npz file or bytes, None where it has none); None where no trial has one."""
+    cand = trials[(trials["env_id"] == env) & (trials["variant"] == variant) & (trials["status"] == "completed")]
+    for _, row in cand.sort_values("metric", ascending=False).iterrows():
+        source = raster_of(row)
+        if source is None or (isinstance(source, Path) and not source.exists()):
+            continue
+        layers, sim_time = load_raster(source)
+        return raster_figure(
+            layers, f"Fig. 6 · {env}, {variant} (trial {row['trial_id']}, seed {row['seed']}): spikes in one "
+                    "evaluation episode", sim_time)
+    return None

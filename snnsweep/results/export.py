@@ -5,14 +5,20 @@
 holding the sweep's own record (spec, preset, times) as JSON. `load_export` returns the same frame
 `load_trials` does (same columns, same types), so tables, figures and the dashboards' builders
 work on an export exactly as on a live database: results that outlive the machine they ran on.
+
+The files a trial produced besides its checkpoint (a TD3 actor's spike raster, which Fig. 6 draws)
+travel in one more column, `artifacts` (JSON: name -> base64 of the file, checked against the sha256
+recorded with it); `export_artifacts` reads them back by trial key. Checkpoints stay out.
 """
 from __future__ import annotations
 
+import base64
 import datetime as dt
 import gzip
 import io
 import json
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +27,14 @@ from sqlalchemy import Engine
 
 from snnsweep.errors import UserError
 from snnsweep.files import write_atomic
+from snnsweep.results.artifacts import trial_artifacts
 from snnsweep.results.engine import connect
 from snnsweep.results.queries import TRIAL_COLUMNS, load_trials, trials_frame
 from snnsweep.results.store import sweep_by_name
 
 HEADER = "# snnsweep export "
 JSON_COLUMNS = ("returns", "firing_rates", "extra", "emulator")
+ARTIFACTS_COLUMN = "artifacts"
 # where a trial ran and its checkpoint file mean nothing away from that machine
 DROPPED = ("host", "checkpoint_path")
 EXPORT_COLUMNS = [c for c in TRIAL_COLUMNS if c not in DROPPED]
@@ -61,12 +69,18 @@ def export_sweep(db: Any, sweep: str, path: str | Path) -> Path:
                   "status": sw.status, "n_trials": sw.n_trials, "version": sw.version, "spec_hash": sw.spec_hash,
                   "spec_toml": sw.spec_toml, "spec_json": sw.spec_json, "created_at": sw.created_at,
                   "started_at": sw.started_at, "finished_at": sw.finished_at}
+        files, left_out = trial_artifacts(engine, sweep)
     finally:
         if engine is not db:
             engine.dispose()
+    for line in left_out:  # the rest of the export is whole: a raster's loss must not cost the results
+        print(f"notice: {line}; exported without it", file=sys.stderr)
     frame = trials[EXPORT_COLUMNS].copy()
     for col in JSON_COLUMNS:
         frame[col] = [json.dumps(_plain(v), separators=(",", ":")) if v is not None else "" for v in frame[col]]
+    frame[ARTIFACTS_COLUMN] = [
+        json.dumps({n: base64.b64encode(b).decode("ascii") for n, b in files[int(t)].items()}) if int(t) in files else ""
+        for t in frame["trial_id"]]
     text = io.StringIO()
     text.write(HEADER + json.dumps(_plain(record), separators=(",", ":"), default=str) + "\n")
     frame.to_csv(text, index=False)
@@ -74,8 +88,8 @@ def export_sweep(db: Any, sweep: str, path: str | Path) -> Path:
     return path
 
 
-def read_export(path: str | Path) -> tuple[dict[str, Any], pd.DataFrame]:
-    """(the sweep's record, its trials as load_trials returns them) from an export file."""
+def _read(path: str | Path) -> tuple[dict[str, Any], pd.DataFrame]:
+    """(the header's record, the rows as text cells) of an export file."""
     path = Path(path)
     try:
         raw = gzip.decompress(path.read_bytes()).decode()
@@ -86,8 +100,12 @@ def read_export(path: str | Path) -> tuple[dict[str, Any], pd.DataFrame]:
     first, _, body = raw.partition("\n")
     if not first.startswith(HEADER):
         raise UserError(f"{path} is not a snnsweep export (no header line)")
-    record = json.loads(first[len(HEADER):])
-    frame = pd.read_csv(io.StringIO(body), dtype=object, keep_default_na=False)
+    return json.loads(first[len(HEADER):]), pd.read_csv(io.StringIO(body), dtype=object, keep_default_na=False)
+
+
+def read_export(path: str | Path) -> tuple[dict[str, Any], pd.DataFrame]:
+    """(the sweep's record, its trials as load_trials returns them) from an export file."""
+    record, frame = _read(path)
     missing = [c for c in EXPORT_COLUMNS if c not in frame.columns]
     if missing:
         raise UserError(f"{path} lacks the columns {', '.join(missing)}")
@@ -120,3 +138,12 @@ def _cell(column: str, text: str) -> Any:
 def load_export(path: str | Path) -> pd.DataFrame:
     """The trials of an export, as `load_trials` returns them from a database."""
     return read_export(path)[1]
+
+
+def export_artifacts(path: str | Path) -> dict[str, dict[str, bytes]]:
+    """Per trial key, the files an export carries by name (an export written before they travelled: none)."""
+    frame = _read(path)[1]
+    if ARTIFACTS_COLUMN not in frame.columns:
+        return {}
+    return {key: {n: base64.b64decode(b) for n, b in json.loads(cell).items()}
+            for key, cell in zip(frame["key"], frame[ARTIFACTS_COLUMN]) if cell}

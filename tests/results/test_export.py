@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import gzip
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -10,7 +11,7 @@ from snnsweep.errors import UserError
 from snnsweep.results import load_trials
 from snnsweep.results.export import DROPPED, export_sweep, load_export, read_export
 from support.cli import run_cli
-from support.dashboards_data import GRID, TD3, shared_database
+from support.dashboards_data import GRID, TD3, TD3_SEEDS, shared_database
 
 
 @pytest.fixture(scope="module")
@@ -63,3 +64,42 @@ def test_export_command(db, tmp_path):
     proc = run_cli("export", "no-such-sweep", "--db", db, "--out", str(tmp_path / "n.csv.gz"))
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "no-such-sweep" in proc.stderr
     assert not (tmp_path / "n.csv.gz").exists()
+
+
+def test_export_carries_each_raster_checked_against_its_recorded_hash(tmp_path, capsys):
+    """The rasters travel in the export byte for byte; one changed or missing since it was recorded is left out
+    with a notice (the results still export), and Fig. 6 drawn from the export is the database's."""
+    from snnsweep.dashboards import site, td3
+    from snnsweep.results import connect
+    from snnsweep.results.export import export_artifacts
+    from support.dashboards_data import build_td3, sql
+
+    url = f"sqlite:///{tmp_path / 'results.db'}"
+    engine = connect(url)
+    build_td3(engine, tmp_path / "checkpoints")
+    engine.dispose()
+    stored = sql(url, "SELECT t.key, a.path FROM snn_artifacts a JOIN snn_trials t ON t.id = a.trial_id "
+                      "WHERE a.name = 'raster.npz' ORDER BY t.id")
+    assert len(stored) == 2 * len(TD3_SEEDS)  # every spiking member's
+    exported = export_artifacts(export_sweep(url, TD3, tmp_path / "a.csv.gz"))
+    assert {k: f["raster.npz"] for k, f in exported.items()} == {r.key: open(r.path, "rb").read() for r in stored}
+
+    live = load_trials(url, TD3)
+    best = live[live["variant"] == "snn-uniform"].sort_values("metric").iloc[-1]
+    from_db = td3.best_raster_figure(live, best["env_id"], "snn-uniform", site._raster_locator(url))
+    frame = load_export(tmp_path / "a.csv.gz")
+    from_export = td3.best_raster_figure(frame, best["env_id"], "snn-uniform",
+                                         lambda row: exported.get(row["key"], {}).get("raster.npz"))
+    assert [t.source for t in from_export.data] == [t.source for t in from_db.data]
+    assert from_export.layout.title.text == from_db.layout.title.text
+
+    changed, missing = stored[0], stored[1]
+    with open(changed.path, "ab") as f:
+        f.write(b"\0")
+    Path(missing.path).unlink()
+    capsys.readouterr()
+    exported = export_artifacts(export_sweep(url, TD3, tmp_path / "b.csv.gz"))
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "does not match its recorded sha256" in err[0] and "is missing" in err[1], err
+    assert set(exported) == {r.key for r in stored[2:]}
+    assert len(load_export(tmp_path / "b.csv.gz")) == len(live)  # every result still exported
