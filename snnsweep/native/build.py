@@ -3,10 +3,11 @@ a file whose hash matches the one recorded when it was built, and one compiler r
 
 A library that anyone could plant runs its constructor inside the next training, and a damaged
 one (truncated, zero bytes, overwritten) kills the process with SIGBUS or SIGILL at its first
-call. So the cache folder is `<compile cache>/native` (`snnsweep.agents.compiling.CACHE_ENV`)
-where that is set, else `$XDG_CACHE_HOME/snnsweep/native` (`~/.cache/snnsweep/native`): created
-0700, refused when it or a file in it belongs to another user or is group/other-writable (then
-the per-user folder, with a notice; never the shared temp dir). Each build writes
+call. So the cache folder is the per-user `$XDG_CACHE_HOME/snnsweep/native`
+(`~/.cache/snnsweep/native`; one build per user and machine, whatever folder a sweep stores into):
+created 0700, refused when it or a file in it belongs to another user or is group/other-writable
+(then `<compile cache>/native`, `snnsweep.agents.compiling.CACHE_ENV`, where that is set and
+private, with a notice; never the shared temp dir). Each build writes
 `<name>-<key>.so` and its sha256 in `<name>-<key>.so.sha256`; a load reads the file through one
 descriptor, checks its owner, mode and hash there, and hands the same descriptor to the dynamic
 loader (`/proc/self/fd/N`), so what was checked is what runs. A mismatch is rebuilt (one notice).
@@ -114,24 +115,24 @@ _refusals_told: set[str] = set()
 
 
 def cache_folder() -> Path:
-    """The folder the library is built in and loaded from: `<compile cache>/native` where the compile
-    cache is set and that folder is private, else the per-user folder (with one notice where the
-    compile cache's was refused); raises NativeUnavailable where neither is private."""
-    refused = None
+    """The folder the library is built in and loaded from: the per-user folder, one build per user and
+    machine whatever folder a sweep stores into; where it cannot be private, `<compile cache>/native`
+    (with one notice), if the compile cache is set and that folder is private. Raises NativeUnavailable
+    where neither is."""
+    folder = user_cache_folder()
+    refused = _private_folder(folder)
+    if refused is None:
+        return folder
+    reason = None
     if os.environ.get(CACHE_ENV):
-        folder = Path(os.environ[CACHE_ENV]) / "native"
-        refused = _private_folder(folder)
-        if refused is None:
-            return folder
-    fallback = user_cache_folder()
-    reason = _private_folder(fallback)
-    if reason is not None:
-        raise NativeUnavailable(f"no private folder for the native library: {refused + '; ' if refused else ''}{reason}")
-    if refused and refused not in _refusals_told:
-        _refusals_told.add(refused)
-        notice(f"not using {Path(os.environ[CACHE_ENV]) / 'native'} for the native library ({refused}); "
-               f"using {fallback}")
-    return fallback
+        fallback = Path(os.environ[CACHE_ENV]) / "native"
+        reason = _private_folder(fallback)
+        if reason is None:
+            if refused not in _refusals_told:
+                _refusals_told.add(refused)
+                notice(f"not using {folder} for the native library ({refused}); using {fallback}")
+            return fallback
+    raise NativeUnavailable(f"no private folder for the native library: {refused}{'; ' + reason if reason else ''}")
 
 
 def _read_checked(path: Path) -> tuple[int, bytes]:
@@ -159,6 +160,9 @@ def _read_checked(path: Path) -> tuple[int, bytes]:
         raise
 
 
+_loaded: dict[tuple[str, str], ctypes.CDLL] = {}  # (file, sha256) -> the library loaded from it in this process
+
+
 def _load_verified(target: Path) -> ctypes.CDLL | None:
     """The library at `target` if it matches its recorded hash (None: missing, or no record yet);
     raises ValueError where it is damaged or unsafe."""
@@ -173,8 +177,11 @@ def _load_verified(target: Path) -> ctypes.CDLL | None:
             os.close(record_fd)
         except FileNotFoundError:
             return None  # built before hashes were recorded, or a build that stopped between its renames
-        if hashlib.sha256(data).hexdigest() != expected.decode(errors="replace").strip():
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != expected.decode(errors="replace").strip():
             raise ValueError(f"{target} does not match its recorded sha256 ({len(data)} bytes)")
+        if (str(target), digest) in _loaded:
+            return _loaded[str(target), digest]
         # the loader opens the descriptor that was checked, not the path again
         via = f"/proc/self/fd/{fd}" if os.path.isdir("/proc/self/fd") else str(target)
         try:
@@ -182,9 +189,14 @@ def _load_verified(target: Path) -> ctypes.CDLL | None:
         except OSError as exc:
             raise ValueError(f"{target} matches its hash but cannot be loaded: {exc}") from None
         lib._name = str(target)  # ctypes' name for it, in messages: the file, not the descriptor
+        _loaded[str(target), digest] = lib
+        # the descriptor stays open: the loader knows the library by the name /proc/self/fd/N, and were N
+        # closed and reused, a later load of another library through it would be handed this one
+        fd = -1
         return lib
     finally:
-        os.close(fd)
+        if fd >= 0:
+            os.close(fd)
 
 
 @contextmanager

@@ -134,12 +134,13 @@ def test_td3_compiled_learning_equals_eager_learning():
 @pytest.mark.slow
 def test_compile_flag_reaches_the_workers_and_keeps_the_sweep(tmp_path):
     """`grid --compile` reaches the workers (stored per trial; the native kernels, the default here,
-    leave nothing to compile and are built under the sweep's compile cache); the same sweep without
-    the flag is the same sweep."""
+    leave nothing to compile and are built in the per-user cache, not under the sweep's folder); the same
+    sweep without the flag is the same sweep."""
     from snnsweep.results import load_trials
 
     def grid(*flags: str) -> subprocess.CompletedProcess:
         env = {k: v for k, v in os.environ.items() if k != "TORCHINDUCTOR_CACHE_DIR"}  # the sweep picks the cache
+        env["XDG_CACHE_HOME"] = str(tmp_path / "user-cache")
         return run_cli("grid", "cartpole", "--preset", "smoke", "--executor", "inline", *flags, folder=tmp_path,
                        timeout=600, cwd=tmp_path, env=env)
 
@@ -148,7 +149,8 @@ def test_compile_flag_reaches_the_workers_and_keeps_the_sweep(tmp_path):
     trials = load_trials(f"sqlite:///{tmp_path / 'r.db'}", "cartpole-grid-smoke")
     assert len(trials) == 4 and (trials["status"] == "completed").all()
     assert all(e["compile"] is True and e["update"] == "native" and e["compiled"] is False for e in trials["extra"])
-    assert any((tmp_path / "st" / "compile-cache" / "native").glob("spiking_td-*.so"))
+    assert any((tmp_path / "user-cache" / "snnsweep" / "native").glob("spiking_td-*.so"))
+    assert not (tmp_path / "st" / "compile-cache" / "native").exists()
     again = grid("--no-compile")
     assert again.returncode == 0, again.stderr[-2000:]
     assert "(0 trained now)" in again.stdout  # a hash-free choice: the finished sweep is found, nothing retrains

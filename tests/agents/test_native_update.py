@@ -117,7 +117,7 @@ def test_no_cxx_compiler_trains_on_the_torch_path_after_one_notice(tmp_path):
         print("RESULT", [(r.status, r.extra["action_selection"], r.extra["update"], r.extra["env_step"],
                           len(r.episode_returns)) for r in results])
     """)
-    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache"), "CXX": "/nonexistent/c++"}
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache"), "CXX": "/nonexistent/c++"}
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-2000:]
     torch_path = ("completed", "torch", "torch", "torch")
@@ -131,12 +131,12 @@ def test_no_cxx_compiler_trains_on_the_torch_path_after_one_notice(tmp_path):
 def test_the_build_is_cached_per_source_and_reused(tmp_path):
     """A second process (a Ray worker, a resumed sweep) loads the built library instead of compiling."""
     script = "from snnsweep.agents import native_update as n; n.library(); print('BUILT', n.built_now())"
-    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "cache")}
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "cache")}  # a per-user folder of its own: a first build
     runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, env=env)
             for _ in range(2)]
     assert [r.returncode for r in runs] == [0, 0], runs[0].stderr[-2000:]
     assert "BUILT True" in runs[0].stdout and "BUILT False" in runs[1].stdout
-    assert len(list((tmp_path / "cache" / "native").glob("spiking_td-*.so"))) == 1
+    assert len(list((tmp_path / "cache" / "snnsweep" / "native").glob("spiking_td-*.so"))) == 1
 
 
 def test_a_spec_selects_the_torch_path_and_a_bad_value_is_one_clear_error():

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from snnsweep.agents import native_update
-from snnsweep.agents.compiling import CACHE_ENV
 from snnsweep.agents.dqn import DQNMember, DQNPopulation, DQNSettings, build_q_network
 from snnsweep.agents.native_step import NativeStep
 from snnsweep.native import boundary, build
@@ -155,7 +154,7 @@ def probe(tmp_path, monkeypatch):
     """A small library built through build.load into a private folder under tmp_path."""
     if not (shutil.which("g++") or shutil.which("c++")):
         pytest.skip("no C++ compiler")
-    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "cache"))
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     source = tmp_path / "probe.cpp"
     source.write_text(PROBE)
     return build.load([source], name="probe")

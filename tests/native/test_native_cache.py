@@ -79,8 +79,9 @@ UNAVAILABLE = "from snnsweep.agents import native_update as n; print('REASON', n
 
 
 def test_a_library_planted_in_the_shared_temp_folder_is_never_loaded(tmp_path):
-    """Where no compile cache is set (or inductor set it to its folder in the temp dir, which
-    anyone could have created first), a library under the guessable name is not loaded."""
+    """Whether or not a compile cache is set (inductor's default is its folder in the temp dir, which anyone
+    could have created first), a library under the guessable name is not loaded: the per-user folder is
+    used, and where it cannot be, a compile cache that anyone can write is refused too."""
     marker = tmp_path / "marker"
     planted = compile_so(tmp_path, PLANTED, "planted", f'-DMARKER="{marker}"')
     compiler = "/nonexistent/c++"  # nothing is built: only what is already there could be loaded
@@ -94,9 +95,14 @@ def test_a_library_planted_in_the_shared_temp_folder_is_never_loaded(tmp_path):
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert not marker.exists(), "the planted library was loaded"
         assert "REASON the C++ compiler /nonexistent/c++ cannot run" in proc.stdout, proc.stdout + proc.stderr
-    # the second run refused the inductor folder (writable by anyone) and said so, once
-    assert notices(proc) == [f"notice: not using {inductor / 'native'} for the native library ({inductor / 'native'} "
-                             f"is writable by other users (mode 777)); using {tmp_path / 'xdg' / 'snnsweep' / 'native'}"]
+        assert notices(proc) == []
+    (tmp_path / "xdg-file").write_text("")  # no per-user folder: the inductor folder (writable by anyone) is refused
+    proc = python(UNAVAILABLE, clean_env(tmp_path, CXX=compiler, XDG_CACHE_HOME=str(tmp_path / "xdg-file"),
+                                         **{CACHE_ENV: str(inductor)}))
+    assert proc.returncode == 0 and not marker.exists(), proc.stderr[-2000:]
+    assert (f"REASON no private folder for the native library: {tmp_path / 'xdg-file' / 'snnsweep' / 'native'} "
+            "cannot be created") in proc.stdout, proc.stdout
+    assert f"{inductor / 'native'} is writable by other users (mode 777)" in proc.stdout
 
 
 def probe_source(tmp: Path) -> Path:
@@ -121,8 +127,13 @@ def probe_output(proc: subprocess.CompletedProcess) -> str:
     return next((line for line in proc.stdout.splitlines() if line.startswith("PROBE")), "")
 
 
-def probe_target(cache: Path, source: Path) -> Path:
-    return cache / "native" / f"probe-{build.library_key([source], GXX)}.so"
+def user_folder(tmp: Path) -> Path:
+    """The per-user cache folder of clean_env(tmp)."""
+    return tmp / "xdg" / "snnsweep" / "native"
+
+
+def probe_target(folder: Path, source: Path) -> Path:
+    return folder / f"probe-{build.library_key([source], GXX)}.so"
 
 
 @pytest.mark.parametrize("mode,owner,refused", [
@@ -131,35 +142,35 @@ def probe_target(cache: Path, source: Path) -> Path:
     (0o700, 65534, "belongs to another user (uid 65534)"),
 ])
 def test_a_cache_folder_another_user_owns_or_can_write_is_refused(tmp_path, mode, owner, refused):
+    """A per-user folder another user owns or can write is not used: the build goes to the compile cache."""
     if owner is not None and os.geteuid() != 0:
         pytest.skip("giving a folder to another user needs root")
     marker = tmp_path / "marker"
-    cache = tmp_path / "cache"
     source = probe_source(tmp_path)
-    target = probe_target(cache, source)
+    target = probe_target(user_folder(tmp_path), source)
     plant(target.parent, compile_so(tmp_path, PLANTED + PROBE, "planted", f'-DMARKER="{marker}"'), target.name, mode)
     if owner is not None:
         os.chown(target.parent, owner, owner)
+    cache = tmp_path / "cache"
     proc = python(probe_script(source), clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(cache)}))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert not marker.exists()
-    assert probe_output(proc) == "PROBE 42 BUILT True"  # built afresh in the per-user folder
-    assert list((tmp_path / "xdg" / "snnsweep" / "native").glob("probe-*.so"))
+    assert probe_output(proc) == "PROBE 42 BUILT True"  # built afresh under the compile cache
+    assert list((cache / "native").glob("probe-*.so"))
     assert notices(proc) == [f"notice: not using {target.parent} for the native library ({target.parent} {refused}); "
-                             f"using {tmp_path / 'xdg' / 'snnsweep' / 'native'}"]
-    assert (tmp_path / "xdg" / "snnsweep" / "native").stat().st_mode & 0o777 == 0o700
+                             f"using {cache / 'native'}"]
+    assert (cache / "native").stat().st_mode & 0o777 == 0o700
 
 
 def test_a_library_file_another_user_owns_is_rebuilt_not_loaded(tmp_path):
     if os.geteuid() != 0:
         pytest.skip("giving a file to another user needs root")
     marker = tmp_path / "marker"
-    cache = tmp_path / "cache"
     source = probe_source(tmp_path)
-    target = probe_target(cache, source)
+    target = probe_target(user_folder(tmp_path), source)
     plant(target.parent, compile_so(tmp_path, PLANTED + PROBE, "planted", f'-DMARKER="{marker}"'), target.name, 0o700)
     os.chown(target, 65534, 65534)
-    proc = python(probe_script(source), clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(cache)}))
+    proc = python(probe_script(source), clean_env(tmp_path, CXX=GXX))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert not marker.exists() and probe_output(proc) == "PROBE 42 BUILT True"
     assert notices(proc) == [f"notice: the cached native library cannot be used ({target} belongs to another user "
@@ -184,11 +195,11 @@ def test_no_private_folder_anywhere_trains_on_the_torch_path_after_one_notice(tm
 
 @pytest.mark.parametrize("damage", ["truncated", "zero-byte", "garbage", "no-hash-record"])
 def test_a_damaged_cached_library_is_rebuilt_with_one_notice(tmp_path, damage):
-    env = clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(tmp_path / "cache")})
+    env = clean_env(tmp_path, CXX=GXX)
     source = probe_source(tmp_path)
     first = python(probe_script(source), env)
     assert probe_output(first) == "PROBE 42 BUILT True", first.stderr[-2000:]
-    target = probe_target(tmp_path / "cache", source)
+    target = probe_target(user_folder(tmp_path), source)
     data = target.read_bytes()
     broken = {"truncated": data[: len(data) // 2], "zero-byte": b"", "garbage": b"\x7fELF" + os.urandom(len(data) - 4),
               "no-hash-record": data}[damage]
@@ -209,10 +220,9 @@ def test_a_damaged_cached_library_is_rebuilt_with_one_notice(tmp_path, damage):
 
 def test_a_library_without_the_entry_points_trains_on_the_torch_path_after_one_notice(tmp_path):
     """A verified build of other sources under the kernel's name: the symbols are checked, not assumed."""
-    cache = tmp_path / "cache"
     stub = compile_so(tmp_path, PROBE, "stub")
-    target = plant(cache / "native", stub, kernel_name(GXX), 0o700)
-    proc = python(TRAIN, clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(cache)}))
+    target = plant(user_folder(tmp_path), stub, kernel_name(GXX), 0o700)
+    proc = python(TRAIN, clean_env(tmp_path, CXX=GXX))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "RESULT [('completed', 'torch')]" in proc.stdout
     assert notices(proc) == [f"notice: the native kernels cannot run here (the native library {target} has no "
@@ -229,7 +239,7 @@ def test_processes_that_build_at_once_compile_once(tmp_path):
     slow.write_text(f'#!/bin/sh\necho "start $(date +%s.%N)" >> {log}\nsleep 2\n{GXX} "$@" || exit 1\n'
                     f'echo "end $(date +%s.%N)" >> {log}\n')
     slow.chmod(0o755)
-    env = clean_env(tmp_path, CXX=str(slow), **{CACHE_ENV: str(tmp_path / "cache")})
+    env = clean_env(tmp_path, CXX=str(slow))
     script = textwrap.dedent(probe_script(probe_source(tmp_path)))
     procs = [subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, env=env) for _ in range(2)]
@@ -246,10 +256,10 @@ def test_processes_that_build_at_once_compile_once(tmp_path):
 @pytest.mark.slow
 def test_a_truncated_kernel_library_is_rebuilt_and_training_stays_native(tmp_path):
     """The damage that gave SIGBUS at the first update: one notice, a rebuild, native training."""
-    env = clean_env(tmp_path, CXX=GXX, **{CACHE_ENV: str(tmp_path / "cache")})
+    env = clean_env(tmp_path, CXX=GXX)
     first = python(TRAIN, env)
     assert "RESULT [('completed', 'native')]" in first.stdout, first.stderr[-2000:]
-    target = tmp_path / "cache" / "native" / kernel_name(GXX)
+    target = user_folder(tmp_path) / kernel_name(GXX)
     data = target.read_bytes()
     target.write_bytes(data[: len(data) // 2])
     proc = python(TRAIN, env)
@@ -258,3 +268,22 @@ def test_a_truncated_kernel_library_is_rebuilt_and_training_stays_native(tmp_pat
     assert notices(proc) == [f"notice: the cached native library cannot be used ({target} does not match its "
                              f"recorded sha256 ({len(data) // 2} bytes)); rebuilding it"]
     assert target.read_bytes() == data
+
+
+def test_two_libraries_loaded_one_after_the_other_are_each_their_own(tmp_path):
+    """The loader knows a library by the descriptor path it was opened through (/proc/self/fd/N): a second
+    library opened through a reused N must not be handed the first (a benchmark builds other revisions)."""
+    first, second = tmp_path / "first.cpp", tmp_path / "second.cpp"
+    first.write_text('extern "C" int which() { return 1; }\n')
+    second.write_text('extern "C" int which() { return 2; }\nextern "C" int only_second() { return 3; }\n')
+    script = f"""
+        from pathlib import Path
+        from snnsweep.native import build
+        a = build.load([Path({str(first)!r})], name="first")
+        b = build.load([Path({str(second)!r})], name="second")
+        again = build.load([Path({str(first)!r})], name="first")
+        print("WHICH", a.which(), b.which(), b.only_second(), again.which(), again is a)
+    """
+    proc = python(script, clean_env(tmp_path, CXX=GXX))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "WHICH 1 2 3 1 True" in proc.stdout, proc.stdout + proc.stderr
