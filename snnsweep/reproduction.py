@@ -550,8 +550,14 @@ def published_code(exports: Exports) -> pd.DataFrame:
             continue
         n, paper = r["pairs"], paper_values.table1(sim_time, encoding)
         published = 100.0 * r["solved_a"] / n
+        done = theirs[theirs["status"] == "completed"]
+        # the figure the paper counted: the published code's own best average, which also averages the
+        # first 99 partial windows (ours, from the same returns, starts at the first whole one)
+        own = sum(float(e.get("published_best_average", float("nan"))) >= paper_values.TABLE1_THRESHOLD
+                  for e in done["extra"])
         rows.append({"T": int(sim_time), "encoding": encoding, "points finished": n,
-                     "of planned": int(len(theirs)), "published solved": r["solved_a"], "published %": published,
+                     "of planned": int(len(theirs)), "published solved": r["solved_a"],
+                     "by its own figure": int(own), "published %": published,
                      "ours solved": r["solved_b"], "ours %": 100.0 * r["solved_b"] / n, "paper %": paper,
                      "published vs paper (SDs)": _gap(published, n, paper), "only published": r["only_a"],
                      "only ours": r["only_b"], "McNemar p": r["mcnemar_p"],
@@ -564,7 +570,8 @@ def published_code_block(exports: Exports) -> str:
     table = published_code(exports) if not exports.published.empty else pd.DataFrame()
     if table.empty:
         return "No point of the published code's run has finished yet."
-    return _md(table, {"points finished": "{:d}", "of planned": "{:d}", "published solved": "{:d}", "published %": "{:.1f}",
+    return _md(table, {"points finished": "{:d}", "of planned": "{:d}", "published solved": "{:d}",
+                       "by its own figure": "{:d}", "published %": "{:.1f}",
                        "ours solved": "{:d}", "ours %": "{:.1f}", "paper %": "{:.2f}",
                        "published vs paper (SDs)": "{:+.1f}", "only published": "{:d}", "only ours": "{:d}",
                        "McNemar p": "{:.2g}"})

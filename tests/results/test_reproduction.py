@@ -323,11 +323,14 @@ def test_the_published_code_pairs_with_our_points_of_the_same_plane():
                            point(7, 4, 4, False, 50.0)])
     for t in (fine, grid, theirs):
         t["solved"] = t["solved"].astype("boolean")
+    # its own figure: 195.2 at the first point (partial windows), 190.0 at the second (ours 195.5)
+    theirs["extra"] = [{"published_best_average": v} for v in (195.2, 190.0, 100.0, 10.0, 0.0, 50.0)]
     table = reproduction.published_code(reproduction.Exports(grid=grid, td3=pd.DataFrame(), fine=fine,
                                                              published=theirs)).set_index("T")
     five = table.loc[5]
     assert (five["points finished"], five["of planned"]) == (4, 5)
     assert (five["published solved"], five["ours solved"], five["only published"], five["only ours"]) == (2, 2, 1, 1)
+    assert five["by its own figure"] == 1
     assert five["published %"] == pytest.approx(50.0) and five["McNemar p"] == pytest.approx(1.0)
     paper = paper_values.TABLE1[5]["two-neuron"]
     assert five["published vs paper (SDs)"] == pytest.approx((50.0 - paper) / reproduction.combined_sd(50.0, 4, paper))
