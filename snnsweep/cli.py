@@ -236,16 +236,18 @@ def export_command(
 def import_command(
     export: str = typer.Argument(..., help="A file `snnsweep export` wrote (<name>.csv.gz) of a grid or td3 sweep."),
     db: str = _RUN_OPTIONS["db"],
+    storage: str = typer.Option("storage", "--storage", help="Folder for the spike rasters the export carries "
+                                                             "(checkpoints/<sweep>/<trial>.raster.npz)."),
 ) -> None:
     """Recreate an exported sweep in a database (results kept, checkpoints not): `snnsweep resume` trains the rest."""
     from snnsweep.sweep.core import resume_hint
     from snnsweep.sweep.restore import import_sweep
 
-    done = import_sweep(export, db)
+    done = import_sweep(export, db, storage)
     counts = ", ".join(f"{n} {status}" for status, n in sorted(done.statuses.items()))
     print(f"imported {done.sweep}: {done.total} trials ({counts})")
     if done.statuses["pending"]:
-        print(f"train the rest with `{resume_hint(done.sweep, db, 'storage')}`")
+        print(f"train the rest with `{resume_hint(done.sweep, db, storage)}`")
 
 
 @app.command("query")

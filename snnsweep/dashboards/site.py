@@ -391,17 +391,21 @@ def _reward_threshold(env_ids) -> float | None:
     return values.pop() if len(values) == 1 else None
 
 
-def _raster_locator(db_url: str) -> Callable[[pd.Series], Path | None]:
-    """The driver writes a trial's artifacts beside its checkpoint: <dir>/<id>.pt -> <dir>/<id>.raster.npz."""
-    from snnsweep.results.artifacts import stored_file
+def _raster_locator(db_url: str, sweep: str) -> Callable[[pd.Series], Path | None]:
+    """Each trial's spike raster, as recorded with it: beside its checkpoint (<dir>/<id>.raster.npz), or
+    where `snnsweep import` wrote the one its export carried."""
+    from snnsweep import results
+    from snnsweep.results.artifacts import recorded, stored_file
+
+    engine = results.connect_readonly(db_url)
+    try:
+        paths = {trial_id: path for trial_id, _, path, _ in recorded(engine, sweep, "raster.npz")}
+    finally:
+        engine.dispose()
 
     def locate(row: pd.Series) -> Path | None:
-        ck = row.get("checkpoint_path")
-        if not ck:
-            return None
-        p = Path(ck)
-        return stored_file(p.with_name(p.name[: -len(p.suffix)] + ".raster.npz" if p.suffix else p.name + ".raster.npz"),
-                           db_url)
+        path = paths.get(int(row["trial_id"]))
+        return stored_file(path, db_url) if path else None
 
     return locate
 
@@ -425,7 +429,7 @@ def _load_sweep_data(db_url: str, sweep: str) -> SweepData:
         engine.dispose()
     meta["name"] = sweep
     meta["n_trials"] = meta.get("trials", len(trials))
-    data = SweepData(meta=meta, trials=trials, raster_path=_raster_locator(url),
+    data = SweepData(meta=meta, trials=trials, raster_path=_raster_locator(url, sweep),
                      reward_threshold=_reward_threshold(trials["env_id"].dropna().unique()), settings=settings)
     if meta.get("kind") == "optuna":
         data.study = optuna_figs.load_study(url, sweep)

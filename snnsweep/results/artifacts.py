@@ -28,16 +28,21 @@ def stored_file(path: str | Path, db_url: str | None) -> Path | None:
     return next((b / p for b in bases if (b / p).exists()), None)
 
 
+def recorded(engine: Engine, sweep: str, name: str | None = None) -> list[tuple[int, str, str, str]]:
+    """(trial id, name, path, sha256) of every artifact recorded for `sweep`'s trials (only `name`'s if given)."""
+    query = (select(Artifact.trial_id, Artifact.name, Artifact.path, Artifact.sha256)
+             .join(Trial, Trial.id == Artifact.trial_id).join(Sweep, Sweep.id == Trial.sweep_id)
+             .where(Sweep.name == sweep).order_by(Artifact.trial_id, Artifact.name))
+    with Session(engine) as s:
+        return [tuple(r) for r in s.execute(query if name is None else query.where(Artifact.name == name)).all()]
+
+
 def trial_artifacts(engine: Engine, sweep: str) -> tuple[dict[int, dict[str, bytes]], list[str]]:
     """Per trial id of `sweep`, its artifacts' bytes by name, each matching its recorded sha256; and one
     line per artifact left out (its file missing or changed since it was recorded)."""
-    with Session(engine) as s:
-        rows = s.execute(select(Artifact.trial_id, Artifact.name, Artifact.path, Artifact.sha256)
-                         .join(Trial, Trial.id == Artifact.trial_id).join(Sweep, Sweep.id == Trial.sweep_id)
-                         .where(Sweep.name == sweep).order_by(Artifact.trial_id, Artifact.name)).all()
     found: dict[int, dict[str, bytes]] = {}
     left_out = []
-    for trial_id, name, path, sha in rows:
+    for trial_id, name, path, sha in recorded(engine, sweep):
         file = stored_file(path, engine.url.render_as_string(hide_password=False))
         data = file.read_bytes() if file is not None else None
         if data is None:

@@ -121,22 +121,45 @@ def _create_or_verify(
 
 
 def restore_sweep(engine: Engine, sweep: dict[str, Any], trials: Sequence[dict[str, Any]],
-                  scores: Mapping[int, dict[str, Any]]) -> int:
+                  scores: Mapping[int, dict[str, Any]], artifacts: Mapping[int, dict[str, bytes]] | None = None,
+                  checkpoint_dir: Path | None = None) -> int:
     """A sweep rebuilt from its export in one transaction: its record, every trial row (`scores`: the emulator
-    score of the trial at that position of `trials`). Refused if the name is taken; its id."""
-    with Session(engine) as s, s.begin():
-        lock_for_writing(s.connection())
-        if s.scalars(select(Sweep.id).where(Sweep.name == sweep["name"])).one_or_none() is not None:
-            raise UserError(f"the database already has a sweep named {echo(sweep['name'])}; import into another --db")
-        row = Sweep(**sweep, n_trials=len(trials))
-        s.add(row)
-        s.flush()
-        objs = [Trial(sweep_id=row.id, **t) for t in trials]
-        s.add_all(objs)
-        s.flush()
-        for i, score in scores.items():
-            s.add(_emulator_score(objs[i].id, score.get("episodes"), score))
-        return row.id
+    score of the trial at that position of `trials`; `artifacts`: its files by name, written into
+    `checkpoint_dir` as the driver writes them). Refused if the name is taken; its id. A failed
+    transaction removes the files it wrote."""
+    written: list[Path] = []
+    try:
+        with Session(engine) as s, s.begin():
+            lock_for_writing(s.connection())
+            if s.scalars(select(Sweep.id).where(Sweep.name == sweep["name"])).one_or_none() is not None:
+                raise UserError(f"the database already has a sweep named {echo(sweep['name'])}; import into another --db")
+            row = Sweep(**sweep, n_trials=len(trials))
+            s.add(row)
+            s.flush()
+            objs = [Trial(sweep_id=row.id, **t) for t in trials]
+            s.add_all(objs)
+            s.flush()
+            for i, score in scores.items():
+                s.add(_emulator_score(objs[i].id, score.get("episodes"), score))
+            for i, files in (artifacts or {}).items():
+                for name, data in files.items():
+                    path = _artifact_path(checkpoint_dir, objs[i].id, name)
+                    sha = _write_atomic(path, data)
+                    written.append(path)
+                    s.add(Artifact(trial_id=objs[i].id, name=name, path=str(path), sha256=sha))
+            return row.id
+    except BaseException:
+        for path in written:
+            path.unlink(missing_ok=True)
+        raise
+
+
+def _artifact_path(checkpoint_dir: Path | None, trial_id: int, name: str) -> Path:
+    """Where a trial's artifact lives: beside its checkpoint, <dir>/<id>.<name> (the name made file-safe)."""
+    if checkpoint_dir is None:
+        raise ValueError("artifacts need a checkpoint folder")
+    safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in name)
+    return checkpoint_dir / f"{trial_id}.{safe}"
 
 
 def _verified(existing: Sweep, name: str, spec_hash: str) -> int:
@@ -260,8 +283,7 @@ def record_results(engine: Engine, sweep_id: int, records: Sequence[TrialRecord]
             path = checkpoint_dir / f"{rec.trial_id}.pt"
             files[rec.trial_id] = (str(path), _write_atomic(path, rec.checkpoint))
         for aname, data in (rec.artifacts or {}).items():
-            safe = "".join(c if c.isalnum() or c in "._-" else "_" for c in aname)
-            path = checkpoint_dir / f"{rec.trial_id}.{safe}"
+            path = _artifact_path(checkpoint_dir, rec.trial_id, aname)
             artifacts.setdefault(rec.trial_id, []).append((aname, str(path), _write_atomic(path, data)))
     with Session(engine) as s, s.begin():
         for rec in records:

@@ -6,7 +6,8 @@ sweep's record from the export's header (its TOML, preset and hash, checked to v
 hash on this version), and its trial rows from the spec's own expansion (the settings a trial trains
 with are not exported), each carrying the exported outcome of the trial with the same key. Trials
 without a result (pending, or running when the export was taken) stay pending. Checkpoints are not
-in an export: imported results have none (the emulator scores are kept).
+in an export: imported results have none (the emulator scores are kept, and the files an export
+carries, the TD3 spike rasters, are written into the storage folder as the driver writes them).
 
 An Optuna search is refused: its sampler's history lives in Optuna's tables, which an export does not hold.
 """
@@ -22,7 +23,7 @@ import pandas as pd
 
 from snnsweep.errors import UserError, echo
 from snnsweep.results import connect, store
-from snnsweep.results.export import read_export
+from snnsweep.results.export import export_artifacts, read_export
 from snnsweep.spec import check_sweep_name, parse_spec
 from snnsweep.sweep.driver import trial_rows
 from snnsweep.sweep.grid import expand
@@ -55,8 +56,9 @@ def _time(text: Any) -> dt.datetime | None:
     return dt.datetime.fromisoformat(text) if isinstance(text, str) and text else None
 
 
-def import_sweep(path: str | Path, db: str | None) -> Imported:
-    """Recreate the sweep of export `path` in database `db` (created if missing); nothing is written on error."""
+def import_sweep(path: str | Path, db: str | None, storage: str | Path = "storage") -> Imported:
+    """Recreate the sweep of export `path` in database `db` (created if missing), its artifacts under
+    `storage`'s checkpoints/<sweep>/; nothing is written on error."""
     record, frame = read_export(path)
     name = check_sweep_name(str(record.get("name") or ""))
     if record.get("kind") not in ("grid", "td3"):
@@ -71,13 +73,16 @@ def import_sweep(path: str | Path, db: str | None) -> Imported:
     unknown = sorted(set(exported) - {r["key"] for r in rows})
     if unknown:
         raise UserError(f"{path}: {len(unknown)} exported trials are not in the sweep's spec (first: {unknown[0]})")
-    trials, scores = [], {}
+    files = export_artifacts(path)
+    trials, scores, artifacts = [], {}, {}
     for row in rows:
         ex = exported.get(row["key"])
         if ex is not None and ex["status"] in RESULT_STATUSES:
             row = {**row, **{c: _value(ex[c]) for c in OUTCOME_COLUMNS}}
             if isinstance(ex["emulator"], dict):
                 scores[len(trials)] = ex["emulator"]
+            if row["key"] in files:
+                artifacts[len(trials)] = files[row["key"]]
         else:
             row = {**row, "status": "pending"}
         trials.append(row)
@@ -91,7 +96,7 @@ def import_sweep(path: str | Path, db: str | None) -> Imported:
     sweep = {k: v for k, v in sweep.items() if v is not None}  # an unknown time takes the column's default
     engine = connect(db)
     try:
-        store.restore_sweep(engine, sweep, trials, scores)
+        store.restore_sweep(engine, sweep, trials, scores, artifacts, Path(storage).resolve() / "checkpoints" / name)
     finally:
         engine.dispose()
     return Imported(name, len(trials), statuses)

@@ -27,6 +27,7 @@ from snnsweep.agents.snapshot_file import (
 )
 from snnsweep.agents.td3 import TD3Member, TD3Settings, train_population
 from support.cli import cli_argv, run_cli
+from support.grid_specs import td3_spec
 from support.processes import kill, wait_for
 
 # a short real Pendulum-v1 run: the ring buffer (300) wraps before the end (500), snapshots (every 70)
@@ -189,41 +190,7 @@ def test_training_from_a_snapshot_it_cannot_use_starts_from_zero_with_one_notice
     assert outcome(results) == ran_through
 
 
-SWEEP_SPEC = """
-[sweep]
-name = "snap"
-kind = "td3"
-algorithm = "td3"
-[agent]
-env = "Pendulum-v1"
-steps = 300
-warmup_steps = 50
-hidden = [16, 12]
-batch_size = 16
-eval_every = 100
-eval_episodes = 1
-final_eval_episodes = 1
-eval_parallel = 1
-snapshot_every = 50
-[grid]
-variant = ["ann", "snn-uniform"]
-alpha = [0.5]
-beta = [0.5]
-threshold = [1.0]
-sim_time = [3]
-encoding = ["two-neuron"]
-timing = ["reference"]
-seed = [0, 1]
-[variants.ann]
-network = "ann"
-[variants.snn-uniform]
-network = "snn"
-sigma = 0.0
-[execution]
-population_size = 2
-emulator_episodes = 0
-compile = false
-"""
+SWEEP_SPEC = td3_spec("snap", snapshot_every=50)
 
 
 def trial_results(db: Path) -> dict[str, tuple]:

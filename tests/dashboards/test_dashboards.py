@@ -264,7 +264,7 @@ def decode_png(uri: str) -> np.ndarray:
 
 def test_raster_figure_shows_the_recorded_spikes(db):
     t = trials_of(db, data.TD3)
-    d = site.SweepData(meta={"name": data.TD3, "kind": "td3"}, trials=t, raster_path=site._raster_locator(db))
+    d = site.SweepData(meta={"name": data.TD3, "kind": "td3"}, trials=t, raster_path=site._raster_locator(db, data.TD3))
     row = t[t["variant"] == "snn-random"].sort_values("metric").iloc[-1]
     path = d.raster_path(row)
     assert path is not None and path.name == f"{row['trial_id']}.raster.npz"

@@ -86,7 +86,7 @@ def test_export_carries_each_raster_checked_against_its_recorded_hash(tmp_path, 
 
     live = load_trials(url, TD3)
     best = live[live["variant"] == "snn-uniform"].sort_values("metric").iloc[-1]
-    from_db = td3.best_raster_figure(live, best["env_id"], "snn-uniform", site._raster_locator(url))
+    from_db = td3.best_raster_figure(live, best["env_id"], "snn-uniform", site._raster_locator(url, TD3))
     frame = load_export(tmp_path / "a.csv.gz")
     from_export = td3.best_raster_figure(frame, best["env_id"], "snn-uniform",
                                          lambda row: exported.get(row["key"], {}).get("raster.npz"))

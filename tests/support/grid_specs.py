@@ -1,4 +1,4 @@
-"""Test helper: small grid-sweep specs (TOML text) for the tests that run, interrupt and resume sweeps."""
+"""Test helper: small sweep specs (TOML text) for the tests that run, interrupt and resume sweeps."""
 from __future__ import annotations
 
 
@@ -46,4 +46,44 @@ encoding = ["one-neuron"]
 seed = [0]
 [execution]
 population_size = 1
+"""
+
+
+def td3_spec(name: str, *, steps: int = 300, snapshot_every: int = 0) -> str:
+    """A TD3 sweep on Pendulum-v1 with tiny networks: an ANN and a spiking variant, two seeds each, in
+    populations of two (`snapshot_every = 0`: no snapshots)."""
+    return f"""
+[sweep]
+name = "{name}"
+kind = "td3"
+algorithm = "td3"
+[agent]
+env = "Pendulum-v1"
+steps = {steps}
+warmup_steps = 50
+hidden = [16, 12]
+batch_size = 16
+eval_every = 100
+eval_episodes = 1
+final_eval_episodes = 1
+eval_parallel = 1
+snapshot_every = {snapshot_every}
+[grid]
+variant = ["ann", "snn-uniform"]
+alpha = [0.5]
+beta = [0.5]
+threshold = [1.0]
+sim_time = [3]
+encoding = ["two-neuron"]
+timing = ["reference"]
+seed = [0, 1]
+[variants.ann]
+network = "ann"
+[variants.snn-uniform]
+network = "snn"
+sigma = 0.0
+[execution]
+population_size = 2
+emulator_episodes = 0
+compile = false
 """

@@ -5,14 +5,15 @@ from __future__ import annotations
 import gzip
 import io
 import json
+from pathlib import Path
 
 import pandas as pd
 import pytest
 
-from snnsweep.results import load_sweeps, load_trials
+from snnsweep.results import connect, load_sweeps, load_trials
 from snnsweep.results.export import HEADER
 from support.cli import only_line, run_cli
-from support.grid_specs import grid_spec
+from support.grid_specs import grid_spec, td3_spec
 
 NAME = "restore-test"
 # four trials in two populations of two: a population's members train together, so the two trials left
@@ -113,3 +114,41 @@ def test_importing_a_sweep_the_database_has_is_refused(original):
     proc = run_cli("import", str(folder / "full.csv.gz"), "--db", first)
     assert proc.returncode == 2 and "already has a sweep named 'restore-test'" in only_line(proc.stderr)
     assert len(load_sweeps(first)) == 1
+
+
+def test_a_td3_import_brings_its_spike_rasters_and_the_dashboards_draw_them(tmp_path):
+    """A real TD3 sweep's export carries each spiking member's raster; imported with --storage, the files are
+    written there byte for byte, recorded with their hashes, and the imported sweep's Fig. 6 is the original's."""
+    from snnsweep.dashboards import site, td3
+    from snnsweep.results.artifacts import recorded
+
+    (tmp_path / "spec.toml").write_text(td3_spec("td3-restore", steps=200))
+    first = tmp_path / "first"
+    proc = run_cli("td3", str(tmp_path / "spec.toml"), "--executor", "inline", folder=first, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    db = f"sqlite:///{first / 'r.db'}"
+    export = tmp_path / "td3.csv.gz"
+    assert run_cli("export", "td3-restore", "--db", db, "--out", str(export)).returncode == 0
+
+    new_db, storage = tmp_path / "new.db", tmp_path / "elsewhere"
+    proc = run_cli("import", str(export), "--db", str(new_db), "--storage", str(storage))
+    assert proc.returncode == 0, proc.stderr
+    def rasters(url: str) -> dict[str, tuple[str, str]]:  # trial key -> (path, sha256) of its raster
+        engine = connect(url)
+        try:
+            key = load_trials(engine, "td3-restore").set_index("trial_id")["key"]
+            return {key[t]: (path, sha) for t, _, path, sha in recorded(engine, "td3-restore", "raster.npz")}
+        finally:
+            engine.dispose()
+
+    before, after = rasters(db), rasters(str(new_db))
+    assert len(before) == 2 and set(after) == set(before)  # the two spiking members'
+    for key, (path, sha) in after.items():
+        assert Path(path).parent == storage.resolve() / "checkpoints" / "td3-restore"
+        assert sha == before[key][1] and Path(path).read_bytes() == Path(before[key][0]).read_bytes()
+
+    figures = []
+    for url in (db, str(new_db)):
+        trials = load_trials(url, "td3-restore")
+        figures.append(td3.best_raster_figure(trials, "Pendulum-v1", "snn-uniform", site._raster_locator(url, "td3-restore")))
+    assert figures[0] is not None and [t.source for t in figures[1].data] == [t.source for t in figures[0].data]
