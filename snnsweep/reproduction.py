@@ -42,6 +42,7 @@ REST_SWEEP = "cartpole-grid-reproduce-rest"
 # bootstrapping through the time limit) and the start-state slice
 OLD_SWEEPS = ("cartpole-grid-reproduce", "cartpole-grid-reproduce-long")
 RULE_SWEEP = "cartpole-grid-reproduce-bootstrap"
+FIXED_START_SWEEP = "cartpole-grid-reproduce-fixed-start"
 # a gap of at most this many combined standard deviations (both shares' binomial noise) is read as agreement
 AGREE_SDS = 2.0
 # Section 4: each environment's `snnsweep td3 ENV --preset reproduce` (Fig. 5, Tables 3 and 4)
@@ -61,6 +62,7 @@ class Exports:
     grid: pd.DataFrame  # the 11 x 11 plane on today's path, every T (the fine plane's 0.1 steps and the rest)
     td3: pd.DataFrame
     rule: pd.DataFrame = field(default_factory=pd.DataFrame)  # the learning-rule slice
+    fixed_start: pd.DataFrame = field(default_factory=pd.DataFrame)  # the start-state slice
     fine: pd.DataFrame = field(default_factory=pd.DataFrame)  # the plane at step 0.05
     old: pd.DataFrame = field(default_factory=pd.DataFrame)  # the 11 x 11 plane on the torch path
     published: pd.DataFrame = field(default_factory=pd.DataFrame)  # the published code on sampled points
@@ -86,6 +88,7 @@ def load_exports(folder: Path = EXPORTS) -> Exports:
     rasters = {key: files["raster.npz"] for name in TD3_SWEEPS if (folder / f"{name}.csv.gz").exists()
                for key, files in export_artifacts(folder / f"{name}.csv.gz").items() if "raster.npz" in files}
     return Exports(grid=grid, td3=_load(TD3_SWEEPS, folder), rule=_load((RULE_SWEEP,), folder), fine=fine,
+                   fixed_start=_load((FIXED_START_SWEEP,), folder),
                    old=_load(OLD_SWEEPS, folder), published=_load(PUBLISHED_SWEEPS, folder), td3_rasters=rasters)
 
 
@@ -535,6 +538,36 @@ def old_vs_new_block(exports: Exports) -> str:
             f"{r['diff_sd']:.1f}, one seed per point on each side).")
 
 
+def start_state(exports: Exports) -> pd.DataFrame:
+    """Per plane of the start-state slice (one fixed start per member, as the published code resets): its share
+    solved beside the same points with a new start every episode (the torch-path run it shares its code with)
+    and the paper's, the paired counts with McNemar's exact p, and the mean metric of each."""
+    rows = []
+    for (sim_time, encoding), fixed in exports.fixed_start.groupby(["sim_time", "encoding"]):
+        r = paired_points(exports.old, fixed) if not exports.old.empty else {"pairs": 0}
+        if not r["pairs"]:
+            continue
+        n = r["pairs"]
+        rows.append({"T": int(sim_time), "encoding": encoding, "points": n,
+                     "solved, new start every episode": r["solved_a"], "solved, one fixed start": r["solved_b"],
+                     "change (points)": 100.0 * (r["solved_b"] - r["solved_a"]) / n,
+                     "paper %": paper_values.table1(sim_time, encoding), "only new start": r["only_a"],
+                     "only fixed start": r["only_b"], "McNemar p": r["mcnemar_p"],
+                     "mean metric, new start": float(r["rows"]["metric_a"].mean()),
+                     "mean metric, fixed start": float(r["rows"]["metric_b"].mean())})
+    return pd.DataFrame(rows)
+
+
+def start_state_block(exports: Exports) -> str:
+    table = start_state(exports) if not exports.fixed_start.empty else pd.DataFrame()
+    if table.empty:
+        return "No exported start-state slice yet."
+    return _md(table, {"points": "{:d}", "solved, new start every episode": "{:d}", "solved, one fixed start": "{:d}",
+                       "change (points)": "{:+.1f}", "paper %": "{:.2f}", "only new start": "{:d}",
+                       "only fixed start": "{:d}", "McNemar p": "{:.2g}", "mean metric, new start": "{:.1f}",
+                       "mean metric, fixed start": "{:.1f}"})
+
+
 def published_code(exports: Exports) -> pd.DataFrame:
     """Per (T, encoding) plane the published code ran on: its share solved over the points it finished beside
     ours on the same points (the plane at step 0.05 where it has the plane, else the 11 x 11 grid) and the
@@ -587,7 +620,7 @@ BLOCKS: dict[str, Callable[[Exports], str]] = {
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
     "fine-plane": fine_plane_block, "candidate-fit": candidate_fit_block, "old-vs-new": old_vs_new_block,
-    "published-code": published_code_block,
+    "published-code": published_code_block, "start-state": start_state_block,
 }
 
 

@@ -340,3 +340,21 @@ def test_the_published_code_pairs_with_our_points_of_the_same_plane():
     seven = table.loc[7]  # from the 11 x 11 grid
     assert (seven["points finished"], seven["published solved"], seven["only ours"]) == (1, 0, 1)
     assert "No point of the published code" in reproduction.published_code_block(NONE)
+
+
+def test_the_start_state_slice_pairs_with_the_same_points_of_the_torch_path_run():
+    def point(a: int, solved: bool, metric: float) -> dict:
+        return {**_trial(5, "one-neuron", solved, metric), "alpha": a / 10, "threshold": 0.5}
+
+    new_start = pd.DataFrame([point(1, False, 20.0), point(2, True, 199.0), point(3, False, 90.0), point(4, False, 30.0)])
+    fixed = pd.DataFrame([point(1, True, 196.0), point(2, True, 198.0), point(3, True, 197.0)])  # alpha 0.4 not trained
+    for t in (new_start, fixed):
+        t["solved"] = t["solved"].astype("boolean")
+    row = reproduction.start_state(reproduction.Exports(grid=pd.DataFrame(), td3=pd.DataFrame(), old=new_start,
+                                                        fixed_start=fixed)).iloc[0]
+    assert (row["points"], row["solved, new start every episode"], row["solved, one fixed start"]) == (3, 1, 3)
+    assert (row["only new start"], row["only fixed start"]) == (0, 2) and row["change (points)"] == pytest.approx(200 / 3)
+    assert row["mean metric, new start"] == pytest.approx((20 + 199 + 90) / 3)
+    assert row["mean metric, fixed start"] == pytest.approx((196 + 198 + 197) / 3)
+    assert row["McNemar p"] == pytest.approx(0.5)  # two discordant points, both one way
+    assert row["paper %"] == paper_values.TABLE1[5]["one-neuron"]
