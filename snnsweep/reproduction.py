@@ -568,14 +568,20 @@ def start_state_block(exports: Exports) -> str:
                        "mean metric, fixed start": "{:.1f}"})
 
 
+def _ours_beside_published(exports: Exports) -> pd.DataFrame:
+    """Our trials at every point we trained: the plane at step 0.05 where it has the plane, else the 11 x 11 grid."""
+    fine_planes = set(zip(exports.fine["sim_time"], exports.fine["encoding"])) if not exports.fine.empty else set()
+    grid = exports.grid
+    rest = grid[[p not in fine_planes for p in zip(grid["sim_time"], grid["encoding"])]] if not grid.empty else grid
+    parts = [t for t in (exports.fine, rest) if not t.empty]
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
+
+
 def published_code(exports: Exports) -> pd.DataFrame:
     """Per (T, encoding) plane the published code ran on: its share solved over the points it finished beside
     ours on the same points (the plane at step 0.05 where it has the plane, else the 11 x 11 grid) and the
     paper's, the paired counts with McNemar's exact p, and the paired metric difference, ours minus published."""
-    fine_planes = set(zip(exports.fine["sim_time"], exports.fine["encoding"])) if not exports.fine.empty else set()
-    grid = exports.grid
-    rest = grid[[p not in fine_planes for p in zip(grid["sim_time"], grid["encoding"])]] if not grid.empty else grid
-    ours = pd.concat([t for t in (exports.fine, rest) if not t.empty], ignore_index=True)
+    ours = _ours_beside_published(exports)
     rows = []
     for (sim_time, encoding), theirs in exports.published.groupby(["sim_time", "encoding"]):
         r = paired_points(theirs, ours) if not ours.empty else {"pairs": 0}
@@ -639,7 +645,7 @@ def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[
     """Fig. 3 (surfaces per T), Fig. 4, Table 1 against the paper and Fig. 5, as PNG files made by snnsweep's
     own figures."""
     # plotly and the figure modules on first use: `--check` renders no figure
-    from snnsweep.dashboards.grid import mean_reward_vs_sim_time, reward_surfaces
+    from snnsweep.dashboards.grid import mean_reward_vs_sim_time, paired_metric_figure, reward_surfaces
     from snnsweep.dashboards.images import write_figure
     from snnsweep.dashboards.table1 import table1_vs_paper_figure
     from snnsweep.dashboards.td3 import best_raster_figure, learning_curves, training_curves
@@ -656,6 +662,12 @@ def figures(exports: Exports, folder: Path, browser: str | None = None) -> list[
         for t in sorted(started["sim_time"].dropna().unique()):  # a surface shows a plane in progress too
             wanted[f"fig3-surfaces-T{int(t)}.png"] = reward_surfaces(trials[trials["sim_time"] == t],
                                                                      solved_level=paper_values.TABLE1_THRESHOLD)
+    for (t, encoding), theirs in exports.published.groupby(["sim_time", "encoding"]) if not exports.published.empty else []:
+        r = paired_points(theirs, _ours_beside_published(exports))
+        wanted[f"published-vs-ours-T{int(t)}-{encoding}.png"] = paired_metric_figure(
+            r["rows"], "the published code", "snnsweep",
+            f"T = {int(t)} {encoding}: each grid point trained by the published code and by snnsweep",
+            paper_values.TABLE1_THRESHOLD) if r["pairs"] else None
     for env in sorted(exports.td3["env_id"].dropna().unique()) if not exports.td3.empty else []:
         wanted[f"fig5-{env}.png"] = learning_curves(exports.td3, env)
         wanted[f"training-{env}.png"] = training_curves(exports.td3, env)

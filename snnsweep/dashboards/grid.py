@@ -372,3 +372,36 @@ def top_table(trials: pd.DataFrame, n: int = 20, caption: str | None = None) -> 
                 row.append(Cell(str(v), numeric=isinstance(v, (int, np.integer))))
         rows.append(row)
     return Table([h for h, _ in cols], rows, caption=caption or f"Top {len(rows)} configurations by reward")
+
+
+def paired_metric_figure(rows: pd.DataFrame, a_label: str, b_label: str, title: str,
+                         solved_level: float | None = None) -> go.Figure | None:
+    """The same grid points trained two ways, one marker per point: its metric one way (x) against the other
+    (y), coloured by which side solved it. `rows`: alpha, threshold, metric_a, metric_b, solved_a, solved_b
+    (snnsweep.reproduction.paired_points)."""
+    if rows is None or rows.empty:
+        return None
+    a, b = rows["solved_a"].fillna(False).astype(bool), rows["solved_b"].fillna(False).astype(bool)
+    groups = [("solved by both", a & b), (f"solved only by {a_label}", a & ~b), (f"solved only by {b_label}", ~a & b),
+              ("solved by neither", ~a & ~b)]
+    fig = go.Figure()
+    low = float(min(rows["metric_a"].min(), rows["metric_b"].min(), 0.0))
+    high = float(max(rows["metric_a"].max(), rows["metric_b"].max(), solved_level or 0.0)) + 5
+    fig.add_trace(go.Scatter(x=[low, high], y=[low, high], mode="lines", line={"color": "#bbbbbb", "dash": "dot"},
+                             name="equal", hoverinfo="skip"))
+    for i, (name, mask) in enumerate(groups):
+        part = rows[mask]
+        if part.empty:
+            continue
+        fig.add_trace(go.Scatter(
+            x=part["metric_a"], y=part["metric_b"], mode="markers", name=f"{name} ({len(part)})",
+            marker={"size": 9, "color": style.colour(i)},
+            customdata=np.stack([part["alpha"], part["threshold"]], axis=1),
+            hovertemplate="alpha = beta %{customdata[0]}, threshold %{customdata[1]}<br>"
+                          f"{a_label} %{{x:.1f}}<br>{b_label} %{{y:.1f}}<extra></extra>"))
+    if solved_level is not None:
+        fig.add_hline(y=solved_level, line={"color": "#999999", "width": 1})
+        fig.add_vline(x=solved_level, line={"color": "#999999", "width": 1})
+    fig.update_xaxes(title_text=f"best 100-episode average, {a_label}", range=[low, high])
+    fig.update_yaxes(title_text=f"best 100-episode average, {b_label}", range=[low, high])
+    return style.finish(fig, title, height=560, width=640)

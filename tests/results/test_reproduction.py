@@ -358,3 +358,20 @@ def test_the_start_state_slice_pairs_with_the_same_points_of_the_torch_path_run(
     assert row["mean metric, fixed start"] == pytest.approx((196 + 198 + 197) / 3)
     assert row["McNemar p"] == pytest.approx(0.5)  # two discordant points, both one way
     assert row["paper %"] == paper_values.TABLE1[5]["one-neuron"]
+
+
+def test_the_paired_figure_puts_each_point_in_the_group_of_who_solved_it():
+    from snnsweep.dashboards.grid import paired_metric_figure
+
+    def point(a: int, solved: bool, metric: float) -> dict:
+        return {**_trial(5, "two-neuron", solved, metric), "alpha": a / 20, "threshold": 0.5}
+
+    theirs = pd.DataFrame([point(1, True, 197.0), point(2, False, 60.0), point(3, True, 196.0), point(4, False, 10.0)])
+    ours = pd.DataFrame([point(1, True, 199.0), point(2, True, 198.0), point(3, False, 150.0), point(4, False, 30.0)])
+    for t in (theirs, ours):
+        t["solved"] = t["solved"].astype("boolean")
+    fig = paired_metric_figure(reproduction.paired_points(theirs, ours)["rows"], "published", "ours", "t", 195.0)
+    groups = {tr.name: (list(tr.x), list(tr.y)) for tr in fig.data if tr.mode == "markers"}
+    assert groups == {"solved by both (1)": ([197.0], [199.0]), "solved only by published (1)": ([196.0], [150.0]),
+                      "solved only by ours (1)": ([60.0], [198.0]), "solved by neither (1)": ([10.0], [30.0])}
+    assert paired_metric_figure(pd.DataFrame(), "a", "b", "t") is None
