@@ -253,7 +253,7 @@ def restore_from_export(engine: Any, sweep_id: int, name: str, export: str | Non
 
 
 def compare(args: argparse.Namespace) -> int:
-    from snnsweep.reproduction import paired_points
+    from snnsweep.reproduction import interval_text, paired_points
     from snnsweep.results import load_export
 
     theirs, ours = load_export(args.theirs), load_export(args.ours)
@@ -264,8 +264,7 @@ def compare(args: argparse.Namespace) -> int:
     print(f"{r['pairs']} shared points: solved by snnsweep {r['solved_b']}, by the published code {r['solved_a']} "
           f"(both {both}, only snnsweep {r['only_b']}, only published {r['only_a']}; "
           f"exact McNemar p = {r['mcnemar_p']:.3g})")
-    print(f"metric, snnsweep minus published: {r['diff_mean']:+.1f} "
-          f"[{r['diff_mean'] - r['diff_half']:+.1f}, {r['diff_mean'] + r['diff_half']:+.1f}] (mean, 95% CI over points)")
+    print(f"metric, snnsweep minus published: {interval_text(r)} (mean, 95% CI over points)")
     if args.json:
         rows = r.pop("rows").rename(columns={"metric_a": "metric_published", "metric_b": "metric_ours",
                                              "solved_a": "solved_published", "solved_b": "solved_ours"})

@@ -523,6 +523,12 @@ def paired_points(a: pd.DataFrame, b: pd.DataFrame) -> dict[str, Any]:
                           "solved_b"]].rename(columns={"alpha_a": "alpha", "threshold_a": "threshold"})}
 
 
+def interval_text(r: dict[str, Any]) -> str:
+    """A paired_points result's mean metric difference and its 95% interval, as the document writes it."""
+    return (f"{r['diff_mean']:+.1f} [{r['diff_mean'] - r['diff_half']:+.1f}, "
+            f"{r['diff_mean'] + r['diff_half']:+.1f}]")
+
+
 def old_vs_new_block(exports: Exports) -> str:
     if exports.old.empty or exports.grid.empty:
         return "No pair of exports to compare yet."
@@ -533,8 +539,7 @@ def old_vs_new_block(exports: Exports) -> str:
     return (f"{r['pairs']} points finished in both ({planes}). Solved on the torch path {r['solved_a']}, on the "
             f"native path {r['solved_b']}; only on the torch path {r['only_a']}, only on the native path "
             f"{r['only_b']} (McNemar's exact test, two-sided p = {_p(r['mcnemar_p'])}). Metric, native minus torch: "
-            f"{r['diff_mean']:+.1f} [{r['diff_mean'] - r['diff_half']:+.1f}, {r['diff_mean'] + r['diff_half']:+.1f}] "
-            f"(mean and 95% interval over the points; the paired differences' standard deviation is "
+            f"{interval_text(r)} (mean and 95% interval over the points; the paired differences' standard deviation is "
             f"{r['diff_sd']:.1f}, one seed per point on each side).")
 
 
@@ -600,8 +605,7 @@ def published_code(exports: Exports) -> pd.DataFrame:
                      "ours solved": r["solved_b"], "ours %": 100.0 * r["solved_b"] / n, "paper %": paper,
                      "published vs paper (SDs)": _gap(published, n, paper), "only published": r["only_a"],
                      "only ours": r["only_b"], "McNemar p": r["mcnemar_p"],
-                     "metric, ours minus published": f"{r['diff_mean']:+.1f} [{r['diff_mean'] - r['diff_half']:+.1f}, "
-                                                     f"{r['diff_mean'] + r['diff_half']:+.1f}]"})
+                     "metric, ours minus published": interval_text(r)})
     return pd.DataFrame(rows)
 
 
