@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pandas as pd
+from sqlalchemy.exc import DBAPIError
 
 from snnsweep.errors import UserError, echo
 from snnsweep.results import connect, store
@@ -94,9 +95,16 @@ def import_sweep(path: str | Path, db: str | None, storage: str | Path = "storag
                  created_at=_time(record.get("created_at")), started_at=_time(record.get("started_at")),
                  finished_at=_time(record.get("finished_at")))
     sweep = {k: v for k, v in sweep.items() if v is not None}  # an unknown time takes the column's default
+    folder = Path(storage).resolve() / "checkpoints" / name
     engine = connect(db)
     try:
-        store.restore_sweep(engine, sweep, trials, scores, artifacts, Path(storage).resolve() / "checkpoints" / name)
+        store.restore_sweep(engine, sweep, trials, scores, artifacts, folder)
+    except DBAPIError as exc:  # the transaction rolled back and restore_sweep removed the files it wrote
+        reason = str(exc.orig).splitlines()[0] if exc.orig is not None else type(exc).__name__
+        raise UserError(f"{path}: importing {echo(name)} failed in the database ({reason}); nothing was imported") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot write its spike rasters under {echo(str(folder))} "
+                        f"({exc.strerror or exc}); nothing was imported") from None
     finally:
         engine.dispose()
     return Imported(name, len(trials), statuses)

@@ -152,3 +152,24 @@ def test_a_td3_import_brings_its_spike_rasters_and_the_dashboards_draw_them(tmp_
         trials = load_trials(url, "td3-restore")
         figures.append(td3.best_raster_figure(trials, "Pendulum-v1", "snn-uniform", site._raster_locator(url, "td3-restore")))
     assert figures[0] is not None and [t.source for t in figures[1].data] == [t.source for t in figures[0].data]
+
+    # an import that fails after its rasters were written leaves neither them nor a sweep behind: the
+    # database refuses the artifact rows (a real SQLite trigger), then the storage folder cannot be made
+    refusing, storage2 = tmp_path / "refusing.db", tmp_path / "storage2"
+    engine = connect(str(refusing))
+    with engine.begin() as conn:
+        conn.exec_driver_sql("CREATE TRIGGER no_artifacts BEFORE INSERT ON snn_artifacts "
+                             "BEGIN SELECT RAISE(ABORT, 'artifacts refused'); END")
+    engine.dispose()
+    proc = run_cli("import", str(export), "--db", str(refusing), "--storage", str(storage2))
+    line = only_line(proc.stderr)
+    assert proc.returncode == 2 and "failed in the database (artifacts refused)" in line and "nothing was imported" in line
+    assert load_sweeps(str(refusing)).empty
+    written = storage2 / "checkpoints" / "td3-restore"
+    assert written.is_dir() and not any(written.iterdir())  # the rasters written before the refusal are gone
+
+    (tmp_path / "a-file").write_text("not a folder")
+    proc = run_cli("import", str(export), "--db", str(tmp_path / "third.db"), "--storage", str(tmp_path / "a-file"))
+    line = only_line(proc.stderr)
+    assert proc.returncode == 2 and "cannot write its spike rasters under" in line and "nothing was imported" in line
+    assert load_sweeps(str(tmp_path / "third.db")).empty
