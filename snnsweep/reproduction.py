@@ -420,7 +420,8 @@ def td3_runs_block(exports: Exports) -> str:
 
 
 def _p(p: float) -> str:
-    return "n/a" if pd.isna(p) else (f"{p:.2g}" if p >= 1e-4 else "< 0.0001")
+    """'p = 0.041', or 'p < 0.0001' below what two digits show."""
+    return "p n/a" if pd.isna(p) else (f"p = {p:.2g}" if p >= 1e-4 else "p < 0.0001")
 
 
 def table3_block(exports: Exports) -> str:
@@ -432,12 +433,12 @@ def table3_block(exports: Exports) -> str:
         paper = paper_values.table3_t(r.env_id)
         rows.append((f"{r.env_id}: paper's test, training episode k of uniform vs k of random (seed means)",
                      f"{r.n_pairs} episodes", "n/a" if r.reason else f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
-                     r.reason or f"t = {r.t:.2f}, p = {_p(r.p)}", "n/a",
+                     r.reason or f"t = {r.t:.2f}, {_p(r.p)}", "n/a",
                      "n/a" if paper is None else f"t = {paper:.2f}, p < {paper_values.TABLE3_P_BELOW:g}"))
     for r in stats.paired_seed_test(exports.td3):
         rows.append((f"{r.env_id}: seeds paired, 100-episode final evaluation of uniform vs random",
                      f"{r.n_pairs} seeds", f"{r.mean_a:.1f} vs {r.mean_b:.1f}",
-                     f"t = {r.t:.2f}, p = {_p(r.p)}; Wilcoxon p = {_p(r.wilcoxon_p)}", f"{r.d_z:+.2f}", "not reported"))
+                     f"t = {r.t:.2f}, {_p(r.p)}; Wilcoxon {_p(r.wilcoxon_p)}", f"{r.d_z:+.2f}", "not reported"))
     return _md(pd.DataFrame(rows, columns=["test", "pairs", "mean return (uniform vs random)", "ours", "effect d_z",
                                            "paper"]), {})
 
@@ -496,7 +497,7 @@ def learning_rule_block(exports: Exports) -> str:
                        "episodes to solve (median, solved points)": "{:.0f}"})
     return (f"{text}\n\nPaired over the {paired['pairs']} points: solved by both {paired['both']}, only with the "
             f"published rule {paired['only_published']}, only when bootstrapping {paired['only_bootstrap']} "
-            f"(McNemar's exact test, two-sided p = {_p(paired['mcnemar_p'])}). Of the {paired['both']} points both "
+            f"(McNemar's exact test, two-sided {_p(paired['mcnemar_p'])}). Of the {paired['both']} points both "
             f"solved, bootstrapping solved {paired['both_faster_count']} sooner; median gain "
             f"{paired['both_faster_median']:.0f} episodes.")
 
@@ -538,7 +539,7 @@ def old_vs_new_block(exports: Exports) -> str:
     planes = "; ".join(f"T = {t} {e}: {n}" for (t, e), n in r["planes"].items())
     return (f"{r['pairs']} points finished in both ({planes}). Solved on the torch path {r['solved_a']}, on the "
             f"native path {r['solved_b']}; only on the torch path {r['only_a']}, only on the native path "
-            f"{r['only_b']} (McNemar's exact test, two-sided p = {_p(r['mcnemar_p'])}). Metric, native minus torch: "
+            f"{r['only_b']} (McNemar's exact test, two-sided {_p(r['mcnemar_p'])}). Metric, native minus torch: "
             f"{interval_text(r)} (mean and 95% interval over the points; the paired differences' standard deviation is "
             f"{r['diff_sd']:.1f}, one seed per point on each side).")
 
