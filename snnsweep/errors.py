@@ -19,6 +19,12 @@ def echo(value: Any, limit: int = ECHO_CHARS) -> str:
     return f"{text[:limit]}... ({len(text):,} characters)"
 
 
+def error_reason(exc: BaseException) -> str:
+    """The first line of what a failed database or file operation says: the driver's message under a
+    SQLAlchemy error, an OSError's strerror, else the exception's own text."""
+    return str(getattr(exc, "orig", None) or getattr(exc, "strerror", None) or exc).splitlines()[0]
+
+
 def did_you_mean(word: str, options: Any) -> str:
     """' (did you mean 'quick'?)' when one of `options` is close to `word`, else ''."""
     close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)

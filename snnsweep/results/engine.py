@@ -24,7 +24,7 @@ from sqlalchemy.exc import (
 )
 from sqlalchemy.orm import Session
 
-from snnsweep.errors import UserError, echo
+from snnsweep.errors import UserError, echo, error_reason
 from snnsweep.results.schema import OPTUNA_TABLES, SCHEMA_VERSION, SNN_TABLES, Meta, loads_stored_json
 
 DEFAULT_DB = "storage/snnsweep.db"
@@ -105,7 +105,7 @@ def _sqlite_pragmas(engine: Engine, readonly: bool) -> None:
 
 
 def _wrap_db_error(url: str, exc: Exception) -> UserError:
-    msg = str(getattr(exc, "orig", exc)).splitlines()[0]
+    msg = error_reason(exc)
     if "not a database" in msg or "malformed" in msg:
         return UserError(f"{make_url(url).render_as_string(hide_password=True)} is not a valid SQLite database ({msg})")
     return UserError(f"cannot open database {make_url(url).render_as_string(hide_password=True)}: {msg}")

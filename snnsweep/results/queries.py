@@ -21,7 +21,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
-from snnsweep.errors import UserError
+from snnsweep.errors import UserError, error_reason
 from snnsweep.results.engine import connect, connect_readonly
 from snnsweep.results.schema import EmulatorScore, Sweep, Trial
 from snnsweep.results.store import sweep_by_name
@@ -284,7 +284,7 @@ def _query_error(exc: BaseException, stopper: _Stopper | None = None, timeout: f
         return reason
     if timeout and "statement timeout" in str(exc):  # PostgreSQL's QueryCanceled
         return _timed_out(timeout)
-    msg = str(getattr(exc, "orig", exc)).splitlines()[0]
+    msg = error_reason(exc)
     if "readonly" in msg or "read-only" in msg or "not authorized" in msg or "query_only" in msg:
         return UserError(f"query refused: the results database is opened read-only ({msg})")
     return UserError(f"query failed: {msg}")

@@ -19,7 +19,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from snnsweep.agents.compiling import show_notice
-from snnsweep.errors import UserError
+from snnsweep.errors import UserError, error_reason
 from snnsweep.files import remove_snapshot
 from snnsweep.results import store
 from snnsweep.results.schema import Trial
@@ -62,8 +62,7 @@ class StorageError(UserError):
 
 def _storage_error(name: str, engine: Engine, exc: BaseException) -> StorageError:
     where = getattr(exc, "filename", None) or engine.url.database or str(engine.url)
-    msg = str(getattr(exc, "orig", None) or getattr(exc, "strerror", None) or exc).splitlines()[0]
-    return StorageError(name, str(where), msg)
+    return StorageError(name, str(where), error_reason(exc))
 
 
 class SweepInterrupted(Interrupted):

@@ -22,7 +22,7 @@ from typing import Any
 import pandas as pd
 from sqlalchemy.exc import DBAPIError
 
-from snnsweep.errors import UserError, echo
+from snnsweep.errors import UserError, echo, error_reason
 from snnsweep.results import connect, store
 from snnsweep.results.export import export_artifacts, read_export
 from snnsweep.spec import check_sweep_name, parse_spec
@@ -100,11 +100,11 @@ def import_sweep(path: str | Path, db: str | None, storage: str | Path = "storag
     try:
         store.restore_sweep(engine, sweep, trials, scores, artifacts, folder)
     except DBAPIError as exc:  # the transaction rolled back and restore_sweep removed the files it wrote
-        reason = str(exc.orig).splitlines()[0] if exc.orig is not None else type(exc).__name__
-        raise UserError(f"{path}: importing {echo(name)} failed in the database ({reason}); nothing was imported") from None
+        raise UserError(f"{path}: importing {echo(name)} failed in the database ({error_reason(exc)}); "
+                        "nothing was imported") from None
     except OSError as exc:
         raise UserError(f"{path}: cannot write its spike rasters under {echo(str(folder))} "
-                        f"({exc.strerror or exc}); nothing was imported") from None
+                        f"({error_reason(exc)}); nothing was imported") from None
     finally:
         engine.dispose()
     return Imported(name, len(trials), statuses)
