@@ -1,5 +1,6 @@
-"""TD3 with spiking or ANN actors: `algorithm` (networks and arithmetic, the reference), `population`
-(a population of members trained in lockstep, `train_population`), `run` (`snnsweep train <env>`)."""
+"""TD3 with spiking or ANN actors: `algorithm` (networks and arithmetic, the reference), `native` (the
+spiking actor's native backend), `population` (a population of members trained in lockstep,
+`train_population`), `snapshot` (its resumable snapshots), `run` (`snnsweep train <env>`)."""
 from snnsweep.agents.raster import encode as raster_npz  # noqa: F401  (the rasters TD3 results carry)
 from snnsweep.agents.settings import TD3Settings
 from snnsweep.agents.td3.algorithm import (
