@@ -223,12 +223,15 @@ def results_command(
 def export_command(
     sweep: str = typer.Argument(..., help="Name of a recorded sweep (see `snnsweep sweeps`)."),
     out: str = typer.Option(..., "--out", help="File to write: <name>.csv.gz (every trial's parameters and outcomes, no checkpoints)."),
+    leave_out: list[str] = typer.Option([], "--leave-out", metavar="ARTIFACT",
+                                        help="An artifact to leave out of the file, e.g. best.pt (a grid point's "
+                                             "best-window weights, about 23 KB each); repeatable."),
     db: str = _RUN_OPTIONS["db"],
 ) -> None:
     """Write a sweep's results to one compact file that snnsweep reads back like the database (results.load_export)."""
     from snnsweep.results.export import export_sweep
 
-    path = export_sweep(db, sweep, out)
+    path = export_sweep(db, sweep, out, leave_out=leave_out)
     print(f"exported {sweep} to {path}")
 
 

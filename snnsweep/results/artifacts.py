@@ -9,6 +9,7 @@ finds its files.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Collection
 from pathlib import Path
 
 from sqlalchemy import Engine, select
@@ -37,12 +38,14 @@ def recorded(engine: Engine, sweep: str, name: str | None = None) -> list[tuple[
         return [tuple(r) for r in s.execute(query if name is None else query.where(Artifact.name == name)).all()]
 
 
-def trial_artifacts(engine: Engine, sweep: str) -> tuple[dict[int, dict[str, bytes]], list[str]]:
-    """Per trial id of `sweep`, its artifacts' bytes by name, each matching its recorded sha256; and one
-    line per artifact left out (its file missing or changed since it was recorded)."""
+def trial_artifacts(engine: Engine, sweep: str, skip: Collection[str] = ()) -> tuple[dict[int, dict[str, bytes]], list[str]]:
+    """Per trial id of `sweep`, its artifacts' bytes by name (those named in `skip` not read), each matching
+    its recorded sha256; and one line per artifact left out (its file missing or changed since it was recorded)."""
     found: dict[int, dict[str, bytes]] = {}
     left_out = []
     for trial_id, name, path, sha in recorded(engine, sweep):
+        if name in skip:
+            continue
         file = stored_file(path, engine.url.render_as_string(hide_password=False))
         data = file.read_bytes() if file is not None else None
         if data is None:

@@ -8,7 +8,9 @@ work on an export exactly as on a live database: results that outlive the machin
 
 The files a trial produced besides its checkpoint (a TD3 actor's spike raster, which Fig. 6 draws)
 travel in one more column, `artifacts` (JSON: name -> base64 of the file, checked against the sha256
-recorded with it); `export_artifacts` reads them back by trial key. Checkpoints stay out.
+recorded with it); `export_artifacts` reads them back by trial key. Checkpoints stay out, and so do the
+artifacts named in `leave_out` (a grid point's best-window weights, `best.pt`, are about 23 KB each: a
+repository keeps the results of a 5,000-point plane without its models).
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ import io
 import json
 import math
 import sys
+from collections.abc import Collection
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +30,7 @@ from sqlalchemy import Engine
 
 from snnsweep.errors import UserError
 from snnsweep.files import write_atomic
-from snnsweep.results.artifacts import trial_artifacts
+from snnsweep.results.artifacts import recorded, trial_artifacts
 from snnsweep.results.engine import connect
 from snnsweep.results.queries import TRIAL_COLUMNS, load_trials, trials_frame
 from snnsweep.results.store import sweep_by_name
@@ -56,8 +59,9 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def export_sweep(db: Any, sweep: str, path: str | Path) -> Path:
-    """Write sweep `sweep` of database `db` to `path` (.csv.gz); returns the path written."""
+def export_sweep(db: Any, sweep: str, path: str | Path, leave_out: Collection[str] = ()) -> Path:
+    """Write sweep `sweep` of database `db` to `path` (.csv.gz), without the artifacts named in `leave_out`;
+    returns the path written."""
     path = Path(path)
     if not path.name.endswith(".csv.gz"):
         raise UserError(f"export file must end in .csv.gz, got {path.name!r}")
@@ -69,11 +73,16 @@ def export_sweep(db: Any, sweep: str, path: str | Path) -> Path:
                   "status": sw.status, "n_trials": sw.n_trials, "version": sw.version, "spec_hash": sw.spec_hash,
                   "spec_toml": sw.spec_toml, "spec_json": sw.spec_json, "created_at": sw.created_at,
                   "started_at": sw.started_at, "finished_at": sw.finished_at}
-        files, left_out = trial_artifacts(engine, sweep)
+        names = {name for _, name, _, _ in recorded(engine, sweep)}
+        unknown = sorted(set(leave_out) - names)
+        if unknown:  # a misspelt name would export every model it meant to leave out
+            raise UserError(f"sweep {sweep!r} has no artifact named {', '.join(map(repr, unknown))} "
+                            f"(it has: {', '.join(sorted(names)) or 'none'})")
+        files, missing = trial_artifacts(engine, sweep, skip=set(leave_out))
     finally:
         if engine is not db:
             engine.dispose()
-    for line in left_out:  # the rest of the export is whole: a raster's loss must not cost the results
+    for line in missing:  # the rest of the export is whole: a raster's loss must not cost the results
         print(f"notice: {line}; exported without it", file=sys.stderr)
     frame = trials[EXPORT_COLUMNS].copy()
     for col in JSON_COLUMNS:

@@ -103,3 +103,31 @@ def test_export_carries_each_raster_checked_against_its_recorded_hash(tmp_path, 
     assert len(err) == 2 and "does not match its recorded sha256" in err[0] and "is missing" in err[1], err
     assert set(exported) == {r.key for r in stored[2:]}
     assert len(load_export(tmp_path / "b.csv.gz")) == len(live)  # every result still exported
+
+
+def test_export_leaves_out_the_artifacts_named(tmp_path):
+    """--leave-out drops those files and nothing else (the results are the full export's); a name no trial
+    recorded is one error line and no file, since a misspelt name would export the very files meant to stay out."""
+    from snnsweep.results import connect
+    from snnsweep.results.export import export_artifacts
+    from support.dashboards_data import build_td3
+
+    url = f"sqlite:///{tmp_path / 'results.db'}"
+    engine = connect(url)
+    build_td3(engine, tmp_path / "checkpoints")
+    engine.dispose()
+    full = export_sweep(url, TD3, tmp_path / "full.csv.gz")
+    assert len(export_artifacts(full)) == 2 * len(TD3_SEEDS)
+    out = tmp_path / "lean.csv.gz"
+    proc = run_cli("export", TD3, "--db", url, "--out", str(out), "--leave-out", "raster.npz")
+    assert proc.returncode == 0, proc.stderr
+    assert export_artifacts(out) == {}
+    assert out.stat().st_size < full.stat().st_size
+    pd.testing.assert_frame_equal(load_export(out), load_export(full), check_exact=True)
+
+    bad = tmp_path / "bad.csv.gz"
+    proc = run_cli("export", TD3, "--db", url, "--out", str(bad), "--leave-out", "raster.npy")
+    line = proc.stderr.strip()
+    assert proc.returncode == 2 and len(line.splitlines()) == 1, proc.stderr
+    assert "no artifact named 'raster.npy'" in line and "(it has: raster.npz)" in line
+    assert not bad.exists()
