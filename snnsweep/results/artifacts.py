@@ -15,6 +15,7 @@ from pathlib import Path
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
+from snnsweep.errors import UserError
 from snnsweep.results.engine import sqlite_path
 from snnsweep.results.schema import Artifact, Sweep, Trial
 
@@ -40,10 +41,17 @@ def recorded(engine: Engine, sweep: str, name: str | None = None) -> list[tuple[
 
 def trial_artifacts(engine: Engine, sweep: str, skip: Collection[str] = ()) -> tuple[dict[int, dict[str, bytes]], list[str]]:
     """Per trial id of `sweep`, its artifacts' bytes by name (those named in `skip` not read), each matching
-    its recorded sha256; and one line per artifact left out (its file missing or changed since it was recorded)."""
+    its recorded sha256; and one line per artifact left out (its file missing or changed since it was recorded).
+    A name in `skip` that no trial recorded is a UserError: a misspelt one would read every file meant to stay out."""
+    rows = recorded(engine, sweep)
+    names = {name for _, name, _, _ in rows}
+    unknown = sorted(set(skip) - names)
+    if unknown:
+        raise UserError(f"sweep {sweep!r} has no artifact named {', '.join(map(repr, unknown))} "
+                        f"(it has: {', '.join(sorted(names)) or 'none'})")
     found: dict[int, dict[str, bytes]] = {}
     left_out = []
-    for trial_id, name, path, sha in recorded(engine, sweep):
+    for trial_id, name, path, sha in rows:
         if name in skip:
             continue
         file = stored_file(path, engine.url.render_as_string(hide_password=False))

@@ -30,7 +30,7 @@ from sqlalchemy import Engine
 
 from snnsweep.errors import UserError
 from snnsweep.files import write_atomic
-from snnsweep.results.artifacts import recorded, trial_artifacts
+from snnsweep.results.artifacts import trial_artifacts
 from snnsweep.results.engine import connect
 from snnsweep.results.queries import TRIAL_COLUMNS, load_trials, trials_frame
 from snnsweep.results.store import sweep_by_name
@@ -73,11 +73,6 @@ def export_sweep(db: Any, sweep: str, path: str | Path, leave_out: Collection[st
                   "status": sw.status, "n_trials": sw.n_trials, "version": sw.version, "spec_hash": sw.spec_hash,
                   "spec_toml": sw.spec_toml, "spec_json": sw.spec_json, "created_at": sw.created_at,
                   "started_at": sw.started_at, "finished_at": sw.finished_at}
-        names = {name for _, name, _, _ in recorded(engine, sweep)}
-        unknown = sorted(set(leave_out) - names)
-        if unknown:  # a misspelt name would export every model it meant to leave out
-            raise UserError(f"sweep {sweep!r} has no artifact named {', '.join(map(repr, unknown))} "
-                            f"(it has: {', '.join(sorted(names)) or 'none'})")
         files, missing = trial_artifacts(engine, sweep, skip=set(leave_out))
     finally:
         if engine is not db:

@@ -66,18 +66,26 @@ def test_export_command(db, tmp_path):
     assert not (tmp_path / "n.csv.gz").exists()
 
 
-def test_export_carries_each_raster_checked_against_its_recorded_hash(tmp_path, capsys):
-    """The rasters travel in the export byte for byte; one changed or missing since it was recorded is left out
-    with a notice (the results still export), and Fig. 6 drawn from the export is the database's."""
-    from snnsweep.dashboards import site, td3
+def td3_database(tmp_path: Path) -> str:
+    """A TD3 sweep with spike rasters in a database of its own under tmp_path (a test here changes and deletes them)."""
     from snnsweep.results import connect
-    from snnsweep.results.export import export_artifacts
-    from support.dashboards_data import build_td3, sql
+    from support.dashboards_data import build_td3
 
     url = f"sqlite:///{tmp_path / 'results.db'}"
     engine = connect(url)
     build_td3(engine, tmp_path / "checkpoints")
     engine.dispose()
+    return url
+
+
+def test_export_carries_each_raster_checked_against_its_recorded_hash(tmp_path, capsys):
+    """The rasters travel in the export byte for byte; one changed or missing since it was recorded is left out
+    with a notice (the results still export), and Fig. 6 drawn from the export is the database's."""
+    from snnsweep.dashboards import site, td3
+    from snnsweep.results.export import export_artifacts
+    from support.dashboards_data import sql
+
+    url = td3_database(tmp_path)
     stored = sql(url, "SELECT t.key, a.path FROM snn_artifacts a JOIN snn_trials t ON t.id = a.trial_id "
                       "WHERE a.name = 'raster.npz' ORDER BY t.id")
     assert len(stored) == 2 * len(TD3_SEEDS)  # every spiking member's
@@ -108,14 +116,9 @@ def test_export_carries_each_raster_checked_against_its_recorded_hash(tmp_path, 
 def test_export_leaves_out_the_artifacts_named(tmp_path):
     """--leave-out drops those files and nothing else (the results are the full export's); a name no trial
     recorded is one error line and no file, since a misspelt name would export the very files meant to stay out."""
-    from snnsweep.results import connect
     from snnsweep.results.export import export_artifacts
-    from support.dashboards_data import build_td3
 
-    url = f"sqlite:///{tmp_path / 'results.db'}"
-    engine = connect(url)
-    build_td3(engine, tmp_path / "checkpoints")
-    engine.dispose()
+    url = td3_database(tmp_path)
     full = export_sweep(url, TD3, tmp_path / "full.csv.gz")
     assert len(export_artifacts(full)) == 2 * len(TD3_SEEDS)
     out = tmp_path / "lean.csv.gz"
