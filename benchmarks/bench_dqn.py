@@ -52,13 +52,13 @@ from projection import (
     FULL_SIZE_RUNS,
     PAPER_MEMBERS,
     TIMES,
-    cpu_model,
     longest_first,
     paper_steps,
     tail_inflation,
 )
 
 from snnsweep.agents.dqn import DQNMember, DQNPopulation, DQNSettings
+from snnsweep.agents.hardware import cpu_model
 from snnsweep.snn import Membrane
 
 BATCH, HIDDEN, OBS, ACTIONS = 128, (64, 64), 4, 2  # the paper's CartPole DQN shapes

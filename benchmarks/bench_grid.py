@@ -45,13 +45,14 @@ from projection import (  # benchmarks/projection.py: run as a script, its folde
     PAPER_MEMBERS,
     REPO,
     TIMES,
-    cpu_model,
     longest_first,
     paper_longest,
     paper_steps,
     population_emulator_s,
     step_cost,
 )
+
+from snnsweep.agents.hardware import cpu_model
 
 
 def spec_text(plane: int, episodes: int, compile_mode: str, native: bool = True) -> str:

@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from projection import cpu_model, emit, longest_first
+from projection import emit, longest_first
 
 from snnsweep.agents import hardware
 from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings
@@ -48,9 +48,7 @@ STUDY_ENVS = ("pendulum", "hopper", "halfcheetah", "ant")
 
 
 def machine() -> dict:
-    flags = hardware.cpu_flags()
-    isa = [f for f in ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]
-    return {"cpu": cpu_model(), "cores": os.cpu_count(), "isa": isa, "torch": torch.__version__,
+    return {"cpu": hardware.cpu_model(), "cores": os.cpu_count(), "isa": hardware.cpu_isa(), "torch": torch.__version__,
             "threads": torch.get_num_threads(), "python": platform.python_version()}
 
 

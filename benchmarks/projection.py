@@ -164,20 +164,6 @@ def longest_first(durations: list[float], workers: int) -> float:
     return max(loads)
 
 
-def cpu_model() -> str:
-    """The CPU's model name and widest vector extension (the benchmarks' figures depend on both)."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        import platform
-
-        return platform.processor() or platform.machine()
-    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
-    flags = next((line.split(":", 1)[1].split() for line in info.splitlines() if line.startswith("flags")), [])
-    vector = next((f for f in ("amx_tile", "avx512f", "avx2") if f in flags), "no avx2")
-    return f"{name} ({vector})"
-
-
 def emit(result: dict, json_path: str | None) -> dict:
     """Print a benchmark's JSON summary, and write it to `json_path` if given."""
     import json

@@ -11,6 +11,10 @@ import functools
 from pathlib import Path
 
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+# the extensions a float result depends on: MKL and the native kernels pick their code paths by them, so
+# the same trial trained on an AVX2 and an AVX-512 processor rounds differently and (RL being chaotic)
+# learns a different, equally likely run
+ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16")
 
 
 @functools.cache
@@ -23,6 +27,24 @@ def cpu_flags() -> frozenset[str]:
     except OSError:
         pass
     return frozenset()
+
+
+def cpu_isa() -> list[str]:
+    """The processor's extensions of ISA_FLAGS that it has, in that order."""
+    return [f for f in ISA_FLAGS if f in cpu_flags()]
+
+
+@functools.cache
+def cpu_model() -> str:
+    """The CPU's model name and its extensions of ISA_FLAGS: what a trial's float arithmetic depended on."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        import platform
+
+        return platform.processor() or platform.machine()
+    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
+    return f"{name} ({', '.join(cpu_isa()) or 'no avx2'})"
 
 
 def bf16_matmul_units(device_type: str) -> bool:

@@ -14,6 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from snnsweep.agents.hardware import cpu_model
 from snnsweep.sweep.algorithms import get_algorithm
 from snnsweep.sweep.populations import Population
 
@@ -43,6 +44,8 @@ def run_population(
     resume = {"snapshot_path": pop.snapshot} if pop.snapshot is not None else {}
     results = algo.load().train_population(pop.settings, pop.members(), progress=progress, device=device, **resume)
     host = worker_host()
+    for r in results:  # float results depend on the processor's extensions: each trial says which it ran on
+        r.extra["cpu"] = cpu_model()
     scores = emulator_scores(pop, results, device)
     notices = tuple(compiling.NOTICES[seen:])
     return [WorkerOutcome(r, host, s, notices) for r, s in zip(results, scores, strict=True)]

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from snnsweep.agents.common import load_state_dict_bytes
+from snnsweep.agents.hardware import cpu_isa, cpu_model
 from snnsweep.results import connect, load_sweeps, load_trials
 from snnsweep.spec import find_spec, load_spec
 from snnsweep.sweep.driver import run_sweep
@@ -102,6 +103,7 @@ def test_smoke_grid_on_local_ray_then_inline_is_identical(tmp_path, ray_tmp):
         state = load_state_dict_bytes(data)
         assert all(v.shape[0] == 1 for v in state.values())  # one member's slice
         assert r.host and r.env_steps >= sum(r.returns)
+        assert r.extra["cpu"] == cpu_model() and all(f in r.extra["cpu"] for f in cpu_isa())  # what its floats ran on
     sweeps = load_sweeps(engine)
     assert sweeps[["sweep", "status", "completed", "pending"]].values.tolist() == [["cartpole-grid-smoke", "completed", 4, 0]]
     # the same sweep again in a fresh database, in-process and with other population splits: identical results
