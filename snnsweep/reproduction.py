@@ -35,6 +35,10 @@ EXPORTS = ROOT / "docs" / "reproduction"
 # 19-value candidate for the paper's 19 x 19 plane, per axis 0.05..0.95, 0..0.9 or 0.1..1.0; and the 11 x 11
 # plane at the other six T. Table 1, Fig. 3, Fig. 4 and the claims come from the 11 x 11 plane of both.
 FINE_SWEEP = "cartpole-grid-reproduce-fine"
+# the plane at step 0.05 at the other six T (4, 6-10), trained on another processor (AVX-512 against the
+# AVX2 one that trained the 11 x 11 plane there): its planes join the 19 x 19 fit as each finishes, and its
+# 0.1-step points pair with the 11 x 11 run's as a check across instruction sets
+FINE_REST_SWEEP = "cartpole-grid-reproduce-fine-rest"
 FINE_AXES = {"0.05-0.95": range(1, 20), "0-0.9": range(0, 19), "0.1-1": range(2, 21)}  # steps of 0.05 (k / 20)
 REST_SWEEP = "cartpole-grid-reproduce-rest"
 # the 11 x 11 grid as first trained on the torch path (T = 3, 5 and T = 7, 10), kept for the old-vs-new
@@ -63,7 +67,7 @@ class Exports:
     td3: pd.DataFrame
     rule: pd.DataFrame = field(default_factory=pd.DataFrame)  # the learning-rule slice
     fixed_start: pd.DataFrame = field(default_factory=pd.DataFrame)  # the start-state slice
-    fine: pd.DataFrame = field(default_factory=pd.DataFrame)  # the plane at step 0.05
+    fine: pd.DataFrame = field(default_factory=pd.DataFrame)  # the plane at step 0.05, every T trained so far
     old: pd.DataFrame = field(default_factory=pd.DataFrame)  # the 11 x 11 plane on the torch path
     published: pd.DataFrame = field(default_factory=pd.DataFrame)  # the published code on sampled points
     td3_rasters: dict[str, bytes] = field(default_factory=dict)  # trial key -> its raster.npz (Fig. 6)
@@ -82,8 +86,9 @@ def coarse(plane: pd.DataFrame) -> pd.DataFrame:
 
 
 def load_exports(folder: Path = EXPORTS) -> Exports:
-    fine = _load((FINE_SWEEP,), folder)
-    parts = [t for t in (coarse(fine) if not fine.empty else fine, _load((REST_SWEEP,), folder)) if not t.empty]
+    fine = _load((FINE_SWEEP, FINE_REST_SWEEP), folder)
+    first = fine[fine["sweep"] == FINE_SWEEP] if not fine.empty else fine  # T = 3 and 5: their 11 x 11 plane
+    parts = [t for t in (coarse(first) if not first.empty else first, _load((REST_SWEEP,), folder)) if not t.empty]
     grid = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
     rasters = {key: files["raster.npz"] for name in TD3_SWEEPS if (folder / f"{name}.csv.gz").exists()
                for key, files in export_artifacts(folder / f"{name}.csv.gz").items() if "raster.npz" in files}
@@ -544,6 +549,22 @@ def old_vs_new_block(exports: Exports) -> str:
             f"{r['diff_sd']:.1f}, one seed per point on each side).")
 
 
+def other_processor_block(exports: Exports) -> str:
+    if exports.fine.empty or exports.grid.empty:
+        return "No pair of exports to compare yet."
+    second = coarse(exports.fine[exports.fine["sweep"] == FINE_REST_SWEEP])
+    r = paired_points(exports.grid, second)
+    if not r["pairs"]:
+        return "No 0.1-step point of the second run at step 0.05 has finished yet."
+    planes = "; ".join(f"T = {t} {e}: {n}" for (t, e), n in r["planes"].items())
+    same = int((r["rows"]["metric_a"] == r["rows"]["metric_b"]).sum())
+    return (f"{r['pairs']} points finished in both ({planes}); the same metric to the last digit at {same} of them. "
+            f"Solved by the 11 x 11 run {r['solved_a']}, by the step-0.05 run {r['solved_b']}; only by the 11 x 11 "
+            f"run {r['only_a']}, only by the step-0.05 run {r['only_b']} (McNemar's exact test, two-sided "
+            f"{_p(r['mcnemar_p'])}). Metric, step-0.05 run minus 11 x 11 run: {interval_text(r)} (mean and 95% "
+            f"interval over the points; the paired differences' standard deviation is {r['diff_sd']:.1f}).")
+
+
 def start_state(exports: Exports) -> pd.DataFrame:
     """Per plane of the start-state slice (one fixed start per member, as the published code resets): its share
     solved beside the same points with a new start every episode (the torch-path run it shares its code with)
@@ -631,6 +652,7 @@ BLOCKS: dict[str, Callable[[Exports], str]] = {
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
     "fine-plane": fine_plane_block, "candidate-fit": candidate_fit_block, "old-vs-new": old_vs_new_block,
+    "other-processor": other_processor_block,
     "published-code": published_code_block, "start-state": start_state_block,
 }
 

@@ -309,6 +309,26 @@ def test_old_exports_pair_with_the_same_points_of_the_fine_plane():
         reproduction.Exports(grid=fine, td3=pd.DataFrame(), old=old))
 
 
+def test_the_second_fine_run_pairs_its_0_1_points_with_the_11_by_11_run():
+    """Only the second step-0.05 run's points on the 0.1 lattice pair with the 11 x 11 grid (the first run's
+    are that grid at T = 3 and 5); identical metrics are counted, so a run on the same instruction set shows."""
+    grid = pd.DataFrame([{**_trial(10, "one-neuron", m >= 195, m), "alpha": a / 10, "threshold": k / 10}
+                         for a, k, m in ((0, 0, 130.2), (1, 0, 196.0), (2, 4, 40.0))])
+    rest = pd.DataFrame([{**_trial(10, "one-neuron", m >= 195, m), "alpha": a / 20, "threshold": k / 20,
+                          "sweep": reproduction.FINE_REST_SWEEP}
+                         for a, k, m in ((0, 0, 112.2), (2, 0, 196.0), (4, 8, 199.0), (3, 8, 199.0))])
+    first = pd.DataFrame([{**_trial(10, "one-neuron", True, 199.0), "alpha": 0.0, "threshold": 0.0,
+                           "sweep": reproduction.FINE_SWEEP}])  # the first run's points never pair here
+    for t in (grid, rest):
+        t["solved"] = t["solved"].astype("boolean")
+    block = reproduction.other_processor_block(
+        reproduction.Exports(grid=grid, td3=pd.DataFrame(), fine=pd.concat([rest, first], ignore_index=True)))
+    assert block.startswith("3 points finished in both (T = 10 one-neuron: 3); the same metric to the last digit "
+                            "at 1 of them. Solved by the 11 x 11 run 1, by the step-0.05 run 2;")
+    diffs = np.array([112.2 - 130.2, 0.0, 199.0 - 40.0])
+    assert f"{diffs.mean():+.1f} [" in block and f"deviation is {diffs.std(ddof=1):.1f})" in block
+
+
 def test_the_published_code_pairs_with_our_points_of_the_same_plane():
     """The published code's sampled points pair with ours by point (the step-0.05 plane where it is there, else the
     11 x 11 grid); a point it has not finished is counted as planned, not paired."""
