@@ -4,7 +4,8 @@ Measures, in one process so that compared figures share the machine's load (alte
 the best round of each kept):
   * populations of 10 spiking members (5 seeds x snn-uniform/snn-random): the native actor (the
     default on a CPU) and the torch actor, eager and with the losses compiled; 10 ANN members;
-    one spiking member alone;
+    one spiking member alone; where the processor has bf16 matrix units, bf16 matmuls beside the
+    native actor (the critics in bf16), with the torch actor, and for 10 ANN members;
   * where the time of a native population step goes (environment, acting, replay, critic loss,
     backward passes, Adam, target update), as shares of the step;
   * the floor: the critics' and the actor's dense products per member-step at the batched-matmul
@@ -108,7 +109,10 @@ def throughput(a) -> dict:
     if a.no_compile:
         variants = {k: v for k, v in variants.items() if not v[2]}
     if hardware.bf16_matmul_units(torch.device(a.device).type):
+        # bf16 beside the native actor: the critics' (and ANN actors') products in bf16, the spiking actor exact
+        variants["spiking10_native_bf16_compiled"] = (SPIKING_10, True, True)
         variants["spiking10_torch_bf16_compiled"] = (SPIKING_10, False, True)
+        variants["ann10_bf16_compiled"] = (ANN_10, True, True)
     pops = {}
     for name, (members, native, compile_) in variants.items():
         pops[name] = make_population(members, a, native, compile_, "bfloat16" if "bf16" in name else "float32")
@@ -138,11 +142,11 @@ def phases(a, native: bool = True, compile_: bool = True) -> dict:
     return {"ms_per_population_step": per_step * 1e3, "shares": {k: round(v, 4) for k, v in shares.items()}}
 
 
-def bmm_rate(shapes, repeats: int) -> float:
+def bmm_rate(shapes, repeats: int, dtype: torch.dtype = torch.float32) -> float:
     """Measured batched-matmul FLOP/s (median of `repeats`) over the critics' three product shapes."""
     rates = []
     for m, k, n, batch in shapes:
-        x, w = torch.randn(batch, m, k), torch.randn(batch, k, n)
+        x, w = torch.randn(batch, m, k, dtype=dtype), torch.randn(batch, k, n, dtype=dtype)
         for _ in range(3):
             torch.bmm(x, w)
         times = []
@@ -171,8 +175,15 @@ def floor(a, obs_dim: int = 11, act_dim: int = 3, hidden=(400, 300), batch: int 
               (batch, hidden[1], hidden[0], 2 * members)]
     rate = bmm_rate(shapes, repeats=20 if not a.quick else 3)
     ms = flops / rate * 1e3
-    return {"dense_gflop_per_member_step": flops / 1e9, "bmm_gflops_measured": rate / 1e9,
-            "floor_ms_per_member_step": ms, "floor_env_steps_per_s": 1e3 / ms}
+    out = {"dense_gflop_per_member_step": flops / 1e9, "bmm_gflops_measured": rate / 1e9,
+           "floor_ms_per_member_step": ms, "floor_env_steps_per_s": 1e3 / ms}
+    if hardware.bf16_matmul_units(torch.device(a.device).type):  # the critics' products in bf16 (the actor's stay fp32)
+        rate16 = bmm_rate(shapes, repeats=20 if not a.quick else 3, dtype=torch.bfloat16)
+        actor = 2 * (actor_in + actor_back)
+        ms16 = ((flops - actor) / rate16 + actor / rate) * 1e3
+        out.update({"bmm_gflops_measured_bf16": rate16 / 1e9, "floor_ms_per_member_step_bf16_critics": ms16,
+                    "floor_env_steps_per_s_bf16_critics": 1e3 / ms16})
+    return out
 
 
 # -- the paper presets, projected through the real `snnsweep td3` path ------------------------------

@@ -22,6 +22,12 @@ def is_matmul_weight(name: str) -> bool:
     return name.startswith("weights.") or ".weights." in name
 
 
+def _owner(module: nn.Module, name: str) -> nn.Module:
+    """The network that holds the weight `name` (`snn.weights.0` -> module.snn; `weights.0` -> module)."""
+    prefix = name.rpartition("weights.")[0].rstrip(".")
+    return module.get_submodule(prefix) if prefix else module
+
+
 class MatmulCopies:
     """The weight matrices of `module` in `dtype`, for `functional_call`; no copies when dtype is None.
 
@@ -33,7 +39,10 @@ class MatmulCopies:
     """
 
     def __init__(self, module: nn.Module, dtype: torch.dtype | None, trainable: bool) -> None:
-        self.masters = {n: p for n, p in module.named_parameters() if is_matmul_weight(n)}
+        # only the matrices of networks that multiply in dtype: a float32 part (the native spiking actor
+        # beside bf16 ANN actors) keeps its own weights
+        self.masters = {n: p for n, p in module.named_parameters()
+                        if is_matmul_weight(n) and getattr(_owner(module, n), "matmul_dtype", dtype) is not None}
         self.tensors: dict[str, torch.Tensor] = {}
         if dtype is not None:
             self.tensors = {n: p.detach().to(dtype).requires_grad_(trainable) for n, p in self.masters.items()}

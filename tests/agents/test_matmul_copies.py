@@ -20,9 +20,9 @@ def test_relu_has_torch_relus_values_and_gradient_in_both_dtypes():
         assert a.grad[x <= 0].abs().sum() == 0 and a.grad[x > 0].abs().sum() > 0
 
 
-def _train(copies: bool, steps: int = 90):
+def _train(copies: bool, native: bool, steps: int = 90):
     settings = TD3Settings(env="pendulum", steps=200, warmup_steps=40, eval_every=0, replay_size=200,
-                           hidden=(32, 24), batch_size=16, matmul_dtype="bfloat16", compile=False)
+                           hidden=(32, 24), batch_size=16, matmul_dtype="bfloat16", compile=False, native_actor=native)
     pop = TD3Population(settings, [TD3Member("ann", None, 0), TD3Member("snn-uniform", None, 1),
                                    TD3Member("snn-random", None, 2)])
     if not copies:  # every forward casts the float32 masters itself, as before the copies existed
@@ -35,9 +35,11 @@ def _train(copies: bool, steps: int = 90):
     return pop, torch.stack(losses[41:])
 
 
-def test_td3_bf16_copies_train_exactly_as_casting_in_every_forward():
-    with_copies, l1 = _train(copies=True)
-    without, l2 = _train(copies=False)
+@pytest.mark.parametrize("native", [False, True], ids=["torch-actor", "native-actor"])
+def test_td3_bf16_copies_train_exactly_as_casting_in_every_forward(native):
+    with_copies, l1 = _train(copies=True, native=native)
+    without, l2 = _train(copies=False, native=native)
+    assert (with_copies.native is not None) == native
     assert with_copies.critic_updates == 50 and torch.isfinite(l1).all()
     assert torch.equal(l1, l2)
     for a, b in ((with_copies.actor, without.actor), (with_copies.critics, without.critics),
@@ -53,13 +55,19 @@ def test_td3_bf16_copies_train_exactly_as_casting_in_every_forward():
     without.close()
 
 
+@pytest.mark.parametrize("native", [True, False])
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
-def test_float32_keeps_no_copies_and_bf16_copies_only_weight_matrices(dtype):
+def test_float32_keeps_no_copies_and_bf16_copies_only_weight_matrices(dtype, native):
+    """bf16 copies are made of the matrices multiplied in bf16: the critics', and the spiking actor's only on the
+    torch path (the native actor multiplies its float32 weights itself)."""
     pop = TD3Population(TD3Settings(env="pendulum", steps=50, warmup_steps=10, eval_every=0, replay_size=50,
-                                    hidden=(8, 8), matmul_dtype=dtype, compile=False), [TD3Member("snn-uniform", None, 0)])
+                                    hidden=(8, 8), matmul_dtype=dtype, compile=False, native_actor=native),
+                        [TD3Member("snn-uniform", None, 0)])
     names = set(pop.actor_w.tensors) | set(pop.critics_w.tensors)
     if dtype == "float32":
         assert names == set()
+    elif native:
+        assert names == {"weights.0", "weights.1", "weights.2"} and pop.native is not None
     else:
         assert names == {"snn.weights.0", "snn.weights.1", "snn.weights.2", "weights.0", "weights.1", "weights.2"}
     pop.close()

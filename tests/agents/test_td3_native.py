@@ -117,7 +117,31 @@ def test_the_native_actor_is_the_default_only_where_it_applies():
     assert population(True).backends == {"actor": "native", "critics": "torch-eager"}
     assert population(False).backends["actor"] == "torch"
     assert population(True, variants=("ann", "ann")).native is None  # no spiking member
-    assert population(True, matmul_dtype="bfloat16").native is None  # the kernel is float32
+    assert population(False, matmul_dtype="bfloat16").actor.snn.matmul_dtype == torch.bfloat16  # torch actor: bf16
+
+
+def test_bf16_runs_the_critics_in_bf16_beside_the_exact_native_actor():
+    """With bf16 matmuls the native actor still runs (its spike products are sums of weight rows: nothing for bf16
+    to speed up), float32 and exact; the critics and the ANN actor multiply in bf16 through their copies. From the
+    same start as a float32 population the spiking members act bit for bit alike, and the losses differ only by
+    bf16's rounding."""
+    bf, f32 = population(True, matmul_dtype="bfloat16"), population(True)
+    assert bf.backends["actor"] == "native" and bf.actor.snn.matmul_dtype is None
+    assert bf.actor.ann.matmul_dtype == torch.bfloat16 and bf.critics.matmul_dtype == torch.bfloat16
+    assert sorted(bf.actor_w.tensors) == ["ann.weights.0", "ann.weights.1", "ann.weights.2"]  # no copy of the spiking weights
+    assert len(bf.critics_w.tensors) == 3 and all(t.dtype == torch.bfloat16 for t in bf.critics_w.tensors.values())
+    obs = torch.rand(3, 7, bf.obs_dim, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    snn = bf.actor.snn_rows
+    assert torch.equal(bf.policy(obs)[snn], f32.policy(obs)[snn])
+    assert not torch.equal(bf.policy(obs)[bf.actor.ann_rows], f32.policy(obs)[bf.actor.ann_rows])  # bf16 really runs
+    for pop in (bf, f32):
+        for _ in range(102):  # warm-up (the same transitions: uniform actions), two critic updates, one actor update
+            pop.step()
+    for a, b in ((bf.last_critic_loss, f32.last_critic_loss), (bf.last_actor_loss, f32.last_actor_loss)):
+        assert not torch.equal(a, b)
+        torch.testing.assert_close(a, b, rtol=3e-2, atol=1e-3)
+    for pop in (bf, f32):
+        pop.close()
 
 
 def test_a_trained_member_records_its_backends():

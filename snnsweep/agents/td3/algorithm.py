@@ -83,6 +83,16 @@ def stream_seed(seed: int, stream: int) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
+def spiking_actor_dtype(settings: TD3Settings, device_type: str) -> torch.dtype | None:
+    """The spiking actors' matmul dtype: None (float32) where the native actor is asked for on a CPU, whose
+    products with binary spikes are sums of weight rows, with no dense product for bf16 to speed up; so
+    `matmul_dtype = "bfloat16"` there makes the critics' (and ANN actors') products bf16 and leaves the
+    spiking actor exact. Elsewhere (the torch actor, a GPU) the settings' dtype."""
+    if settings.native_actor and device_type == "cpu":
+        return None
+    return MATMUL_DTYPES[settings.matmul_dtype]
+
+
 class PopulationActor(nn.Module):
     """The actors of all members: ANN members in one PopulationMLP, spiking members in one SpikingNetwork.
 
@@ -100,6 +110,7 @@ class PopulationActor(nn.Module):
         act_dim: int,
         max_action: float,
         settings: TD3Settings,
+        device_type: str = "cpu",
     ) -> None:
         super().__init__()
         dtype = MATMUL_DTYPES[settings.matmul_dtype]
@@ -122,7 +133,7 @@ class PopulationActor(nn.Module):
                 timing=settings.timing,
                 readout=settings.readout,
                 weight_scale=settings.weight_scale,
-                matmul_dtype=dtype,
+                matmul_dtype=spiking_actor_dtype(settings, device_type),
             )
             if self.snn_rows else None
         )
@@ -202,7 +213,7 @@ def load_actor(
         membrane = membrane or default_membrane(settings.env, variant)
         net = SpikingNetwork([encoded_size(obs_dim, settings.encoding), *settings.hidden, act_dim], [membrane], [0],
                              settings.sim_time, timing=settings.timing, readout=settings.readout,
-                             weight_scale=settings.weight_scale, matmul_dtype=dtype)
+                             weight_scale=settings.weight_scale, matmul_dtype=spiking_actor_dtype(settings, "cpu"))
     net.load_state_dict(state)
     return net, obs_max
 

@@ -68,7 +68,7 @@ class TD3Population:
             self.env.close()
             raise
         dev = self.device
-        self.actor = PopulationActor(members, self.membranes, obs_dim, act_dim, self.max_action, s).to(dev)
+        self.actor = PopulationActor(members, self.membranes, obs_dim, act_dim, self.max_action, s, dev.type).to(dev)
         self.actor_target = copy.deepcopy(self.actor)
         self.critics = twin_critics(members, obs_dim, act_dim, s).to(dev)
         self.critics_target = copy.deepcopy(self.critics)
@@ -276,7 +276,7 @@ class TD3Population:
             self.actor_opt.zero_grad(set_to_none=True)
             rows = torch.as_tensor(np.flatnonzero(self.active), device=self.device)
             if self.native is not None:
-                fixed = {n: p.detach() for n, p in self.critics.named_parameters()}
+                fixed = {**{n: p.detach() for n, p in self.critics.named_parameters()}, **self.critics_w.detached()}
                 a_losses = self.native_actor_step(batch["obs"], rows, fixed)
             else:
                 a_losses = self.actor_loss(batch["obs"])
