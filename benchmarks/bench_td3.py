@@ -219,7 +219,8 @@ def project(env: str, db: Path, steps: int, workers: int) -> dict:
     populations: dict[tuple, dict] = {}  # a population's members share one timing record
     for extra in df["extra"]:
         t = extra["timings"]
-        pop = populations.setdefault(tuple(sorted(t.items())), {**t, "members": 0, "compiled": extra["compiled"]})
+        pop = populations.setdefault(tuple(sorted(t.items())), {**t, "members": 0, "compiled": extra["compiled"],
+                                                                "matmul_dtype": extra["matmul_dtype"]})
         pop["members"] += 1
     out = []
     for p in populations.values():
@@ -227,7 +228,8 @@ def project(env: str, db: Path, steps: int, workers: int) -> dict:
         eval_s = p["eval_s"] / max(p["eval_env_steps"], 1) * evals * 10 * max_len * p["members"]
         final_s = p["final_eval_s"] / max(p["final_eval_env_steps"], 1) * 100 * max_len * p["members"]
         learn_s = learn_step * (PAPER_STEPS - warmup)
-        out.append({"members": p["members"], "compiled": p["compiled"], "ms_per_member_step": learn_step / p["members"] * 1e3,
+        out.append({"members": p["members"], "compiled": p["compiled"], "matmul_dtype": p["matmul_dtype"],
+                    "ms_per_member_step": learn_step / p["members"] * 1e3,
                     "paper_h": (p["setup_s"] + p["warmup_s"] + learn_s + eval_s + final_s) / 3600,
                     "paper_learning_h": learn_s / 3600, "paper_evaluation_h_at_most": (eval_s + final_s) / 3600})
     return {"env": env, "short_steps": steps, "populations": out, "workers": workers,

@@ -83,7 +83,9 @@ def _train_td3_command(env: str):
         replay_size: int = typer.Option(1_000_000, "--replay-size", help="Replay capacity per member (paper: 1e6)."),
         eval_every: int = typer.Option(5000, "--eval-every", help="Env steps between deterministic evaluations (0: none)."),
         final_eval_episodes: int = typer.Option(100, "--final-eval-episodes", help="Final evaluation episodes (paper: 100)."),
-        bf16: bool = typer.Option(False, "--bf16", help="bfloat16 matmuls (fp32 state and master weights)."),
+        bf16: bool = typer.Option(None, "--bf16/--fp32",
+                                  help="bfloat16 or float32 matmuls (fp32 state and master weights; default: bf16 "
+                                       "where the CPU has bf16 matrix units, AVX512-BF16 or AMX)."),
         snapshot_every: int = typer.Option(10_000, "--snapshot-every",
                                            help="Env steps between resumable snapshots, kept beside --out (0: none)."),
         out: str = typer.Option(None, "--out", help="Run folder (default runs/<timestamp>); the same --out again "

@@ -58,6 +58,14 @@ def bf16_matmul_units(device_type: str) -> bool:
     return True  # other accelerators: trust the request
 
 
+def fast_matmul_dtype(device_type: str) -> str:
+    """What `matmul_dtype = "auto"` (TD3's default) trains with: "bfloat16" on a CPU with bf16 matrix units,
+    where TD3's products measured 1.9x (AVX512-BF16, Zen 5) to 2.4x (AMX) faster and its learning
+    equal to float32's (docs/BENCHMARKS.md), else "float32" (a GPU too: not measured there). A choice by
+    the processor's flags, not by a timing taken at start: the same machine always trains the same way."""
+    return "bfloat16" if device_type == "cpu" and bf16_matmul_units("cpu") else "float32"
+
+
 def slow_matmul_dtype_notice(requested: str, device_type: str) -> str | None:
     """The notice for a matmul dtype that this device runs slower than float32, or None."""
     if requested == "bfloat16" and not bf16_matmul_units(device_type):

@@ -152,9 +152,9 @@ def resolve_sigma(sigma: float, randomised: bool) -> float:
     return RANDOMISED_SIGMA if randomised else sigma
 
 
-def matmul_dtype(bf16: bool) -> str:
-    """--bf16 as the settings' matmul_dtype."""
-    return "bfloat16" if bf16 else "float32"
+def matmul_dtype(bf16: bool | None) -> str:
+    """--bf16 (True), --fp32 (False) or neither (None: "auto", TD3's default) as the settings' matmul_dtype."""
+    return "auto" if bf16 is None else "bfloat16" if bf16 else "float32"
 
 
 def membrane_info(membrane: Membrane | None) -> dict[str, float] | None:

@@ -98,7 +98,9 @@ class TD3Settings:
     encoding: str = "two-neuron"  # the paper's TD3 actor input
     timing: str = "reference"  # or "chip" (one-step synaptic delay per layer)
     weight_scale: float = 1.0
-    matmul_dtype: str = "float32"  # or "bfloat16" (AMX matmuls; elementwise stays float32)
+    # "auto": bf16 matmuls on a CPU with bf16 matrix units, float32 elsewhere (hardware.fast_matmul_dtype);
+    # "float32" or "bfloat16" as asked (elementwise work and master weights stay float32 either way)
+    matmul_dtype: str = "auto"
     compile: bool | str = "auto"  # torch.compile the losses: true, false, or "auto" (where training outlasts compiling)
     # CPU float32 spiking actors: forward and backward in native code (snnsweep.agents.td3.native);
     # false, or where it cannot build: the torch path
@@ -112,8 +114,8 @@ class TD3Settings:
     def __post_init__(self) -> None:
         """Every number against snnsweep.params.AGENT["td3"], named as the command line spells it (`sim-time`)."""
         self.env = resolve_env_id(self.env)
-        if self.matmul_dtype not in MATMUL_DTYPE_NAMES:
-            raise UserError(f"matmul dtype must be one of {', '.join(MATMUL_DTYPE_NAMES)}, got {self.matmul_dtype!r}")
+        if self.matmul_dtype not in (*MATMUL_DTYPE_NAMES, "auto"):
+            raise UserError(f"matmul dtype must be one of {', '.join(MATMUL_DTYPE_NAMES)} or auto, got {self.matmul_dtype!r}")
         if not compiling.is_mode(self.compile):
             raise UserError(f"compile must be true, false or \"auto\", got {self.compile!r}")
         params.check_settings("td3", self, error=UserError, dashes=True)

@@ -122,7 +122,7 @@ def test_member_alone_equals_member_in_population(variant):
 
 
 def test_perturbing_one_member_leaves_others_gradients_unchanged():
-    s = small(steps=200, warmup_steps=50)
+    s = small(steps=200, warmup_steps=50, matmul_dtype="float32")  # the masters take the gradients
     pop = TD3Population(s, [TD3Member("snn-uniform", None, 0), TD3Member("snn-random", None, 1), TD3Member("ann", None, 2)])
     for _ in range(50):
         pop.step()
@@ -156,6 +156,7 @@ def test_diverged_member_fails_others_continue():
         pop.step()
     with torch.no_grad():
         pop.critics.weights[0][1] = float("nan")  # member 1's first critic
+    pop.critics_w.refresh()  # bf16 copies follow their masters, as after every optimiser step
     for _ in range(5):
         pop.step()
     assert pop.active.tolist() == [True, False]

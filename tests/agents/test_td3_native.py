@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from snnsweep.agents import hardware
 from snnsweep.agents.td3 import TD3Member, TD3Population, TD3Settings
 from snnsweep.agents.td3.native import NativeActor
 from snnsweep.snn import Membrane, SpikingNetwork, encode, encoded_size
@@ -85,7 +86,7 @@ def test_the_target_weights_are_read_in_place():
 def population(native: bool, env="pendulum", variants=("snn-uniform", "snn-random", "ann"), **kw):
     members = [TD3Member(v, None, s) for s, v in enumerate(variants)]
     s = TD3Settings(env=env, steps=1000, warmup_steps=100, batch_size=32, hidden=(48, 32), eval_every=0,
-                    replay_size=500, compile=False, native_actor=native, **kw)
+                    replay_size=500, compile=False, native_actor=native, **{"matmul_dtype": "float32", **kw})
     return TD3Population(s, members)
 
 
@@ -152,4 +153,6 @@ def test_a_trained_member_records_its_backends():
     results = train_population(s, [TD3Member("snn-uniform", None, 0), TD3Member("ann", None, 1)])
     assert [r.status for r in results] == ["completed"] * 2
     assert all(r.extra["backends"] == {"actor": "native", "critics": "torch-eager"} for r in results)
+    assert s.matmul_dtype == "auto"  # the default, recorded as what it resolved to on this processor
+    assert all(r.extra["matmul_dtype"] == hardware.fast_matmul_dtype("cpu") for r in results)
     assert all(np.isfinite(r.metric) for r in results)

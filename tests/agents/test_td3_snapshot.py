@@ -26,6 +26,7 @@ from snnsweep.agents.snapshot_file import (
     write_snapshot,
 )
 from snnsweep.agents.td3 import TD3Member, TD3Settings, train_population
+from snnsweep.agents.td3.algorithm import resolved
 from support.cli import cli_argv, run_cli
 from support.grid_specs import td3_spec
 from support.processes import kill, wait_for
@@ -51,6 +52,11 @@ def outcome(results) -> list[tuple]:
     """What must not differ: every member's returns, evaluation curve, final evaluation, weights, counters."""
     return [(r.status, r.episode_returns, r.extra["eval_curve"], r.extra["final_eval_returns"], r.firing_rates,
              r.checkpoint, r.env_steps, r.extra["critic_updates"]) for r in results]
+
+
+def on_cpu(**kw) -> TD3Settings:
+    """Settings as a CPU population records them ("auto" resolved): what its snapshots' fingerprint covers."""
+    return resolved(TD3Settings(**kw), "cpu")
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +157,7 @@ def into_scratch(i: int, rows: int, columns: int) -> torch.Tensor:
 def test_a_damaged_snapshot_is_detected(snapshot_file, tmp_path, how):
     from snnsweep.agents.td3.snapshot import population_fingerprint
 
-    expected = population_fingerprint(TD3Settings(**SHORT), MEMBERS)
+    expected = population_fingerprint(on_cpu(**SHORT), MEMBERS)
     assert read_snapshot(snapshot_file, expected, into_scratch)["env_steps"] == 210  # the undamaged file reads
     with pytest.raises(SnapshotError):
         read_snapshot(damaged(snapshot_file, tmp_path / "bad.snapshot", how), expected, into_scratch)
@@ -160,15 +166,19 @@ def test_a_damaged_snapshot_is_detected(snapshot_file, tmp_path, how):
 def test_a_snapshot_of_other_settings_or_members_is_not_used(snapshot_file):
     from snnsweep.agents.td3.snapshot import population_fingerprint
 
-    others = [population_fingerprint(TD3Settings(**{**SHORT, "gamma": 0.98}), MEMBERS),
-              population_fingerprint(TD3Settings(**{**SHORT, "steps": 600}), MEMBERS),
-              population_fingerprint(TD3Settings(**SHORT), [MEMBERS[0], dataclasses.replace(MEMBERS[1], seed=5)]),
-              population_fingerprint(TD3Settings(**SHORT), MEMBERS[:1])]
+    chosen = on_cpu(**SHORT).matmul_dtype  # what "auto" trains with here; the other dtype is other arithmetic
+    other = "float32" if chosen == "bfloat16" else "bfloat16"
+    others = [population_fingerprint(on_cpu(**{**SHORT, "gamma": 0.98}), MEMBERS),
+              population_fingerprint(on_cpu(**{**SHORT, "steps": 600}), MEMBERS),
+              population_fingerprint(on_cpu(**{**SHORT, "matmul_dtype": other}), MEMBERS),
+              population_fingerprint(on_cpu(**SHORT), [MEMBERS[0], dataclasses.replace(MEMBERS[1], seed=5)]),
+              population_fingerprint(on_cpu(**SHORT), MEMBERS[:1])]
     for fingerprint in others:
         with pytest.raises(SnapshotMismatch):
             read_snapshot(snapshot_file, fingerprint, into_scratch)
     # how often it snapshots or reports changes no result: such a snapshot is used
-    same = population_fingerprint(TD3Settings(**{**SHORT, "snapshot_every": 5, "progress_every": 9}), MEMBERS)
+    same = population_fingerprint(on_cpu(**{**SHORT, "snapshot_every": 5, "progress_every": 9}), MEMBERS)
+    assert same == population_fingerprint(on_cpu(**{**SHORT, "matmul_dtype": chosen}), MEMBERS)  # "auto" as resolved
     assert read_snapshot(snapshot_file, same, into_scratch)["env_steps"] == 210
 
 

@@ -19,6 +19,7 @@ follow Fujimoto et al. wherever they differ.
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from snnsweep.agents import hardware
 from snnsweep.agents.ann import PopulationMLP
 from snnsweep.agents.settings import TD3Settings  # noqa: F401  (re-exported)
 from snnsweep.envs.gym_population import resolve_env_id
@@ -83,6 +85,19 @@ def stream_seed(seed: int, stream: int) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
+def resolved(settings: TD3Settings, device_type: str) -> TD3Settings:
+    """The settings with `matmul_dtype = "auto"` replaced by what it trains with on `device_type`
+    (hardware.fast_matmul_dtype): what a population records, and what its snapshots' fingerprint covers."""
+    if settings.matmul_dtype != "auto":
+        return settings
+    return dataclasses.replace(settings, matmul_dtype=hardware.fast_matmul_dtype(device_type))
+
+
+def matmul_dtype_of(settings: TD3Settings, device_type: str) -> torch.dtype | None:
+    """The settings' matmul dtype on `device_type` ("auto" resolved: hardware.fast_matmul_dtype); None: float32."""
+    return MATMUL_DTYPES[resolved(settings, device_type).matmul_dtype]
+
+
 def spiking_actor_dtype(settings: TD3Settings, device_type: str) -> torch.dtype | None:
     """The spiking actors' matmul dtype: None (float32) where the native actor is asked for on a CPU, whose
     products with binary spikes are sums of weight rows, with no dense product for bf16 to speed up; so
@@ -90,7 +105,7 @@ def spiking_actor_dtype(settings: TD3Settings, device_type: str) -> torch.dtype 
     spiking actor exact. Elsewhere (the torch actor, a GPU) the settings' dtype."""
     if settings.native_actor and device_type == "cpu":
         return None
-    return MATMUL_DTYPES[settings.matmul_dtype]
+    return matmul_dtype_of(settings, device_type)
 
 
 class PopulationActor(nn.Module):
@@ -113,7 +128,7 @@ class PopulationActor(nn.Module):
         device_type: str = "cpu",
     ) -> None:
         super().__init__()
-        dtype = MATMUL_DTYPES[settings.matmul_dtype]
+        dtype = matmul_dtype_of(settings, device_type)
         self.max_action = max_action
         self.encoding = settings.encoding
         self.ann_rows = [i for i, m in enumerate(members) if m.variant == "ann"]
@@ -168,7 +183,7 @@ def twin_critics(members: Sequence[TD3Member], obs_dim: int, act_dim: int, setti
     seeds = [stream_seed(m.seed, STREAM_CRITIC_1) for m in members] + [
         stream_seed(m.seed, STREAM_CRITIC_2) for m in members
     ]
-    return PopulationMLP([obs_dim + act_dim, *settings.hidden, 1], seeds, None, MATMUL_DTYPES[settings.matmul_dtype])
+    return PopulationMLP([obs_dim + act_dim, *settings.hidden, 1], seeds, None, matmul_dtype_of(settings, "cpu"))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -206,7 +221,7 @@ def load_actor(
     obs_max = state.pop("obs_max")
     obs_dim = obs_max.shape[-1]
     act_dim = state[f"weights.{len(settings.hidden)}"].shape[-1]
-    dtype = MATMUL_DTYPES[settings.matmul_dtype]
+    dtype = matmul_dtype_of(settings, "cpu")
     if variant == "ann":
         net: nn.Module = PopulationMLP([obs_dim, *settings.hidden, act_dim], [0], "tanh", dtype)
     else:

@@ -33,6 +33,7 @@ from snnsweep.agents.td3.algorithm import (
     PopulationActor,
     TD3Member,
     default_membrane,
+    resolved,
     smoothed_target_actions,
     stream_seed,
     td3_targets,
@@ -52,6 +53,7 @@ class TD3Population:
             raise UserError("a population needs at least one member")
         self.members = list(members)
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        settings = resolved(settings, self.device.type)  # "auto" chosen once: extra and the snapshots record it
         slow = hardware.slow_matmul_dtype_notice(settings.matmul_dtype, self.device.type)
         if slow:
             compiling.notice(slow)  # printed once per process, and sent on to the driver from a worker

@@ -82,7 +82,7 @@ def run_training(
     threshold: float | None,
     replay_size: int,
     eval_every: int,
-    bf16: bool,
+    bf16: bool | None,
     out: Path | None,
     command: str,
     final_eval_episodes: int = 100,
