@@ -130,9 +130,9 @@ def throughput(a) -> dict:
     return out
 
 
-def phases(a, native: bool = True, compile_: bool = True) -> dict:
+def phases(a, native: bool = True, compile_: bool = True, dtype: str = "float32") -> dict:
     """Shares of a spiking population step per phase (the rest: the critics' and the torch actor's backward)."""
-    pop = make_population(SPIKING_10, a, native, compile_)
+    pop = make_population(SPIKING_10, a, native, compile_, dtype)
     clock = PhaseClock(pop)
     per_step = time_steps(pop, a, clock)
     pop.close()
@@ -261,6 +261,8 @@ def main(argv=None) -> dict:
     if not a.no_throughput:
         r["aggregate_env_steps_per_s"] = throughput(a)
         r["phases_native_compiled"] = phases(a)
+        if hardware.fast_matmul_dtype(torch.device(a.device).type) == "bfloat16":  # the default path here
+            r["phases_native_bf16_compiled"] = phases(a, dtype="bfloat16")
         r["floor"] = floor(a)
         best = max(v for k, v in r["aggregate_env_steps_per_s"].items() if k.startswith("spiking10_"))
         r["spiking10_best_vs_floor"] = best / r["floor"]["floor_env_steps_per_s"]
