@@ -28,6 +28,12 @@ def small(**kw) -> TD3Settings:
     return TD3Settings(**{**SMALL, **kw})
 
 
+def test_matmul_dtype_is_auto_by_default_and_a_bad_one_is_named():
+    assert TD3Settings().matmul_dtype == "auto"
+    with pytest.raises(UserError, match="matmul dtype must be one of float32, bfloat16 or auto, got 'float16'"):
+        TD3Settings(matmul_dtype="float16")
+
+
 def test_defaults_are_the_papers():
     s = TD3Settings()
     assert (s.batch_size, s.gamma, s.tau, s.policy_delay, s.policy_noise, s.noise_clip) == (100, 0.99, 0.005, 2, 0.2, 0.5)
