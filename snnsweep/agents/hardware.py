@@ -2,8 +2,10 @@
 
 bf16 matmuls are fast only on hardware with bf16 matrix units (AMX or AVX512-BF16 on a CPU, tensor
 cores on a GPU); elsewhere torch emulates them about ten times slower than float32 (measured on an
-AVX2 Zen 3 core: docs/BENCHMARKS.md). So float32 is every agent's default, and an explicit bf16
-request on such hardware trains as asked after one notice saying what it costs.
+AVX2 Zen 3 core: docs/BENCHMARKS.md). So DQN defaults to float32 everywhere, TD3's `auto` picks bf16
+only on a CPU with such units (`fast_matmul_dtype`), and an explicit bf16 request on other hardware
+trains as asked after one notice saying what it costs. The processor's description also goes into
+every trial (`cpu_model`): float results depend on its extensions.
 """
 from __future__ import annotations
 
