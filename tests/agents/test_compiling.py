@@ -108,12 +108,14 @@ def test_td3_auto_compiles_only_populations_that_train_long():
 @pytest.mark.slow
 def test_td3_compiled_learning_equals_eager_learning():
     """Same seeds, both TD3 losses compiled against eager: every critic loss and the actors' weights
-    agree to float tolerance over 60 updates (30 actor steps), for an ANN and both spiking variants."""
+    agree to float tolerance over 60 updates (30 actor steps), for an ANN and both spiking variants. In
+    float32: in bf16 inductor's fused kernels round differently from eager by up to a few percent per
+    loss (bf16's learning is compared by benchmarks/compare_td3_backends.py --compare bf16)."""
     members = [TD3Member("ann", None, 0), TD3Member("snn-uniform", None, 1), TD3Member("snn-random", None, 2)]
     runs = {}
     for compile_ in (False, True):
         settings = TD3Settings(env="pendulum", steps=200, warmup_steps=100, eval_every=0, replay_size=200,
-                               hidden=(32, 24), compile=compile_)
+                               hidden=(32, 24), compile=compile_, matmul_dtype="float32")
         pop = TD3Population(settings, members)
         initial = {n: p.detach().clone() for n, p in pop.actor.named_parameters()}
         losses = []
