@@ -541,12 +541,18 @@ def old_vs_new_block(exports: Exports) -> str:
     r = paired_points(exports.old, exports.grid)
     if not r["pairs"]:
         return "No point of the torch path's exports has finished on today's path yet."
+    return paired_text(r, "on the torch path", "on the native path", "native minus torch",
+                       sd_note=", one seed per point on each side")
+
+
+def paired_text(r: dict[str, Any], a: str, b: str, difference: str, note: str = "", sd_note: str = "") -> str:
+    """A paired_points result as the document writes it: the pairs per plane (then `note`), what `a` and `b`
+    (each "by ..." or "on ...") solve, McNemar's p, and the metric's `difference` with its interval."""
     planes = "; ".join(f"T = {t} {e}: {n}" for (t, e), n in r["planes"].items())
-    return (f"{r['pairs']} points finished in both ({planes}). Solved on the torch path {r['solved_a']}, on the "
-            f"native path {r['solved_b']}; only on the torch path {r['only_a']}, only on the native path "
-            f"{r['only_b']} (McNemar's exact test, two-sided {_p(r['mcnemar_p'])}). Metric, native minus torch: "
-            f"{interval_text(r)} (mean and 95% interval over the points; the paired differences' standard deviation is "
-            f"{r['diff_sd']:.1f}, one seed per point on each side).")
+    return (f"{r['pairs']} points finished in both ({planes}){note}. Solved {a} {r['solved_a']}, {b} {r['solved_b']}; "
+            f"only {a} {r['only_a']}, only {b} {r['only_b']} (McNemar's exact test, two-sided "
+            f"{_p(r['mcnemar_p'])}). Metric, {difference}: {interval_text(r)} (mean and 95% interval over the points; "
+            f"the paired differences' standard deviation is {r['diff_sd']:.1f}{sd_note}).")
 
 
 def other_processor_block(exports: Exports) -> str:
@@ -556,13 +562,9 @@ def other_processor_block(exports: Exports) -> str:
     r = paired_points(exports.grid, second)
     if not r["pairs"]:
         return "No 0.1-step point of the second run at step 0.05 has finished yet."
-    planes = "; ".join(f"T = {t} {e}: {n}" for (t, e), n in r["planes"].items())
     same = int((r["rows"]["metric_a"] == r["rows"]["metric_b"]).sum())
-    return (f"{r['pairs']} points finished in both ({planes}); the same metric to the last digit at {same} of them. "
-            f"Solved by the 11 x 11 run {r['solved_a']}, by the step-0.05 run {r['solved_b']}; only by the 11 x 11 "
-            f"run {r['only_a']}, only by the step-0.05 run {r['only_b']} (McNemar's exact test, two-sided "
-            f"{_p(r['mcnemar_p'])}). Metric, step-0.05 run minus 11 x 11 run: {interval_text(r)} (mean and 95% "
-            f"interval over the points; the paired differences' standard deviation is {r['diff_sd']:.1f}).")
+    return paired_text(r, "by the 11 x 11 run", "by the step-0.05 run", "step-0.05 run minus 11 x 11 run",
+                       note=f"; the same metric to the last digit at {same} of them")
 
 
 def start_state(exports: Exports) -> pd.DataFrame:
