@@ -20,15 +20,21 @@ ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16")
 
 
 @functools.cache
-def cpu_flags() -> frozenset[str]:
-    """The processor's feature flags (Linux /proc/cpuinfo; empty where there is none)."""
+def _cpuinfo(field: str) -> str | None:
+    """The first `field` line's value in Linux /proc/cpuinfo; None where there is none."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return frozenset(line.split(":", 1)[1].split())
+            if line.startswith(field):
+                return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return frozenset()
+    return None
+
+
+@functools.cache
+def cpu_flags() -> frozenset[str]:
+    """The processor's feature flags (empty where /proc/cpuinfo has none)."""
+    return frozenset((_cpuinfo("flags") or "").split())
 
 
 def cpu_isa() -> list[str]:
@@ -39,14 +45,11 @@ def cpu_isa() -> list[str]:
 @functools.cache
 def cpu_model() -> str:
     """The CPU's model name and its extensions of ISA_FLAGS: what a trial's float arithmetic depended on."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
+    if not Path("/proc/cpuinfo").exists():
         import platform
 
         return platform.processor() or platform.machine()
-    name = next((line.split(":", 1)[1].strip() for line in info.splitlines() if line.startswith("model name")), "?")
-    return f"{name} ({', '.join(cpu_isa()) or 'no avx2'})"
+    return f"{_cpuinfo('model name') or '?'} ({', '.join(cpu_isa()) or 'no avx2'})"
 
 
 def bf16_matmul_units(device_type: str) -> bool:

@@ -178,12 +178,13 @@ class PopulationActor(nn.Module):
         return action, spikes
 
 
-def twin_critics(members: Sequence[TD3Member], obs_dim: int, act_dim: int, settings: TD3Settings) -> PopulationMLP:
+def twin_critics(members: Sequence[TD3Member], obs_dim: int, act_dim: int, settings: TD3Settings,
+                 device_type: str = "cpu") -> PopulationMLP:
     """2P critics in one PopulationMLP: row i is member i's Q1, row P + i its Q2."""
     seeds = [stream_seed(m.seed, STREAM_CRITIC_1) for m in members] + [
         stream_seed(m.seed, STREAM_CRITIC_2) for m in members
     ]
-    return PopulationMLP([obs_dim + act_dim, *settings.hidden, 1], seeds, None, matmul_dtype_of(settings, "cpu"))
+    return PopulationMLP([obs_dim + act_dim, *settings.hidden, 1], seeds, None, matmul_dtype_of(settings, device_type))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -72,7 +72,7 @@ class TD3Population:
         dev = self.device
         self.actor = PopulationActor(members, self.membranes, obs_dim, act_dim, self.max_action, s, dev.type).to(dev)
         self.actor_target = copy.deepcopy(self.actor)
-        self.critics = twin_critics(members, obs_dim, act_dim, s).to(dev)
+        self.critics = twin_critics(members, obs_dim, act_dim, s, dev.type).to(dev)
         self.critics_target = copy.deepcopy(self.critics)
         for p in (*self.actor_target.parameters(), *self.critics_target.parameters()):
             p.requires_grad_(False)
