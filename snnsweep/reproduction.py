@@ -275,6 +275,73 @@ def fine_plane_block(exports: Exports) -> str:
                                             "combined SD (points)": "{:.2f}", "gap (SDs)": "{:+.1f}"})])
 
 
+# the plane's edges, each a row (alpha = beta fixed) or a column (threshold fixed) of 21 points: the ones the
+# nine 19-value candidates keep or drop, as steps of 0.05 (k / 20)
+EDGES = {"alpha": (0, 1, 20), "threshold": (0, 1, 19, 20)}
+
+
+def fine_edges(fine: pd.DataFrame) -> pd.DataFrame:
+    """Per finished plane at step 0.05: how many of the 21 points of each edge row and column cross 195 (the
+    rows and columns that decide how the candidates for the paper's plane differ)."""
+    rows = []
+    for (sim_time, encoding), plane in whole_planes(fine).groupby(["sim_time", "encoding"]):
+        solved = plane["solved"].fillna(False).astype(bool)
+        row: dict[str, Any] = {"T": int(sim_time), "encoding": encoding}
+        for column, steps in EDGES.items():
+            k = _lattice(plane, column)
+            row.update({f"{column} {step / 20:g}": int(solved[k == step].sum()) for step in steps})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def fine_edges_block(exports: Exports) -> str:
+    table = fine_edges(exports.fine) if not exports.fine.empty else pd.DataFrame()
+    if table.empty:
+        return "No plane at step 0.05 has finished yet."
+    counts = [c for c in table.columns if c not in ("T", "encoding")]
+    return _md(table, dict.fromkeys(counts, "{:d}")) + "\n\nEach cell: points of that row or column (21) that cross 195."
+
+
+def encoding_gain(fine: pd.DataFrame) -> pd.DataFrame:
+    """Per simulation time whose two planes at step 0.05 have finished: what the two-neuron encoding adds to
+    the one-neuron share (points), on the 21 x 21 and 11 x 11 planes, over the nine 19 x 19 candidates and on
+    the best-fitting one, beside the paper's; the best fit's gap in combined standard deviations (the four
+    shares' binomial noise, each one seed per point, counted as independent)."""
+    table = fine_plane(fine)
+    if table.empty:
+        return pd.DataFrame()
+    best = best_candidate(fine)
+    rows = []
+    for sim_time, at in table.groupby("T"):
+        share = at.pivot(index="plane", columns="encoding", values="ours %")
+        if not {"one-neuron", "two-neuron"} <= set(share.columns):
+            continue
+        n = at.pivot(index="plane", columns="encoding", values="points")
+        gain = share["two-neuron"] - share["one-neuron"]
+        on_candidates = gain[gain.index.str.startswith("19 x 19")]
+        one, two = (paper_values.table1(sim_time, e) for e in ("one-neuron", "two-neuron"))
+        row = {"T": int(sim_time), "21 x 21": gain["21 x 21 (step 0.05)"], "11 x 11": gain["11 x 11 (step 0.1)"],
+               "19 x 19 candidates": f"{on_candidates.min():+.1f} to {on_candidates.max():+.1f}",
+               "best fit": gain[best], "paper": None, "best fit vs paper (SDs)": None}
+        if one is not None and two is not None:
+            var = sum(s / 100 * (1 - s / 100) / m for s, m in
+                      [(share.loc[best, e], n.loc[best, e]) for e in ("one-neuron", "two-neuron")]
+                      + [(one, paper_values.TABLE1_GRID), (two, paper_values.TABLE1_GRID)])
+            row.update({"paper": two - one, "best fit vs paper (SDs)": (gain[best] - (two - one)) / (100 * var**0.5)})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def encoding_gain_block(exports: Exports) -> str:
+    table = encoding_gain(exports.fine) if not exports.fine.empty else pd.DataFrame()
+    if table.empty:
+        return "No simulation time has both planes at step 0.05 finished yet."
+    text = _md(table, {"21 x 21": "{:+.1f}", "11 x 11": "{:+.1f}", "best fit": "{:+.1f}", "paper": "{:+.1f}",
+                       "best fit vs paper (SDs)": "{:+.1f}"})
+    best = best_candidate(exports.fine).removeprefix("19 x 19: ")
+    return (f"{text}\n\nTwo-neuron share minus one-neuron share, in points, on the planes at step 0.05, their "
+            f"0.1-step subset and the 19 x 19 candidates; best fit: {best}.")
+
 EMULATOR_COLUMNS = {"scored": "models", "float_return": "float return",
                     "float_same_timing_return_mean": "float return, chip timing", "emulated_return": "emulated return",
                     "retention_mean": "retention (mean)", "retention_min": "retention (min)",
@@ -653,7 +720,8 @@ BLOCKS: dict[str, Callable[[Exports], str]] = {
     "claims": _on_grid(claims_block),
     "emulator": _on_grid(emulator_block), "td3-runs": td3_runs_block, "table3": table3_block,
     "table4": table4_block, "td3-emulator": td3_emulator_block, "learning-rule": learning_rule_block,
-    "fine-plane": fine_plane_block, "candidate-fit": candidate_fit_block, "old-vs-new": old_vs_new_block,
+    "fine-plane": fine_plane_block, "candidate-fit": candidate_fit_block, "fine-edges": fine_edges_block,
+    "encoding-gain": encoding_gain_block, "old-vs-new": old_vs_new_block,
     "other-processor": other_processor_block,
     "published-code": published_code_block, "start-state": start_state_block,
 }

@@ -110,6 +110,40 @@ def test_candidate_fit_tests_each_candidate_jointly_over_the_finished_planes():
     assert block.splitlines()[2].startswith("| alpha 0.1-1, threshold 0.1-1 |") and "| 2 of 2 | 0.0 | 1 |" in block
 
 
+def test_fine_edges_count_the_solved_points_of_each_edge_row_and_column():
+    """A plane whose solving points are the row alpha = 1 and the column threshold = 0.05: each edge counts its own
+    (the corner they share in both), and a plane still training is left out."""
+    fine = pd.DataFrame(_fine_plane(10, "two-neuron", lambda a, k: a == 20 or k == 1)
+                        + [{**p, "status": "pending", "solved": None} for p in _fine_plane(9, "two-neuron", lambda a, k: True)])
+    fine["solved"] = fine["solved"].astype("boolean")
+    edges = reproduction.fine_edges(fine)
+    assert list(edges["T"]) == [10]
+    e = edges.iloc[0]
+    assert (e["alpha 1"], e["threshold 0.05"]) == (21, 21)
+    assert (e["alpha 0"], e["alpha 0.05"], e["threshold 0"], e["threshold 0.95"], e["threshold 1"]) == (1, 1, 1, 1, 1)
+    block = reproduction.fine_edges_block(reproduction.Exports(grid=pd.DataFrame(), td3=pd.DataFrame(), fine=fine))
+    assert "| 10 | two-neuron | 1 | 1 | 21 | 1 | 21 | 1 | 1 |" in block
+
+
+def test_encoding_gain_is_two_neuron_minus_one_neuron_on_each_plane_beside_the_papers():
+    """The paper-count planes (T = 5): on the best fit the gain is the paper's counts' (174 - 73 of 361), level
+    with the paper's gain; the 21 x 21 plane's is the same points over 441; the candidates' range spans
+    fine_plane's gains; a T with only one encoding finished has no row."""
+    fine = _paper_count_planes()
+    fine = pd.concat([fine, pd.DataFrame(_fine_plane(3, "one-neuron", lambda a, k: k < 10))], ignore_index=True)
+    gain = reproduction.encoding_gain(fine)
+    assert list(gain["T"]) == [5]
+    g = gain.iloc[0]
+    assert g["best fit"] == pytest.approx(100 * (174 - 73) / 361)
+    assert g["21 x 21"] == pytest.approx(100 * (174 - 73) / 441)
+    assert g["paper"] == pytest.approx(paper_values.table1(5, "two-neuron") - paper_values.table1(5, "one-neuron"))
+    assert abs(g["best fit vs paper (SDs)"]) < 0.01
+    shares = reproduction.fine_plane(fine).query("T == 5").pivot(index="plane", columns="encoding", values="ours %")
+    gains = (shares["two-neuron"] - shares["one-neuron"])[lambda s: s.index.str.startswith("19 x 19")]
+    assert g["19 x 19 candidates"] == f"{gains.min():+.1f} to {gains.max():+.1f}" and gains.min() < gains.max()
+    block = reproduction.encoding_gain_block(reproduction.Exports(grid=pd.DataFrame(), td3=pd.DataFrame(), fine=fine))
+    assert "best fit: alpha 0.1-1, threshold 0.1-1" in block
+
 def test_coarse_keeps_the_points_at_step_0_1():
     fine = pd.DataFrame(_fine_plane(3, "one-neuron", lambda a, k: False))
     plane = reproduction.coarse(fine)
