@@ -252,8 +252,13 @@ def candidate_fit(fine: pd.DataFrame) -> pd.DataFrame:
         candidate=lambda f: f["candidate"].str.removeprefix("19 x 19: "))
 
 
+def _of_fine(exports: Exports, table: Callable[[pd.DataFrame], pd.DataFrame]) -> pd.DataFrame:
+    """A table of the planes at step 0.05 (empty before their export exists)."""
+    return table(exports.fine) if not exports.fine.empty else pd.DataFrame()
+
+
 def candidate_fit_block(exports: Exports) -> str:
-    fit = candidate_fit(exports.fine) if not exports.fine.empty else pd.DataFrame()
+    fit = _of_fine(exports, candidate_fit)
     if fit.empty:
         return "No plane at step 0.05 has finished yet."
     gaps = [c for c in fit.columns if c.startswith("T = ")]
@@ -295,7 +300,7 @@ def fine_edges(fine: pd.DataFrame) -> pd.DataFrame:
 
 
 def fine_edges_block(exports: Exports) -> str:
-    table = fine_edges(exports.fine) if not exports.fine.empty else pd.DataFrame()
+    table = _of_fine(exports, fine_edges)
     if table.empty:
         return "No plane at step 0.05 has finished yet."
     counts = [c for c in table.columns if c not in ("T", "encoding")]
@@ -333,7 +338,7 @@ def encoding_gain(fine: pd.DataFrame) -> pd.DataFrame:
 
 
 def encoding_gain_block(exports: Exports) -> str:
-    table = encoding_gain(exports.fine) if not exports.fine.empty else pd.DataFrame()
+    table = _of_fine(exports, encoding_gain)
     if table.empty:
         return "No simulation time has both planes at step 0.05 finished yet."
     text = _md(table, {"21 x 21": "{:+.1f}", "11 x 11": "{:+.1f}", "best fit": "{:+.1f}", "paper": "{:+.1f}",
