@@ -224,13 +224,14 @@ def project(env: str, db: Path, steps: int, workers: int) -> dict:
         pop["members"] += 1
     out = []
     for p in populations.values():
-        learn_step = p["learn_s"] / (steps - warmup)
+        # the first updates (compiling, or loading the cache) once; the steps after them scale with the budget
+        learn_step = p["learn_s"] / p["learn_steps"]
         eval_s = p["eval_s"] / max(p["eval_env_steps"], 1) * evals * 10 * max_len * p["members"]
         final_s = p["final_eval_s"] / max(p["final_eval_env_steps"], 1) * 100 * max_len * p["members"]
         learn_s = learn_step * (PAPER_STEPS - warmup)
         out.append({"members": p["members"], "compiled": p["compiled"], "matmul_dtype": p["matmul_dtype"],
-                    "ms_per_member_step": learn_step / p["members"] * 1e3,
-                    "paper_h": (p["setup_s"] + p["warmup_s"] + learn_s + eval_s + final_s) / 3600,
+                    "ms_per_member_step": learn_step / p["members"] * 1e3, "first_updates_s": p["first_updates_s"],
+                    "paper_h": (p["setup_s"] + p["warmup_s"] + p["first_updates_s"] + learn_s + eval_s + final_s) / 3600,
                     "paper_learning_h": learn_s / 3600, "paper_evaluation_h_at_most": (eval_s + final_s) / 3600})
     return {"env": env, "short_steps": steps, "populations": out, "workers": workers,
             "projected_paper_h": longest_first([p["paper_h"] for p in out], workers)}

@@ -156,3 +156,9 @@ def test_a_trained_member_records_its_backends():
     assert s.matmul_dtype == "auto"  # the default, recorded as what it resolved to on this processor
     assert all(r.extra["matmul_dtype"] == hardware.fast_matmul_dtype("cpu") for r in results)
     assert all(np.isfinite(r.metric) for r in results)
+    # the wall time by phase: 100 warm-up steps, then the first policy_delay (2) updates, which compile the
+    # losses where they are compiled, apart from the 48 steps that a longer budget repeats
+    t = results[0].extra["timings"]
+    assert t == results[1].extra["timings"]  # one population, one record
+    assert t["learn_steps"] == 150 - 100 - s.policy_delay
+    assert t["warmup_s"] > 0 and t["first_updates_s"] > 0 and t["learn_s"] > 0

@@ -438,15 +438,24 @@ def train_population(
     resumed_from = pop.env_steps if earlier_s is not None else None
     snapshot_noticed = False
     # where this run's wall time goes, per phase (extra["timings"]; since the last start, a resumed run's
-    # since it resumed): what a projection to a longer budget scales
-    timings = {"setup_s": time.perf_counter() - start, "warmup_s": 0.0, "learn_s": 0.0, "eval_s": 0.0,
-               "eval_env_steps": 0, "final_eval_s": 0.0, "final_eval_env_steps": 0}
-    eval_steps_before = pop.eval_env_steps
+    # since it resumed): what a projection to a longer budget scales. The first `policy_delay` updates since
+    # the start compile both losses, forward and backward (or load them from the cache): they are counted
+    # once, in first_updates_s, so that learn_s holds only steps that a longer budget repeats
+    timings = {"setup_s": time.perf_counter() - start, "warmup_s": 0.0, "first_updates_s": 0.0, "learn_s": 0.0,
+               "learn_steps": 0, "eval_s": 0.0, "eval_env_steps": 0, "final_eval_s": 0.0, "final_eval_env_steps": 0}
+    eval_steps_before, updates_before = pop.eval_env_steps, pop.critic_updates
     try:
         for _ in range(pop.env_steps, s.steps):
             tick = time.perf_counter()
             pop.step()
-            timings["learn_s" if pop.env_steps > s.warmup_steps else "warmup_s"] += time.perf_counter() - tick
+            if pop.env_steps <= s.warmup_steps:
+                phase = "warmup_s"
+            elif pop.critic_updates - updates_before <= s.policy_delay:
+                phase = "first_updates_s"
+            else:
+                phase = "learn_s"
+                timings["learn_steps"] += 1
+            timings[phase] += time.perf_counter() - tick
             if s.eval_every and pop.env_steps % s.eval_every == 0 and pop.env_steps < s.steps:
                 tick = time.perf_counter()
                 pop.periodic_eval()
