@@ -329,10 +329,10 @@ def encoding_gain(fine: pd.DataFrame) -> pd.DataFrame:
                "19 x 19 candidates": f"{on_candidates.min():+.1f} to {on_candidates.max():+.1f}",
                "best fit": gain[best], "paper": None, "best fit vs paper (SDs)": None}
         if one is not None and two is not None:
-            var = sum(s / 100 * (1 - s / 100) / m for s, m in
-                      [(share.loc[best, e], n.loc[best, e]) for e in ("one-neuron", "two-neuron")]
-                      + [(one, paper_values.TABLE1_GRID), (two, paper_values.TABLE1_GRID)])
-            row.update({"paper": two - one, "best fit vs paper (SDs)": (gain[best] - (two - one)) / (100 * var**0.5)})
+            # the gain's noise: each encoding's share against the paper's (combined_sd), the two added in quadrature
+            sd = sum(combined_sd(share.loc[best, e], n.loc[best, e], paper) ** 2
+                     for e, paper in (("one-neuron", one), ("two-neuron", two))) ** 0.5
+            row.update({"paper": two - one, "best fit vs paper (SDs)": (gain[best] - (two - one)) / sd})
         rows.append(row)
     return pd.DataFrame(rows)
 
